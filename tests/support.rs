@@ -1,0 +1,83 @@
+//! Helpers for the end-to-end tests: where the sample data and the built binary are.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The workspace root (the folder holding the workspace `Cargo.toml`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_owned()
+}
+
+/// `../shared/data` beside the repository (or `SCENEMOTION_SHARED_DATA`), if present.
+/// When it is absent the caller's test prints that it skipped and passes.
+pub fn shared_data(test: &str) -> Option<PathBuf> {
+    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared/data"));
+    if dir.join("womd").is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("{test}: skipped, sample data not found at {}", dir.display());
+        None
+    }
+}
+
+pub fn womd_sample(data: &Path) -> PathBuf {
+    data.join("womd/motion_data_one_scenario.tfrecord")
+}
+
+pub fn av2_sample(data: &Path) -> PathBuf {
+    data.join("av2/forecasting_scenarios/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+}
+
+/// The `scenemotion` binary of the same build profile as the running test.
+pub fn scenemotion_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>/scenemotion
+    let profile_dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
+    let bin = profile_dir.join(format!("scenemotion{}", std::env::consts::EXE_SUFFIX));
+    assert!(bin.is_file(), "{} is missing: run the tests through `cargo test` so the binary is built", bin.display());
+    bin
+}
+
+/// Runs `scenemotion` with arguments and returns its output.
+pub fn run(args: &[&str]) -> Output {
+    Command::new(scenemotion_bin()).args(args).env("RUST_LOG", "warn").output().expect("scenemotion starts")
+}
+
+/// Runs `scenemotion`, asserting success, and returns standard output.
+pub fn run_ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "scenemotion {args:?} failed with {}:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).expect("utf-8 output")
+}
+
+/// Asserts that every key of `expected` is in `actual` with an equal value (numbers to a
+/// relative `tolerance`), recursing into objects and arrays. Extra keys in `actual` are allowed.
+pub fn assert_json_includes(actual: &serde_json::Value, expected: &serde_json::Value, path: &str, tolerance: f64) {
+    use serde_json::Value;
+    match (actual, expected) {
+        (Value::Object(a), Value::Object(e)) => {
+            for (key, ev) in e {
+                let av = a.get(key).unwrap_or_else(|| panic!("{path}.{key} is missing"));
+                assert_json_includes(av, ev, &format!("{path}.{key}"), tolerance);
+            }
+        }
+        (Value::Array(a), Value::Array(e)) => {
+            assert_eq!(a.len(), e.len(), "{path}: array length");
+            for (i, (av, ev)) in a.iter().zip(e).enumerate() {
+                assert_json_includes(av, ev, &format!("{path}[{i}]"), tolerance);
+            }
+        }
+        (Value::Number(a), Value::Number(e)) => {
+            let (a, e) = (a.as_f64().expect("number"), e.as_f64().expect("number"));
+            assert!((a - e).abs() <= tolerance * e.abs().max(1.0), "{path}: {a} != {e}");
+        }
+        (a, e) => assert_eq!(a, e, "{path}"),
+    }
+}
