@@ -166,7 +166,7 @@ pub struct TrafficSignalLaneState {
 }
 
 /// WOMD's traffic signal states, with their wire numbers.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum SignalState {
     #[default]
