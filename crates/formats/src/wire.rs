@@ -73,7 +73,7 @@ pub struct WireError {
 }
 
 /// A cursor over one encoded message.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug)]
 pub struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,

@@ -126,6 +126,19 @@ pub fn simulate(world: &World, rng: &mut Rng) -> Traffic {
     Traffic { agents: sim.agents, interactions }
 }
 
+/// A path to follow and, for lane users, the lanes it is made of.
+struct Route {
+    path: Path,
+    lanes: Vec<(usize, f64, f64)>,
+}
+
+impl Route {
+    /// A path that uses no lane: a walkway, or a parked car's spot.
+    fn walk(path: Path) -> Self {
+        Route { path, lanes: Vec::new() }
+    }
+}
+
 struct Sim<'w> {
     world: &'w World,
     agents: Vec<Agent>,
@@ -143,16 +156,8 @@ fn vehicle_size(rng: &mut Rng) -> [f64; 3] {
 }
 
 impl<'w> Sim<'w> {
-    fn new_agent(
-        &self,
-        kind: Kind,
-        size: [f64; 3],
-        path: Path,
-        lanes: Vec<(usize, f64, f64)>,
-        s: f64,
-        v_desired: f64,
-        rng: &mut Rng,
-    ) -> Agent {
+    fn new_agent(&self, kind: Kind, size: [f64; 3], route: Route, s: f64, v_desired: f64, rng: &mut Rng) -> Agent {
+        let Route { path, lanes } = route;
         let slow_points = self.slow_points(&path);
         Agent {
             kind,
@@ -192,7 +197,7 @@ impl<'w> Sim<'w> {
     }
 
     /// A route from an incoming lane through the junction: lanes and their joined path.
-    fn route_from(&self, lane: usize, rng: &mut Rng) -> (Path, Vec<(usize, f64, f64)>) {
+    fn route_from(&self, lane: usize, rng: &mut Rng) -> Route {
         let exits = &self.world.lanes[lane].exit;
         let mut lanes = vec![lane];
         if !exits.is_empty() {
@@ -211,7 +216,7 @@ impl<'w> Sim<'w> {
         self.join(&lanes)
     }
 
-    fn join(&self, lanes: &[usize]) -> (Path, Vec<(usize, f64, f64)>) {
+    fn join(&self, lanes: &[usize]) -> Route {
         let parts: Vec<&Path> = lanes.iter().map(|&l| &self.world.lanes[l].path).collect();
         let path = Path::concat(&parts);
         let mut spans = Vec::new();
@@ -221,17 +226,17 @@ impl<'w> Sim<'w> {
             spans.push((l, start, start + len));
             start += len;
         }
-        (path, spans)
+        Route { path, lanes: spans }
     }
 
     fn add_vehicle_on(&mut self, lane: usize, s: f64, kind: Kind, rng: &mut Rng) {
         let incoming = matches!(self.world.lanes[lane].role, LaneRole::Incoming { .. });
-        let (path, lanes) = if incoming { self.route_from(lane, rng) } else { self.join(&[lane]) };
+        let route = if incoming { self.route_from(lane, rng) } else { self.join(&[lane]) };
         let (size, v_desired) = match kind {
             Kind::Cyclist => ([rng.range(1.6, 1.9), rng.range(0.6, 0.8), rng.range(1.6, 1.8)], rng.range(3.5, 7.0)),
             _ => (vehicle_size(rng), self.world.lanes[lane].speed_limit * rng.range(0.8, 1.15)),
         };
-        let mut agent = self.new_agent(kind, size, path, lanes, s, v_desired, rng);
+        let mut agent = self.new_agent(kind, size, route, s, v_desired, rng);
         agent.v = v_desired * rng.range(0.4, 1.0);
         self.agents.push(agent);
     }
@@ -277,7 +282,7 @@ impl<'w> Sim<'w> {
             let heading = a.spine.heading(s) + if left { PI } else { 0.0 };
             let p = a.point(s, d);
             let path = Path::new(&[p, add(p, dir(heading))]);
-            let agent = self.new_agent(Kind::Parked, vehicle_size(rng), path, Vec::new(), 0.0, 0.0, rng);
+            let agent = self.new_agent(Kind::Parked, vehicle_size(rng), Route::walk(path), 0.0, 0.0, rng);
             self.agents.push(agent);
         }
     }
@@ -306,18 +311,18 @@ impl<'w> Sim<'w> {
                 let path = Path::new(&points);
                 let start = dist(points[0], points[1]);
                 let mut agent =
-                    self.new_agent(Kind::Pedestrian, size, path, Vec::new(), rng.range(0.0, start * 0.8), speed, rng);
+                    self.new_agent(Kind::Pedestrian, size, Route::walk(path), rng.range(0.0, start * 0.8), speed, rng);
                 agent.crossing = Some(Crossing { arm, start });
                 agent
             } else if kind <= 1 {
                 let (s0, s1) = if rng.chance(0.5) { (start_s, start_s + 30.0) } else { (start_s + 30.0, start_s) };
                 let path = Path::new(&[a.point(s0, near), a.point(s1, near)]);
-                self.new_agent(Kind::Pedestrian, size, path, Vec::new(), rng.range(0.0, 5.0), speed, rng)
+                self.new_agent(Kind::Pedestrian, size, Route::walk(path), rng.range(0.0, 5.0), speed, rng)
             } else {
                 // Someone standing at the kerb.
                 let p = a.point(start_s, near + rng.range(-0.5, 0.5));
                 let path = Path::new(&[p, add(p, dir(rng.range(-PI, PI)))]);
-                self.new_agent(Kind::Pedestrian, size, path, Vec::new(), 0.0, 0.0, rng)
+                self.new_agent(Kind::Pedestrian, size, Route::walk(path), 0.0, 0.0, rng)
             };
             agent.lateral = rng.range(-0.4, 0.4);
             agent.v = agent.v_desired;

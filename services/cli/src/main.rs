@@ -1,1 +1,55 @@
-fn main() {}
+//! `scenemotion`: the one user-facing binary. Each subcommand wires library crates together;
+//! no domain logic lives here.
+
+mod commands;
+mod inputs;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "scenemotion",
+    version,
+    about = "Train and evaluate SceneMotion motion forecasting on WOMD and Argoverse 2"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a generated scenario set in WOMD format (TFRecord shards of Scenario protobufs).
+    Synth(commands::synth::Args),
+    /// Scan TFRecord shards once and write an Arrow IPC index with one row per scenario.
+    Index(commands::index::Args),
+    /// Summarise each scenario of a WOMD TFRecord file or an AV2 scenario folder.
+    Inspect(commands::inspect::Args),
+    /// Measure throughput and latency.
+    #[command(subcommand)]
+    Bench(commands::bench::Bench),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(args) => commands::synth::run(args),
+        Command::Index(args) => commands::index::run(args),
+        Command::Inspect(args) => commands::inspect::run(args),
+        Command::Bench(bench) => commands::bench::run(bench),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

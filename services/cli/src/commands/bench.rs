@@ -1,0 +1,89 @@
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use scenemotion_formats::decode_scenario;
+use scenemotion_formats::tfrecord::RecordReader;
+
+use crate::inputs::expand;
+
+#[derive(clap::Subcommand)]
+pub enum Bench {
+    /// Scenario decoding on one core: scenarios/s and MB/s, from memory and from the file.
+    Decode(DecodeArgs),
+}
+
+#[derive(clap::Args)]
+pub struct DecodeArgs {
+    /// WOMD TFRecord shards (files, folders or globs).
+    #[arg(required = true)]
+    inputs: Vec<String>,
+    /// Seconds to run each measurement.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+}
+
+pub fn run(bench: Bench) -> anyhow::Result<()> {
+    match bench {
+        Bench::Decode(args) => decode(args),
+    }
+}
+
+/// Runs `pass` until `seconds` have passed (after one warm-up pass); returns passes and time.
+fn repeat(seconds: f64, mut pass: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<(u64, Duration)> {
+    pass()?;
+    let started = Instant::now();
+    let mut passes = 0;
+    while started.elapsed().as_secs_f64() < seconds {
+        pass()?;
+        passes += 1;
+    }
+    Ok((passes, started.elapsed()))
+}
+
+fn decode(args: DecodeArgs) -> anyhow::Result<()> {
+    let files: Vec<PathBuf> = expand(&args.inputs)?;
+    let mut records: Vec<Vec<u8>> = Vec::new();
+    for file in &files {
+        let mut reader = RecordReader::open(file)?;
+        while let Some(record) = reader.next() {
+            records.push(record?.data.to_vec());
+        }
+    }
+    anyhow::ensure!(!records.is_empty(), "no records to decode");
+    let bytes: usize = records.iter().map(Vec::len).sum();
+    let report = |label: &str, passes: u64, elapsed: Duration| {
+        let seconds = elapsed.as_secs_f64();
+        let scenarios = passes as f64 * records.len() as f64;
+        println!(
+            "{label:<28} {:>9.1} scenarios/s {:>8.1} MB/s  ({:.3} ms per scenario, 1 core)",
+            scenarios / seconds,
+            passes as f64 * bytes as f64 / seconds / 1e6,
+            seconds * 1e3 / scenarios
+        );
+    };
+    println!(
+        "{} records, {:.2} MB in {} files, mean {:.0} KB per scenario",
+        records.len(),
+        bytes as f64 / 1e6,
+        files.len(),
+        bytes as f64 / records.len() as f64 / 1e3
+    );
+    let (passes, elapsed) = repeat(args.seconds, || {
+        for record in &records {
+            std::hint::black_box(decode_scenario(record)?);
+        }
+        Ok(())
+    })?;
+    report("decode (from memory)", passes, elapsed);
+    let (passes, elapsed) = repeat(args.seconds, || {
+        for file in &files {
+            let mut reader = RecordReader::open(file)?;
+            while let Some(record) = reader.next() {
+                std::hint::black_box(decode_scenario(record?.data)?);
+            }
+        }
+        Ok(())
+    })?;
+    report("read + CRC + decode (file)", passes, elapsed);
+    Ok(())
+}

@@ -1,0 +1,18 @@
+pub mod bench;
+pub mod index;
+pub mod inspect;
+pub mod synth;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// A progress bar on standard error (drawn only when it is a terminal).
+pub fn progress(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_owned());
+    bar
+}

@@ -1,0 +1,124 @@
+//! The data commands as a user runs them: synth, index, inspect, bench.
+
+use scenemotion_e2e::{assert_json_includes, run, run_ok, shared_data, womd_sample};
+use scenemotion_formats::index::{IndexedScenarios, read_index};
+use scenemotion_formats::tfrecord::scan_records;
+use scenemotion_formats::{ScenarioReader, decode_scenario, encode_scenario};
+
+#[test]
+fn synth_writes_deterministic_shards_that_re_encode_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for out in [&a, &b] {
+        run_ok(&["synth", "--out", out.to_str().unwrap(), "--scenarios", "7", "--shards", "3", "--seed", "9"]);
+    }
+    let mut total = 0;
+    for shard in 0..3 {
+        let name = format!("training.tfrecord-{shard:05}-of-00003");
+        let (fa, fb) = (std::fs::read(a.join(&name)).unwrap(), std::fs::read(b.join(&name)).unwrap());
+        assert_eq!(fa, fb, "same seed, same bytes");
+        let reader = ScenarioReader::open(&a.join(&name)).unwrap();
+        let mut records = scenemotion_formats::tfrecord::RecordReader::open(&a.join(&name)).unwrap();
+        for item in reader {
+            let (_, scenario) = item.unwrap();
+            let record = records.next().unwrap().unwrap();
+            assert_eq!(encode_scenario(&scenario), record.data, "decode then encode gives the same bytes");
+            total += 1;
+        }
+    }
+    assert_eq!(total, 7);
+}
+
+#[test]
+fn index_lists_every_scenario_and_seeks_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("validation");
+    run_ok(&["synth", "--out", data.to_str().unwrap(), "--scenarios", "6", "--shards", "2", "--split", "validation"]);
+    let index = dir.path().join("index.arrow");
+    let pattern = format!("{}/*.tfrecord-*", data.display());
+    run_ok(&["index", &pattern, "--out", index.to_str().unwrap()]);
+    let rows = read_index(&index).unwrap();
+    assert_eq!(rows.len(), 6);
+    let mut scenarios = IndexedScenarios::new(rows.clone());
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row.split.as_deref(), Some("validation"));
+        let s = scenarios.read(i).unwrap();
+        assert_eq!(s.scenario_id, row.scenario_id);
+        assert_eq!(s.tracks.len() as u32, row.num_tracks);
+        assert_eq!(s.map_features.len() as u32, row.num_map_features);
+        assert_eq!(s.tracks_to_predict.len() as u32, row.num_tracks_to_predict);
+        let span = scan_records(std::path::Path::new(&row.file)).unwrap()[row.record as usize];
+        assert_eq!((span.offset, span.length), (row.offset, row.length));
+    }
+    // Random access goes straight to the record.
+    let last = scenarios.read_bytes(5).unwrap();
+    assert_eq!(decode_scenario(&last).unwrap().scenario_id, rows[5].scenario_id);
+}
+
+#[test]
+fn index_is_readable_by_pyarrow_where_it_is_installed() {
+    let python = std::process::Command::new("python3").args(["-c", "import pyarrow"]).status();
+    if !python.is_ok_and(|s| s.success()) {
+        eprintln!("index_is_readable_by_pyarrow_where_it_is_installed: skipped, no pyarrow");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&["synth", "--out", dir.path().to_str().unwrap(), "--scenarios", "3"]);
+    let index = dir.path().join("index.arrow");
+    run_ok(&["index", dir.path().to_str().unwrap(), "--out", index.to_str().unwrap()]);
+    let script = format!(
+        "import pyarrow.ipc as ipc, json; t = ipc.open_file('{}').read_all(); print(json.dumps(t.to_pylist()))",
+        index.display()
+    );
+    let out = std::process::Command::new("python3").args(["-c", &script]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ours = read_index(&index).unwrap();
+    assert_eq!(rows.as_array().unwrap().len(), 3);
+    for (py, row) in rows.as_array().unwrap().iter().zip(&ours) {
+        assert_eq!(py["scenario_id"], row.scenario_id.as_str());
+        assert_eq!(py["offset"], row.offset);
+        assert_eq!(py["num_tracks"], row.num_tracks);
+        assert_eq!(py["split"], "training");
+    }
+}
+
+#[test]
+fn inspect_json_has_the_expected_keys_and_values() {
+    let Some(data) = shared_data("inspect_json_has_the_expected_keys_and_values") else { return };
+    let out = run_ok(&["inspect", "--json", womd_sample(&data).to_str().unwrap()]);
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), 1, "one JSON object per record");
+    let actual: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("womd/motion_data_one_scenario.expected.json")).unwrap())
+            .unwrap();
+    assert_json_includes(&actual, &expected, "inspect", 1e-12);
+
+    let av2 = data.join("av2/forecasting_scenarios");
+    let out = run_ok(&["inspect", "--json", av2.to_str().unwrap()]);
+    let actual: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("av2/expected.json")).unwrap()).unwrap();
+    assert_json_includes(&actual, &expected, "inspect-av2", 1e-7);
+
+    let text = run_ok(&["inspect", womd_sample(&data).to_str().unwrap()]);
+    assert!(text.contains("scenario 637f20cafde22ff8") && text.contains("83 tracks"), "{text}");
+}
+
+#[test]
+fn bench_decode_prints_throughput() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&["synth", "--out", dir.path().to_str().unwrap(), "--scenarios", "2"]);
+    let out = run_ok(&["bench", "decode", dir.path().to_str().unwrap(), "--seconds", "0.2"]);
+    assert!(out.contains("scenarios/s") && out.contains("MB/s"), "{out}");
+}
+
+#[test]
+fn unusable_arguments_give_a_clear_error() {
+    let out = run(&["index", "/nonexistent/*.tfrecord", "--out", "/tmp/x.arrow"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no file matches"));
+    let out = run(&["synth", "--out", "/tmp/never", "--scenarios", "1", "--shards", "0"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--shards must be at least 1"));
+}
