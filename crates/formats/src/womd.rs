@@ -350,7 +350,8 @@ pub fn validate(s: &Scenario) -> Result<()> {
     }
     for (i, feature) in s.map_features.iter().enumerate() {
         if let MapFeatureKind::Lane(lane) = &feature.kind {
-            finite(lane.speed_limit_mph).map_err(|e| e.within("lane.speed_limit_mph").within_index("map_features", i))?;
+            finite(lane.speed_limit_mph)
+                .map_err(|e| e.within("lane.speed_limit_mph").within_index("map_features", i))?;
         }
         for (j, p) in feature.kind.points().iter().enumerate() {
             finite_point(p).map_err(|e| e.within_index("points", j).within_index("map_features", i))?;
