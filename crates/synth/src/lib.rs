@@ -11,7 +11,6 @@
 //! Invariant: the output is a pure function of (seed, index); it depends on nothing else.
 
 mod geometry;
-mod rng;
 mod sim;
 mod world;
 
@@ -26,7 +25,7 @@ use scenemotion_formats::{
 };
 
 use geometry::{Vec2, dir, dist, wrap};
-use rng::Rng;
+use scenemotion_rng::Rng;
 use sim::{CURRENT_STEP, Kind, RECORDED_STEPS, Sample};
 use world::{Control, LaneRole, Light, World};
 

@@ -6,8 +6,8 @@
 use std::f64::consts::PI;
 
 use crate::geometry::{Path, Vec2, add, dir, dist, scale};
-use crate::rng::Rng;
 use crate::world::{Control, LaneRole, Light, Turn, World};
+use scenemotion_rng::Rng;
 
 pub const DT: f64 = 0.1;
 /// Simulated seconds before the first recorded step, so queues and phases have settled.

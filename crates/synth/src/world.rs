@@ -4,7 +4,7 @@
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use crate::geometry::{Path, Vec2, add, arc, bezier, dir, scale, wrap};
-use crate::rng::Rng;
+use scenemotion_rng::Rng;
 
 pub const LANE_WIDTH: f64 = 3.6;
 const BIKE_WIDTH: f64 = 1.8;

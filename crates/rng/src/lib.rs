@@ -1,4 +1,6 @@
 //! A small seeded generator (SplitMix64): deterministic on every platform, no dependency.
+//! Everything random in scenemotion (the generated world, epoch orders, augmentation) draws
+//! from it, so a seed fixes the result.
 
 pub struct Rng(u64);
 
