@@ -29,6 +29,8 @@ pub enum SampleError {
     Layout(#[from] LayoutError),
     #[error("sample cache {path}: {message}")]
     Cache { path: String, message: String },
+    #[error(transparent)]
+    Scenario(#[from] scenemotion_formats::FormatError),
 }
 
 #[derive(Debug, thiserror::Error)]

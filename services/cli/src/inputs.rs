@@ -43,3 +43,27 @@ pub fn expand(inputs: &[String]) -> anyhow::Result<Vec<PathBuf>> {
     files.dedup();
     Ok(files)
 }
+
+/// The scenarios of a split, for random access: from a dataset index (`.arrow`), or from
+/// TFRecord shards (files, folders, globs) indexed on the spot.
+pub fn open_scenarios(
+    inputs: &[String],
+    skip_corrupt: bool,
+) -> anyhow::Result<scenemotion_formats::index::IndexedScenarios> {
+    use scenemotion_formats::index::{IndexedScenarios, index_file, read_index};
+    if let [single] = inputs
+        && single.ends_with(".arrow")
+    {
+        return Ok(IndexedScenarios::new(read_index(std::path::Path::new(single))?));
+    }
+    let mut rows = Vec::new();
+    for file in expand(inputs)? {
+        let found = index_file(&file, skip_corrupt)?;
+        for e in &found.skipped {
+            tracing::warn!("skipped: {e}");
+        }
+        rows.extend(found.rows);
+    }
+    anyhow::ensure!(!rows.is_empty(), "no scenarios in {inputs:?}");
+    Ok(IndexedScenarios::new(rows))
+}

@@ -27,6 +27,10 @@ enum Command {
     Index(commands::index::Args),
     /// Summarise each scenario of a WOMD TFRecord file or an AV2 scenario folder.
     Inspect(commands::inspect::Args),
+    /// Build the samples of a split into a sample cache (Arrow IPC shards).
+    Preprocess(commands::preprocess::Args),
+    /// A preprocessing worker: builds batches and publishes them to its trainer over shared memory.
+    Worker(commands::worker::Args),
     /// Measure throughput and latency.
     #[command(subcommand)]
     Bench(commands::bench::Bench),
@@ -34,7 +38,10 @@ enum Command {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,iceoryx2_bb_loggers=error".into()),
+        )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
@@ -43,6 +50,8 @@ fn main() -> ExitCode {
         Command::Synth(args) => commands::synth::run(args),
         Command::Index(args) => commands::index::run(args),
         Command::Inspect(args) => commands::inspect::run(args),
+        Command::Preprocess(args) => commands::preprocess::run(args),
+        Command::Worker(args) => commands::worker::run(args),
         Command::Bench(bench) => commands::bench::run(bench),
     };
     match result {

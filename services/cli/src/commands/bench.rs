@@ -10,6 +10,10 @@ use crate::inputs::expand;
 pub enum Bench {
     /// Scenario decoding on one core: scenarios/s and MB/s, from memory and from the file.
     Decode(DecodeArgs),
+    /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes.
+    Samples(DecodeArgs),
+    /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
+    Transport(super::transport_bench::Args),
 }
 
 #[derive(clap::Args)]
@@ -25,6 +29,8 @@ pub struct DecodeArgs {
 pub fn run(bench: Bench) -> anyhow::Result<()> {
     match bench {
         Bench::Decode(args) => decode(args),
+        Bench::Samples(args) => samples(args),
+        Bench::Transport(args) => super::transport_bench::run(args),
     }
 }
 
@@ -85,5 +91,41 @@ fn decode(args: DecodeArgs) -> anyhow::Result<()> {
         Ok(())
     })?;
     report("read + CRC + decode (file)", passes, elapsed);
+    Ok(())
+}
+
+fn samples(args: DecodeArgs) -> anyhow::Result<()> {
+    use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
+    let files: Vec<PathBuf> = expand(&args.inputs)?;
+    let mut scenarios = Vec::new();
+    for file in &files {
+        for item in scenemotion_formats::ScenarioReader::open(file)? {
+            scenarios.push(item?.1);
+        }
+    }
+    anyhow::ensure!(!scenarios.is_empty(), "no scenarios");
+    let dims = Dims::WOMD;
+    let mut buffer = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let mut source = MemoryScenes { scenarios: &scenarios, dims, ranking: Ranking::Training };
+    let (passes, elapsed) = repeat(args.seconds, || {
+        for i in 0..scenarios.len() {
+            collate(buffer.as_mut_slice(), dims, &mut source, &[(0, i)], None, 0, 0)?;
+        }
+        Ok(())
+    })?;
+    let scenes = passes as f64 * scenarios.len() as f64;
+    let seconds = elapsed.as_secs_f64();
+    let per_scene = Layout::bytes_per_scene(dims);
+    println!(
+        "{} scenarios: {:.1} scenes/s on 1 core ({:.2} ms a scene of 8 views)",
+        scenarios.len(),
+        scenes / seconds,
+        seconds * 1e3 / scenes
+    );
+    println!(
+        "batch layout: {per_scene} bytes a scene ({:.1} KB a view); a batch of 28 scenes: {:.1} MB",
+        per_scene as f64 / dims.views as f64 / 1024.0,
+        Layout::new(dims, 28).total_bytes as f64 / 1e6
+    );
     Ok(())
 }

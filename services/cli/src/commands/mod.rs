@@ -1,7 +1,11 @@
 pub mod bench;
+pub mod data;
 pub mod index;
 pub mod inspect;
+pub mod preprocess;
 pub mod synth;
+pub mod transport_bench;
+pub mod worker;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

@@ -1,0 +1,49 @@
+//! Raw WOMD scenarios, read through the dataset index, as a scene source.
+
+use scenemotion_formats::index::IndexedScenarios;
+use scenemotion_samples::{Dims, Ranking, SampleError, SceneMut, SceneSource, build_scene};
+
+/// Scenarios read by index and built on the fly. Corrupt records are counted and skipped
+/// when `skip_corrupt` is set, and are an error otherwise.
+pub struct IndexedSource {
+    pub scenarios: IndexedScenarios,
+    pub dims: Dims,
+    pub ranking: Ranking,
+    pub skip_corrupt: bool,
+    /// Records that could not be read or decoded.
+    pub corrupt: u64,
+    /// Scenes with no agent seen at the current step.
+    pub unusable: u64,
+}
+
+impl IndexedSource {
+    pub fn new(scenarios: IndexedScenarios, dims: Dims, ranking: Ranking, skip_corrupt: bool) -> Self {
+        IndexedSource { scenarios, dims, ranking, skip_corrupt, corrupt: 0, unusable: 0 }
+    }
+}
+
+impl SceneSource for IndexedSource {
+    fn len(&self) -> usize {
+        self.scenarios.len()
+    }
+
+    fn fill(&mut self, index: usize, scene: &mut SceneMut<'_>) -> Result<bool, SampleError> {
+        match self.scenarios.read(index) {
+            Ok(scenario) => {
+                let built = build_scene(&scenario, self.dims, self.ranking, scene);
+                self.unusable += u64::from(!built);
+                Ok(built)
+            }
+            Err(e) if self.skip_corrupt && e.is_record_error() => {
+                tracing::warn!("skipped: {e}");
+                self.corrupt += 1;
+                scene.set_scenario_id(&self.scenarios.rows()[index].scenario_id);
+                for view in scene.views.iter_mut() {
+                    view.clear();
+                }
+                Ok(false)
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+}

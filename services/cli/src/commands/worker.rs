@@ -1,0 +1,93 @@
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use scenemotion_telemetry::worker::WorkerMetrics;
+use scenemotion_transport::Position;
+use scenemotion_transport::shm::BatchPublisher;
+
+use super::data::{DataArgs, PlanArgs};
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    data: DataArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
+    /// Name of the job: trainers and workers of one job share it.
+    #[arg(long, default_value = "default")]
+    job: String,
+    /// This worker's number among its trainer's workers.
+    #[arg(long, default_value_t = 0)]
+    worker: usize,
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Resume at this position (EPOCH:BATCH): the next batch the trainer needs.
+    #[arg(long, default_value = "0:0")]
+    from: Position,
+    /// Serve Prometheus metrics on this address (for example 127.0.0.1:9101).
+    #[arg(long)]
+    metrics_addr: Option<String>,
+    /// Give up when the trainer takes no batch (or never subscribes) for this many seconds.
+    #[arg(long, default_value_t = 600)]
+    stall_timeout_s: u64,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.worker < args.workers, "--worker must be below --workers");
+    let mut source = args.data.open()?;
+    let plan = args.plan.plan(source.len())?;
+    let registry = scenemotion_telemetry::registry(&[
+        ("job", args.job.clone()),
+        ("rank", args.plan.rank.to_string()),
+        ("worker", args.worker.to_string()),
+    ])?;
+    let metrics = WorkerMetrics::register(&registry)?;
+    if let Some(addr) = &args.metrics_addr {
+        let (bound, _) = scenemotion_telemetry::serve(registry.clone(), addr)?;
+        tracing::info!("metrics on http://{bound}/metrics");
+    }
+    let mut publisher = BatchPublisher::new(
+        &args.job,
+        args.plan.rank,
+        args.worker,
+        plan.max_batch_bytes(),
+        Duration::from_secs(args.stall_timeout_s),
+    )
+    .context("opening the trainer's batch service")?;
+    let positions = plan.worker_positions(args.worker, args.workers, args.from);
+    tracing::info!(
+        job = args.job,
+        rank = args.plan.rank,
+        worker = args.worker,
+        batches = positions.len(),
+        from = %args.from,
+        "worker starts"
+    );
+    let mut order: Option<(u64, Vec<usize>)> = None;
+    for p in positions {
+        if order.as_ref().map(|(e, _)| *e) != Some(p.epoch) {
+            order = Some((p.epoch, plan.order(p.epoch)));
+        }
+        let epoch_order = &order.as_ref().expect("set above").1;
+        let bytes = plan.share.batch_positions(epoch_order.len(), p.batch as usize).len();
+        let bytes = scenemotion_samples::Layout::new(plan.dims, bytes).total_bytes;
+        let started = Instant::now();
+        let mut report = None;
+        let waited = publisher.publish(bytes, |buf| {
+            let (_, r) = plan.build(source.as_mut(), epoch_order, p, buf)?;
+            report = Some(r);
+            Ok::<_, scenemotion_transport::TransportError>(())
+        })??;
+        let report = report.expect("built before sending");
+        metrics.batch_build_seconds.observe((started.elapsed() - waited).as_secs_f64());
+        metrics.publish_wait_seconds.observe(waited.as_secs_f64());
+        metrics.batches_published.inc();
+        metrics.scenes_built.inc_by(report.built as u64);
+        if report.skipped > 0 {
+            metrics.skipped_scenes.inc_by(report.skipped as u64);
+            tracing::warn!(batch = %p, skipped = report.skipped, "scenes left out of their batch");
+        }
+    }
+    tracing::info!(worker = args.worker, "worker done");
+    Ok(())
+}
