@@ -178,8 +178,11 @@ fn geometric_features_of_a_segment_passing_beside_the_agent() {
     assert_eq!(f.len(), GEO_FEATURES);
 }
 
+/// `../shared/data` beside the repository (or `SCENEMOTION_SHARED_DATA`), if present.
 fn shared_data() -> Option<std::path::PathBuf> {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
     if dir.is_dir() {
         Some(dir)
     } else {
