@@ -31,6 +31,9 @@ enum Command {
     Preprocess(commands::preprocess::Args),
     /// A preprocessing worker: builds batches and publishes them to its trainer over shared memory.
     Worker(commands::worker::Args),
+    /// The SceneMotion model: parameter summary.
+    #[command(subcommand)]
+    Model(commands::model::Model),
     /// Measure throughput and latency.
     #[command(subcommand)]
     Bench(commands::bench::Bench),
@@ -52,6 +55,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Preprocess(args) => commands::preprocess::run(args),
         Command::Worker(args) => commands::worker::run(args),
+        Command::Model(command) => commands::model::run(command),
         Command::Bench(bench) => commands::bench::run(bench),
     };
     match result {

@@ -12,6 +12,8 @@ pub enum Bench {
     Decode(DecodeArgs),
     /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes.
     Samples(DecodeArgs),
+    /// The model on the CPU: forward latency by focal agents, training-step time and peak memory.
+    Model(super::model_bench::Args),
     /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
     Transport(super::transport_bench::Args),
 }
@@ -31,6 +33,7 @@ pub fn run(bench: Bench) -> anyhow::Result<()> {
         Bench::Decode(args) => decode(args),
         Bench::Samples(args) => samples(args),
         Bench::Transport(args) => super::transport_bench::run(args),
+        Bench::Model(args) => super::model_bench::run(args),
     }
 }
 

@@ -2,6 +2,8 @@ pub mod bench;
 pub mod data;
 pub mod index;
 pub mod inspect;
+pub mod model;
+pub mod model_bench;
 pub mod preprocess;
 pub mod synth;
 pub mod transport_bench;

@@ -1,0 +1,28 @@
+//! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`), inputs
+//! read from batches (`input`), the loss (`loss`), inference post-processing (`predict`),
+//! weights (`weights`) and the parameter summary (`summary`).
+//!
+//! Invariant: the only crate that builds burn modules; the model code is generic over the
+//! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
+
+pub mod config;
+pub mod encoder;
+pub mod input;
+pub mod layers;
+pub mod loss;
+pub mod model;
+pub mod predict;
+pub mod summary;
+pub mod weights;
+
+pub use config::ModelConfig;
+pub use input::Inputs;
+pub use model::{Output, SceneMotion};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("model config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Layout(#[from] scenemotion_samples::LayoutError),
+}

@@ -1,0 +1,185 @@
+//! Gradients against finite differences, and a tiny model overfitting one real batch.
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use scenemotion_formats::Scenario;
+use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
+use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
+
+/// The real WOMD scenario if the sample data is there, a generated one otherwise.
+fn scenario() -> Scenario {
+    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    let path = dir.join("womd/motion_data_one_scenario.tfrecord");
+    match scenemotion_formats::ScenarioReader::open(&path) {
+        Ok(mut reader) => reader.next().expect("one record").expect("decodes").1,
+        Err(_) => {
+            eprintln!("sample data not found at {}: using a generated scene", path.display());
+            scenemotion_synth::generate(1, 0)
+        }
+    }
+}
+
+fn batch_bytes(s: &Scenario) -> AlignedBytes {
+    let dims = Dims::WOMD;
+    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let mut source = MemoryScenes { scenarios: std::slice::from_ref(s), dims, ranking: Ranking::Evaluation };
+    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0).unwrap();
+    bytes
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
+/// Central differences of `f` at `values[i]`, against the backward gradient `analytic[i]`.
+fn check_gradient(f: &dyn Fn(Vec<f32>) -> f32, values: &[f32], analytic: &[f32], indices: &[usize], eps: f32) {
+    for &i in indices {
+        let (mut up, mut down) = (values.to_vec(), values.to_vec());
+        up[i] += eps;
+        down[i] -= eps;
+        let numeric = (f(up) - f(down)) / (2.0 * eps);
+        let tolerance = 3e-2 * numeric.abs().max(analytic[i].abs()) + 2e-4;
+        assert!(
+            (numeric - analytic[i]).abs() <= tolerance,
+            "element {i}: finite differences {numeric}, backward {}",
+            analytic[i]
+        );
+    }
+}
+
+#[test]
+fn model_gradients_match_finite_differences_on_a_tiny_model() {
+    let config = ModelConfig::tiny();
+    let device = Device::flex().autodiff();
+    device.seed(7);
+    let model = SceneMotion::new(&config, &device);
+    let bytes = batch_bytes(&scenario());
+    let base = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
+    // A fixed random linear read-out of every output keeps the value near 1, where f32 central
+    // differences resolve small gradients (the loss itself is in the hundreds at initialisation).
+    let [n, k, f, _] = model.forward(&base, &config).trajectories.dims();
+    let weights = Tensor::<4>::random([n, k, f, 5], burn::tensor::Distribution::Normal(0.0, 1.0), &device).detach();
+    let logit_weights = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), &device).detach();
+    let readout = |x: &Inputs| {
+        let out = model.forward(x, &config);
+        (out.trajectories * weights.clone()).mean() + (out.logits * logit_weights.clone()).mean()
+    };
+    // With respect to the focal agent's current-step features of the first view: the gradient
+    // runs through heads, motion decoder, latent context, reduction decoder and encoder.
+    let mut x = base.clone();
+    x.focal_cont = x.focal_cont.detach().require_grad();
+    let grads = readout(&x).backward();
+    let analytic = x.focal_cont.grad(&grads).expect("a gradient").into_data().try_to_vec::<f32>().unwrap();
+    let values = base.focal_cont.clone().detach().into_data().try_to_vec::<f32>().unwrap();
+    let shape = base.focal_cont.dims();
+    let at = |v: Vec<f32>| {
+        let mut x = base.clone();
+        x.focal_cont = Tensor::from_data(TensorData::new(v, shape), &device);
+        scalar(readout(&x))
+    };
+    let current_step = 10 * 12;
+    check_gradient(
+        &at,
+        &values,
+        &analytic,
+        &[current_step, current_step + 1, current_step + 4, current_step + 6],
+        1e-2,
+    );
+}
+
+#[test]
+fn loss_gradients_match_finite_differences() {
+    let device = Device::flex().autodiff();
+    let x = Inputs::from_batch(&BatchRef::parse(batch_bytes(&scenario()).as_slice()).unwrap(), &device).unwrap();
+    let [n, f] = x.targets.target_valid.dims();
+    let k = 6;
+    // Outputs near the targets, sigmas about 1: a loss of a few units.
+    let targets = x.targets.target.clone().detach().reshape([n, 1, f, 2]).repeat_dim(1, k);
+    let offsets = Tensor::<4>::random([n, k, f, 2], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+    let spread = Tensor::<4>::random([n, k, f, 3], burn::tensor::Distribution::Uniform(0.5, 1.5), &device);
+    let trajectories = Tensor::cat(vec![targets + offsets, spread], 3).detach();
+    let logits = Tensor::<2>::random([n, k], burn::tensor::Distribution::Normal(0.0, 1.0), &device).detach();
+    let shape = trajectories.dims();
+    let values = trajectories.clone().into_data().try_to_vec::<f32>().unwrap();
+    let total = |t: Tensor<4>| {
+        let out = scenemotion_model::Output { trajectories: t, logits: logits.clone() };
+        loss(&out, &x.targets, Winner::Marginal).total
+    };
+    let tracked = trajectories.require_grad();
+    let grads = total(tracked.clone()).backward();
+    let analytic = tracked.grad(&grads).expect("a gradient").into_data().try_to_vec::<f32>().unwrap();
+    let at = |v: Vec<f32>| scalar(total(Tensor::from_data(TensorData::new(v, shape), &device)));
+    // Mean, sigma and correlation terms of the first view's modes at its first steps.
+    let indices: Vec<usize> = (0..k).flat_map(|mode| (0..5).map(move |c| mode * f * 5 + c)).collect();
+    check_gradient(&at, &values, &analytic, &indices, 1e-2);
+}
+
+#[test]
+fn a_tiny_model_overfits_one_real_batch() {
+    let config = ModelConfig::tiny();
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let mut model = SceneMotion::new(&config, &device);
+    let mut optimizer = AdamWConfig::new().with_weight_decay(0.01).init();
+    let bytes = batch_bytes(&scenario());
+    let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
+    // The lowest loss possible: NLL with both sigmas at their floor of exp(-1.609) and no error,
+    // cross-entropy 0. "Cut by 90 %" is measured against it, since the NLL can go below 0.
+    let floor = (2.0 * std::f32::consts::PI).ln() - 2.0 * 1.609;
+    let mut first = None;
+    let mut last = 0.0;
+    for step in 0..300 {
+        let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
+        last = scalar(parts.total.clone());
+        first.get_or_insert(last);
+        let grads = GradientsParams::from_grads(parts.total.backward(), &model);
+        model = optimizer.step(1e-3, model, grads);
+        if step % 50 == 0 {
+            eprintln!("step {step}: loss {last:.3}");
+        }
+    }
+    let first = first.unwrap();
+    assert!(last - floor <= 0.1 * (first - floor), "loss {first:.3} -> {last:.3} (floor {floor:.3})");
+}
+
+#[test]
+fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
+    let config = ModelConfig::tiny();
+    let device = Device::flex();
+    device.seed(5);
+    let model = SceneMotion::new(&config, &device);
+    let s = scenario();
+    let bytes = batch_bytes(&s);
+    let batch = BatchRef::parse(bytes.as_slice()).unwrap();
+    let x = Inputs::from_batch(&batch, &device).unwrap();
+    let out = model.forward(&x, &config);
+    let local = out.trajectories.clone().into_data().try_to_vec::<f32>().unwrap();
+    let scenes = scenemotion_model::predict::postprocess(&out, &batch).unwrap();
+    assert_eq!(scenes.len(), 1);
+    assert_eq!(scenes[0].scenario_id, s.scenario_id);
+    let poses = batch.f64s(scenemotion_samples::Array::WorldPose).unwrap();
+    for (v, agent) in scenes[0].agents.iter().enumerate() {
+        assert_eq!(agent.modes.len(), config.modes);
+        let total: f32 = agent.modes.iter().map(|m| m.score).sum();
+        assert!((total - 1.0).abs() < 1e-5);
+        assert!(agent.modes.windows(2).all(|w| w[0].score >= w[1].score), "sorted by score");
+        // Every mode's world positions are its local means rotated and moved by the view's pose.
+        let (px, py, yaw) = (poses[3 * v], poses[3 * v + 1], poses[3 * v + 2]);
+        for mode in &agent.modes {
+            let t = 40;
+            let [wx, wy] = mode.positions[t];
+            let (dx, dy) = (wx - px, wy - py);
+            let (lx, ly) = (dx * yaw.cos() + dy * yaw.sin(), -dx * yaw.sin() + dy * yaw.cos());
+            let matches = (0..config.modes).any(|m| {
+                let i = ((v * config.modes + m) * config.future + t) * 5;
+                (f64::from(local[i]) - lx).abs() < 1e-3 && (f64::from(local[i + 1]) - ly).abs() < 1e-3
+            });
+            assert!(matches, "view {v}: world point maps back to one of the modes");
+            let [xx, xy, yy] = mode.covariances[t];
+            assert!(xx > 0.0 && yy > 0.0 && xx * yy - xy * xy > 0.0, "a covariance");
+        }
+    }
+}

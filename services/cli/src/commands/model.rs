@@ -1,0 +1,67 @@
+use std::path::PathBuf;
+
+use anyhow::Context;
+use burn::prelude::Device;
+use scenemotion_model::summary::Summary;
+use scenemotion_model::{ModelConfig, SceneMotion};
+
+#[derive(clap::Subcommand)]
+pub enum Model {
+    /// Parameter counts per module and in total.
+    Summary {
+        /// A model config (TOML); the paper's configuration if absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            Ok(ModelConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))?)
+        }
+        None => Ok(ModelConfig::default()),
+    }
+}
+
+pub fn run(command: Model) -> anyhow::Result<()> {
+    match command {
+        Model::Summary { config, json } => {
+            let config = load_config(config.as_ref())?;
+            let s = Summary::of(&SceneMotion::new(&config, &Device::flex()));
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+                return Ok(());
+            }
+            let rows = [
+                ("local encoder", s.local_encoder),
+                ("reference-token linears", s.reference_tokens),
+                ("reduction decoder", s.reduction_decoder),
+                ("latent context", s.latent_context),
+                ("motion decoder", s.motion_decoder),
+                ("  layers and anchors", s.motion_decoder_layers_and_anchors),
+                ("  heads", s.motion_heads),
+                ("total", s.total),
+            ];
+            for (name, count) in rows {
+                println!("{name:<26} {:>12}", thousands(count));
+            }
+            Ok(())
+        }
+    }
+}
+
+fn thousands(n: usize) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}

@@ -1,0 +1,136 @@
+//! Forward latency for one scene with 2, 8 and 64 focal agents, and training-step time
+//! (forward, backward, AdamW) with peak memory for 1 and 4 scenes, on the CPU backend.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use scenemotion_formats::Scenario;
+use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::{Inputs, SceneMotion};
+use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
+
+use super::model::load_config;
+use crate::inputs::expand;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// WOMD scenarios to build the inputs from (the first is used); a generated scene if absent.
+    inputs: Vec<String>,
+    /// A model config (TOML); the paper's configuration if absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Focal agents of the forward-latency runs.
+    #[arg(long, value_delimiter = ',', default_value = "2,8,64")]
+    focal: Vec<usize>,
+    /// Scenes of the training-step runs.
+    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    train_scenes: Vec<usize>,
+    /// Timed iterations after one warm-up.
+    #[arg(long, default_value_t = 3)]
+    iterations: usize,
+    /// `cpu` (flex) or `wgpu` (needs a build with the `wgpu` feature).
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+    /// GPU index for `wgpu`.
+    #[arg(long, default_value_t = 0)]
+    device_index: usize,
+}
+
+/// The device a backend name stands for.
+pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
+    match backend {
+        "cpu" => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(index))),
+        #[cfg(not(feature = "wgpu"))]
+        "wgpu" => {
+            let _ = index;
+            anyhow::bail!("this build has no wgpu backend: build with `--features wgpu`")
+        }
+        other => anyhow::bail!("unknown backend `{other}`: expected `cpu` or `wgpu`"),
+    }
+}
+
+fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
+    if inputs.is_empty() {
+        return Ok(scenemotion_synth::generate(0, 0));
+    }
+    let file = expand(inputs)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("no input file"))?;
+    let mut reader = scenemotion_formats::ScenarioReader::open(&file)?;
+    Ok(reader.next().ok_or_else(|| anyhow::anyhow!("{} holds no scenario", file.display()))??.1)
+}
+
+fn batch(scenarios: &[Scenario], views: usize) -> anyhow::Result<AlignedBytes> {
+    let dims = Dims { views, ..Dims::WOMD };
+    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, scenarios.len()).total_bytes);
+    let mut source = MemoryScenes { scenarios, dims, ranking: Ranking::Training };
+    let picks: Vec<(u64, usize)> = (0..scenarios.len()).map(|i| (i as u64, i)).collect();
+    collate(bytes.as_mut_slice(), dims, &mut source, &picks, None, 0, 0)?;
+    Ok(bytes)
+}
+
+/// Peak resident memory of this process so far (VmHWM), in bytes.
+fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = load_config(args.config.as_ref())?;
+    let s = scenario(&args.inputs)?;
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
+    println!("scenario {} ({} tracks), backend {}, {threads} CPU threads", s.scenario_id, s.tracks.len(), args.backend);
+    let device = device_for(&args.backend, args.device_index)?;
+    device.seed(0);
+    let model = SceneMotion::new(&config, &device);
+    for &focal in &args.focal {
+        let bytes = batch(std::slice::from_ref(&s), focal)?;
+        let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
+        let mut times = Vec::new();
+        for i in 0..=args.iterations {
+            let started = Instant::now();
+            let out = model.forward(&x, &config);
+            out.trajectories.into_data();
+            if i > 0 {
+                times.push(started.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        println!("forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {:8.1} ms", median(times));
+    }
+    let train_device = device.clone().autodiff();
+    train_device.seed(0);
+    for &scenes in &args.train_scenes {
+        let mut model = SceneMotion::new(&config, &train_device);
+        let mut optimizer = AdamWConfig::new().with_weight_decay(0.01).init();
+        let scenarios = vec![s.clone(); scenes];
+        let bytes = batch(&scenarios, config.views_per_scene)?;
+        let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
+        let mut times = Vec::new();
+        for i in 0..=args.iterations {
+            let started = Instant::now();
+            let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
+            let grads = GradientsParams::from_grads(parts.total.backward(), &model);
+            model = optimizer.step(2e-4, model, grads);
+            parts.total.into_data();
+            if i > 0 {
+                times.push(started.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        println!(
+            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {:8.1} ms, peak RSS so far {:.2} GB",
+            config.views_per_scene,
+            median(times),
+            peak_rss().unwrap_or(0) as f64 / 1e9
+        );
+    }
+    Ok(())
+}
