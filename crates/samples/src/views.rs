@@ -2,6 +2,8 @@
 //! agents, map polylines and traffic lights, every feature, masks, targets, roles and the
 //! reference pose in the scene frame, written straight into a batch's slots.
 
+use std::collections::{HashMap, HashSet};
+
 use scenemotion_formats::{MapFeatureKind, MapPoint, ObjectType, RoadEdgeType, RoadLineType, Scenario, SignalState};
 
 use crate::layout::{AGENT_FEATURES, Dims, GEO_FEATURES, SceneMut, ViewMut};
@@ -168,7 +170,7 @@ impl<'s> ScenePrep<'s> {
 
     fn build_polylines(&mut self) {
         let scenario = self.scenario;
-        let stop_lanes: Vec<i64> = scenario
+        let stop_lanes: HashSet<i64> = scenario
             .map_features
             .iter()
             .filter_map(|f| match &f.kind {
@@ -233,20 +235,19 @@ impl<'s> ScenePrep<'s> {
 
     fn build_lights(&mut self) {
         let scenario = self.scenario;
-        let lane_direction = |lane_id: i64| -> [f64; 2] {
-            scenario
-                .map_features
-                .iter()
-                .find(|f| f.id == lane_id)
-                .and_then(|f| match &f.kind {
-                    MapFeatureKind::Lane(lane) if lane.polyline.len() >= 2 => {
-                        let (a, b) = (lane.polyline[0], lane.polyline[2.min(lane.polyline.len() - 1)]);
-                        Some([b.x - a.x, b.y - a.y])
-                    }
-                    _ => None,
-                })
-                .unwrap_or([0.0, 0.0])
-        };
+        // Each lane's first (subsampled) segment, looked up once rather than per light and step.
+        let directions: HashMap<i64, [f64; 2]> = scenario
+            .map_features
+            .iter()
+            .filter_map(|f| match &f.kind {
+                MapFeatureKind::Lane(lane) if lane.polyline.len() >= 2 => {
+                    let (a, b) = (lane.polyline[0], lane.polyline[2.min(lane.polyline.len() - 1)]);
+                    Some((f.id, [b.x - a.x, b.y - a.y]))
+                }
+                _ => None,
+            })
+            .collect();
+        let lane_direction = |lane_id: i64| directions.get(&lane_id).copied().unwrap_or([0.0, 0.0]);
         self.lights = self
             .history_steps
             .iter()
