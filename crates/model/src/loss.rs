@@ -63,6 +63,10 @@ pub fn loss(out: &Output, x: &Targets, winner: Winner) -> LossParts {
     let (mu_x, mu_y, sigma_x, sigma_y, corr) =
         (column(&pick, 0), column(&pick, 1), column(&pick, 2), column(&pick, 3), column(&pick, 4));
     let (gx, gy) = (column(&x.target, 0), column(&x.target, 1));
+    // Steps that do not count get sigma 1: padded views output zeros, and 0/0 there would make
+    // the sum NaN (and its gradient too, even when multiplied by a zero weight).
+    let uncounted = steps.clone().equal_elem(0.0);
+    let (sigma_x, sigma_y) = (sigma_x.mask_fill(uncounted.clone(), 1.0), sigma_y.mask_fill(uncounted, 1.0));
     // L^-1 (gt - mu) with L = [[sigma_x, 0], [c, sigma_y]].
     let z1 = (gx - mu_x) / sigma_x.clone();
     let z2 = (gy - mu_y - corr * z1.clone()) / sigma_y.clone();

@@ -183,3 +183,24 @@ fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
         }
     }
 }
+
+#[test]
+fn padded_views_of_a_small_scene_leave_loss_and_gradients_finite() {
+    // Generated scene 2 of seed 1 has fewer agents than views: its last views are padding,
+    // whose outputs (sigmas included) are zeros.
+    let s = scenemotion_synth::generate(1, 2);
+    let bytes = batch_bytes(&s);
+    let batch = BatchRef::parse(bytes.as_slice()).unwrap();
+    assert!(batch.u8s(scenemotion_samples::Array::ViewValid).contains(&0), "the scene should have padded views");
+    let config = ModelConfig::tiny();
+    let device = Device::flex().autodiff();
+    let model = SceneMotion::new(&config, &device);
+    let x = Inputs::from_batch(&batch, &device).unwrap();
+    for winner in [Winner::Joint, Winner::Marginal] {
+        let total = loss(&model.forward(&x, &config), &x.targets, winner).total;
+        assert!(scalar(total.clone()).is_finite(), "{winner:?} loss is not finite");
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        let grad = grads.get::<2>(model.anchors.id).expect("anchors get a gradient");
+        assert!(grad.into_data().iter::<f32>().all(f32::is_finite), "{winner:?} gradient is not finite");
+    }
+}
