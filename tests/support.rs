@@ -81,3 +81,70 @@ pub fn assert_json_includes(actual: &serde_json::Value, expected: &serde_json::V
         (a, e) => assert_eq!(a, e, "{path}"),
     }
 }
+
+/// A plain HTTP/1.1 GET of `path` on `addr`; returns the status line and the body.
+pub fn http_get(addr: &str, path: &str) -> std::io::Result<(String, String)> {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr)?;
+    stream.set_read_timeout(Some(std::time::Duration::from_secs(10)))?;
+    stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response)?;
+    let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
+    Ok((head.lines().next().unwrap_or("").to_string(), body.to_string()))
+}
+
+/// One sample of the Prometheus text format: name, labels, value.
+pub type Sample = (String, Vec<(String, String)>, f64);
+
+/// Parses the Prometheus text exposition format into samples.
+pub fn parse_exposition(text: &str) -> Vec<Sample> {
+    let mut samples = Vec::new();
+    for line in text.lines().filter(|l| !l.is_empty() && !l.starts_with('#')) {
+        let (series, value) = line.rsplit_once(' ').unwrap_or_else(|| panic!("bad sample line `{line}`"));
+        let value: f64 = match value {
+            "+Inf" => f64::INFINITY,
+            "-Inf" => f64::NEG_INFINITY,
+            v => v.parse().unwrap_or_else(|_| panic!("bad value in `{line}`")),
+        };
+        let (name, labels) = match series.split_once('{') {
+            Some((name, rest)) => {
+                let inner = rest.strip_suffix('}').unwrap_or_else(|| panic!("bad labels in `{line}`"));
+                let labels = inner
+                    .split("\",")
+                    .filter(|p| !p.is_empty())
+                    .map(|pair| {
+                        let (k, v) = pair.split_once('=').unwrap_or_else(|| panic!("bad label in `{line}`"));
+                        (k.to_string(), v.trim_matches('"').to_string())
+                    })
+                    .collect();
+                (name.to_string(), labels)
+            }
+            None => (series.to_string(), Vec::new()),
+        };
+        samples.push((name, labels, value));
+    }
+    samples
+}
+
+/// Writes a small generated WOMD set: `<dir>/training.*` (seed 0) and `<dir>/validation.*`
+/// (seed 1); returns their globs.
+pub fn generated_splits(dir: &Path, train: u64, val: u64) -> (String, String) {
+    let out = dir.display().to_string();
+    for (split, scenarios, seed) in [("training", train, 0), ("validation", val, 1)] {
+        run_ok(&[
+            "synth",
+            "--out",
+            &out,
+            "--scenarios",
+            &scenarios.to_string(),
+            "--shards",
+            "2",
+            "--seed",
+            &seed.to_string(),
+            "--split",
+            split,
+        ]);
+    }
+    (format!("{out}/training.tfrecord-*"), format!("{out}/validation.tfrecord-*"))
+}

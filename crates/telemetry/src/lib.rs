@@ -2,6 +2,7 @@
 //! a registry per process with `job` and role labels, and a small HTTP endpoint serving
 //! `/metrics` (text exposition format) and `/healthz`.
 
+pub mod trainer;
 pub mod worker;
 
 use std::io::{BufRead, BufReader, Write};
@@ -43,8 +44,15 @@ pub fn serve(registry: Registry, addr: &str) -> Result<(SocketAddr, JoinHandle<(
 }
 
 fn respond(mut stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
+    let mut reader = BufReader::new(&stream);
     let mut request_line = String::new();
-    BufReader::new(&stream).read_line(&mut request_line)?;
+    reader.read_line(&mut request_line)?;
+    // Read the headers through the blank line: closing with unread request bytes would reset
+    // the connection and the client could lose the response.
+    let mut header = String::new();
+    while reader.read_line(&mut header)? > 0 && header.trim_end() != "" {
+        header.clear();
+    }
     let path = request_line.split_whitespace().nth(1).unwrap_or("");
     let (status, content_type, body) = match path {
         "/metrics" => {

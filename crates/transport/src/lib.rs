@@ -50,6 +50,13 @@ enum Received<'a> {
     Shared(shm::SharedSample),
 }
 
+impl<'a> ReceivedBatch<'a> {
+    /// A batch in memory this process owns.
+    pub fn local(bytes: &'a [u8]) -> Self {
+        ReceivedBatch { inner: Received::Local(bytes) }
+    }
+}
+
 impl ReceivedBatch<'_> {
     pub fn bytes(&self) -> &[u8] {
         match &self.inner {
@@ -98,7 +105,7 @@ impl BatchSource for InProcess {
         let order = &self.order.as_ref().expect("set above").1;
         let (bytes, _) = self.plan.build(self.source.as_mut(), order, p, self.buffer.as_mut_slice())?;
         self.next = self.plan.next(p);
-        Ok(Some(ReceivedBatch { inner: Received::Local(&self.buffer.as_slice()[..bytes]) }))
+        Ok(Some(ReceivedBatch::local(&self.buffer.as_slice()[..bytes])))
     }
 
     fn position(&self) -> Option<Position> {

@@ -1,6 +1,7 @@
 //! `scenemotion`: the one user-facing binary. Each subcommand wires library crates together;
 //! no domain logic lives here.
 
+mod backend;
 mod commands;
 mod inputs;
 
@@ -31,7 +32,11 @@ enum Command {
     Preprocess(commands::preprocess::Args),
     /// A preprocessing worker: builds batches and publishes them to its trainer over shared memory.
     Worker(commands::worker::Args),
-    /// The SceneMotion model: parameter summary.
+    /// Train one trainer rank from a run config (TOML) with `key=value` overrides.
+    Train(commands::train::Args),
+    /// The whole pipeline in one process on the CPU: generated data, training, validation, a report.
+    Smoke(commands::smoke::Args),
+    /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
     /// Measure throughput and latency.
@@ -55,6 +60,8 @@ fn main() -> ExitCode {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Preprocess(args) => commands::preprocess::run(args),
         Command::Worker(args) => commands::worker::run(args),
+        Command::Train(args) => commands::train::run(args),
+        Command::Smoke(args) => commands::smoke::run(args),
         Command::Model(command) => commands::model::run(command),
         Command::Bench(bench) => commands::bench::run(bench),
     };

@@ -5,7 +5,9 @@ pub mod inspect;
 pub mod model;
 pub mod model_bench;
 pub mod preprocess;
+pub mod smoke;
 pub mod synth;
+pub mod train;
 pub mod transport_bench;
 pub mod worker;
 

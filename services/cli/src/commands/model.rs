@@ -15,6 +15,15 @@ pub enum Model {
         #[arg(long)]
         json: bool,
     },
+    /// Export a checkpoint's weights as safetensors in PyTorch's layout (names in README).
+    Export {
+        /// A checkpoint folder written by `scenemotion train`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The safetensors file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
@@ -29,6 +38,20 @@ pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
 
 pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
+        Model::Export { checkpoint, out } => {
+            let checkpoint = scenemotion_training::Checkpoint::open(&checkpoint)?;
+            let config = scenemotion_training::TrainConfig::parse(&checkpoint.config_text()?, &[])?;
+            let mut model = SceneMotion::new(&config.model, &Device::flex());
+            scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
+            scenemotion_model::weights::export_safetensors(&model, &out)?;
+            println!(
+                "wrote {} ({} parameters, step {})",
+                out.display(),
+                burn::module::Module::num_params(&model),
+                checkpoint.state.step
+            );
+            Ok(())
+        }
         Model::Summary { config, json } => {
             let config = load_config(config.as_ref())?;
             let s = Summary::of(&SceneMotion::new(&config, &Device::flex()));

@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::prelude::*;
 use scenemotion_formats::Scenario;
 use scenemotion_model::loss::{Winner, loss};
 use scenemotion_model::{Inputs, SceneMotion};
@@ -36,21 +35,6 @@ pub struct Args {
     /// GPU index for `wgpu`.
     #[arg(long, default_value_t = 0)]
     device_index: usize,
-}
-
-/// The device a backend name stands for.
-pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
-    match backend {
-        "cpu" => Ok(Device::flex()),
-        #[cfg(feature = "wgpu")]
-        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(index))),
-        #[cfg(not(feature = "wgpu"))]
-        "wgpu" => {
-            let _ = index;
-            anyhow::bail!("this build has no wgpu backend: build with `--features wgpu`")
-        }
-        other => anyhow::bail!("unknown backend `{other}`: expected `cpu` or `wgpu`"),
-    }
 }
 
 fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
@@ -88,7 +72,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let s = scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     println!("scenario {} ({} tracks), backend {}, {threads} CPU threads", s.scenario_id, s.tracks.len(), args.backend);
-    let device = device_for(&args.backend, args.device_index)?;
+    let device = crate::backend::device_for(&args.backend, args.device_index)?;
     device.seed(0);
     let model = SceneMotion::new(&config, &device);
     for &focal in &args.focal {

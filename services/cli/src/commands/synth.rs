@@ -1,4 +1,4 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -28,22 +28,8 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.shards > 0, "--shards must be at least 1");
     anyhow::ensure!(args.scenarios >= args.shards as u64, "--scenarios must be at least --shards");
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let started = Instant::now();
-    let bar = progress(args.shards as u64, "synth shards");
-    let bytes: u64 = (0..args.shards)
-        .into_par_iter()
-        .map(|shard| {
-            let path = scenemotion_synth::shard_path(&args.out, &args.split, shard, args.shards);
-            let range = scenemotion_synth::shard_range(args.scenarios, shard, args.shards);
-            let bytes = scenemotion_synth::write_shard(&path, args.seed, range)?;
-            bar.inc(1);
-            Ok(bytes)
-        })
-        .collect::<anyhow::Result<Vec<u64>>>()?
-        .into_iter()
-        .sum();
-    bar.finish_and_clear();
+    let bytes = write_set(&args.out, &args.split, args.scenarios, args.shards, args.seed)?;
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!(
         scenarios = args.scenarios,
@@ -54,4 +40,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+/// Writes `scenarios` generated scenarios of `split` into `shards` shards under `out`, in
+/// parallel; returns the bytes written.
+pub fn write_set(out: &Path, split: &str, scenarios: u64, shards: usize, seed: u64) -> anyhow::Result<u64> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let bar = progress(shards as u64, "synth shards");
+    let bytes: u64 = (0..shards)
+        .into_par_iter()
+        .map(|shard| {
+            let path = scenemotion_synth::shard_path(out, split, shard, shards);
+            let range = scenemotion_synth::shard_range(scenarios, shard, shards);
+            let bytes = scenemotion_synth::write_shard(&path, seed, range)?;
+            bar.inc(1);
+            Ok(bytes)
+        })
+        .collect::<anyhow::Result<Vec<u64>>>()?
+        .into_iter()
+        .sum();
+    bar.finish_and_clear();
+    Ok(bytes)
 }

@@ -1,0 +1,186 @@
+//! Checkpoints: one folder per checkpoint, `step-<step>` under the run's `checkpoints/`,
+//! holding the model weights (`model.bpk`), the optimizer state (`optimizer.bpk`), the training
+//! state (`state.json`: stage, epoch, step, data position, seeds, counters) and the resolved run
+//! config (`config.toml`).
+//!
+//! Crash safety: a checkpoint is written under a temporary name (`.partial-step-<step>`), every
+//! file and the folder are synced, and only then is it renamed to its final name and the parent
+//! synced. A folder with a final name is therefore complete; a partial one is never loaded and
+//! is removed by the next save.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+
+pub const FORMAT_VERSION: u32 = 1;
+const PARTIAL_PREFIX: &str = ".partial-";
+pub const MODEL_FILE: &str = "model.bpk";
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
+pub const STATE_FILE: &str = "state.json";
+pub const CONFIG_FILE: &str = "config.toml";
+
+/// Everything besides weights and optimizer state that a resumed run needs to continue exactly.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub format: u32,
+    /// Optimizer steps taken (including skipped ones: the step number drives seeds).
+    pub step: u64,
+    /// The next batch to train on, `EPOCH:BATCH`; absent when the run is over.
+    pub next: Option<String>,
+    /// `joint` or `marginal`: the stage of the next step.
+    pub stage: String,
+    pub epoch: u64,
+    /// The run seed. Dropout is seeded per step from (seed, step), so the seed and the step are
+    /// the whole random state.
+    pub seed: u64,
+    pub nonfinite_in_row: u64,
+    pub skipped_steps: u64,
+    pub scenes_trained: u64,
+    pub samples_trained: u64,
+    /// The last epoch validated, so a resumed run does not validate it again.
+    pub validated_epochs: u64,
+}
+
+/// A complete checkpoint on disk.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub state: TrainState,
+}
+
+impl Checkpoint {
+    pub fn model_path(&self) -> PathBuf {
+        self.dir.join(MODEL_FILE)
+    }
+
+    pub fn optimizer_path(&self) -> PathBuf {
+        self.dir.join(OPTIMIZER_FILE)
+    }
+
+    pub fn config_text(&self) -> Result<String, TrainError> {
+        let path = self.dir.join(CONFIG_FILE);
+        fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))
+    }
+
+    /// Reads a checkpoint folder; an error names what is missing or malformed.
+    pub fn open(dir: &Path) -> Result<Self, TrainError> {
+        let invalid = |m: String| TrainError::Checkpoint { path: dir.display().to_string(), message: m };
+        for file in [MODEL_FILE, OPTIMIZER_FILE, STATE_FILE, CONFIG_FILE] {
+            if !dir.join(file).is_file() {
+                return Err(invalid(format!("{file} is missing")));
+            }
+        }
+        let path = dir.join(STATE_FILE);
+        let text = fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+        let state: TrainState = serde_json::from_str(&text).map_err(|e| invalid(format!("{STATE_FILE}: {e}")))?;
+        if state.format != FORMAT_VERSION {
+            return Err(invalid(format!("format {} (this build reads {FORMAT_VERSION})", state.format)));
+        }
+        Ok(Checkpoint { dir: dir.to_path_buf(), state })
+    }
+}
+
+fn step_of(name: &str) -> Option<u64> {
+    name.strip_prefix("step-").and_then(|s| s.parse().ok())
+}
+
+/// The complete checkpoints under `root`, oldest first; folders that fail to open are logged
+/// and left out.
+pub fn list(root: &Path) -> Result<Vec<Checkpoint>, TrainError> {
+    let entries = match fs::read_dir(root) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(TrainError::io(root, e)),
+    };
+    let mut found = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| TrainError::io(root, e))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(step) = step_of(&name) else { continue };
+        match Checkpoint::open(&entry.path()) {
+            Ok(c) => found.push((step, c)),
+            Err(e) => tracing::warn!("ignoring checkpoint: {e}"),
+        }
+    }
+    found.sort_by_key(|(step, _)| *step);
+    Ok(found.into_iter().map(|(_, c)| c).collect())
+}
+
+/// The newest complete checkpoint under `root`.
+pub fn latest(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
+    Ok(list(root)?.pop())
+}
+
+fn sync_file(path: &Path) -> Result<(), TrainError> {
+    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| TrainError::io(path, e))
+}
+
+fn sync_dir(path: &Path) -> Result<(), TrainError> {
+    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| TrainError::io(path, e))
+}
+
+/// Writes a checkpoint: `write_weights` fills the model and optimizer files into the partial
+/// folder it is given. Returns the checkpoint and its size in bytes. Then keeps the newest
+/// `keep_last` checkpoints (at least the new one).
+pub fn save(
+    root: &Path,
+    state: &TrainState,
+    config_toml: &str,
+    keep_last: usize,
+    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<(Checkpoint, u64), TrainError> {
+    fs::create_dir_all(root).map_err(|e| TrainError::io(root, e))?;
+    remove_partials(root)?;
+    let name = format!("step-{:08}", state.step);
+    let partial = root.join(format!("{PARTIAL_PREFIX}{name}"));
+    fs::create_dir(&partial).map_err(|e| TrainError::io(&partial, e))?;
+    write_weights(&partial)?;
+    for (file, text) in [
+        (STATE_FILE, serde_json::to_string_pretty(state).expect("state serialises")),
+        (CONFIG_FILE, config_toml.to_string()),
+    ] {
+        let path = partial.join(file);
+        let mut f = fs::File::create(&path).map_err(|e| TrainError::io(&path, e))?;
+        f.write_all(text.as_bytes()).map_err(|e| TrainError::io(&path, e))?;
+    }
+    let mut bytes = 0;
+    for file in [MODEL_FILE, OPTIMIZER_FILE, STATE_FILE, CONFIG_FILE] {
+        let path = partial.join(file);
+        sync_file(&path)?;
+        bytes += fs::metadata(&path).map_err(|e| TrainError::io(&path, e))?.len();
+    }
+    sync_dir(&partial)?;
+    let dir = root.join(&name);
+    if dir.exists() {
+        // A checkpoint of the same step from an earlier attempt of this run: replace it.
+        fs::remove_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+    }
+    fs::rename(&partial, &dir).map_err(|e| TrainError::io(&dir, e))?;
+    sync_dir(root)?;
+    prune(root, keep_last.max(1))?;
+    Ok((Checkpoint { dir, state: state.clone() }, bytes))
+}
+
+fn remove_partials(root: &Path) -> Result<(), TrainError> {
+    for entry in fs::read_dir(root).map_err(|e| TrainError::io(root, e))?.flatten() {
+        if entry.file_name().to_string_lossy().starts_with(PARTIAL_PREFIX) {
+            tracing::info!("removing a partial checkpoint left by an interrupted save: {}", entry.path().display());
+            fs::remove_dir_all(entry.path()).map_err(|e| TrainError::io(&entry.path(), e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Deletes all but the newest `keep` complete checkpoints.
+fn prune(root: &Path, keep: usize) -> Result<(), TrainError> {
+    let all = list(root)?;
+    let excess = all.len().saturating_sub(keep);
+    for old in &all[..excess] {
+        fs::remove_dir_all(&old.dir).map_err(|e| TrainError::io(&old.dir, e))?;
+    }
+    Ok(())
+}

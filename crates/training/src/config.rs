@@ -1,0 +1,317 @@
+//! The run configuration: one TOML file (see `configs/`), with `key=value` overrides on the
+//! command line applied to the parsed table before it is checked, so an override is validated
+//! exactly like the file.
+
+use scenemotion_model::ModelConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub model: ModelConfig,
+    pub data: DataConfig,
+    pub optim: OptimConfig,
+    pub schedule: ScheduleConfig,
+    pub checkpoint: CheckpointConfig,
+    pub validation: ValidationConfig,
+    pub guard: GuardConfig,
+    pub metrics: MetricsConfig,
+    pub backend: BackendConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// The job name: labels metrics, names shared-memory services.
+    pub job: String,
+    /// Run folder: checkpoints go to `<out>/checkpoints`.
+    pub out: String,
+    /// Seeds the initial weights, the sample order, augmentation and dropout.
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Training scenarios: a dataset index (`.arrow`) or TFRecord shards (files, folders, globs).
+    pub train: Vec<String>,
+    /// Or a sample cache folder written by `scenemotion preprocess` (training ranking).
+    pub train_cache: Option<String>,
+    /// Held-out scenarios for validation (same forms as `train`); none turns validation off.
+    pub val: Vec<String>,
+    /// Scenes per training batch (the paper: 28 per GPU).
+    pub batch_scenes: usize,
+    /// `shuffle` (a shuffled pass per epoch) or `draws=F` (F of the split drawn with replacement).
+    pub sampling: String,
+    /// History dropout and the scene-frame shift.
+    pub augment: bool,
+    /// Count and skip corrupt records instead of stopping.
+    pub skip_corrupt: bool,
+    /// `in-process` (batches built in the trainer) or `workers` (`scenemotion worker`
+    /// processes publishing over shared memory).
+    pub source: DataSource,
+    /// Worker processes feeding this trainer when `source = "workers"`.
+    pub workers: usize,
+    /// Give up when no batch arrives for this long.
+    pub stall_timeout_s: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DataSource {
+    InProcess,
+    Workers,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
+    pub lr: f64,
+    pub weight_decay: f32,
+    /// The learning rate halves every this many epochs of a stage.
+    pub halve_every_epochs: u64,
+    /// Global gradient-norm clipping (0 turns it off).
+    pub clip_norm: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScheduleConfig {
+    /// Epochs of joint training (one winning mode per scene), then of marginal fine-tuning.
+    pub joint_epochs: u64,
+    pub marginal_epochs: u64,
+    /// Stop after this many optimizer steps in all (0: run every epoch).
+    pub max_steps: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CheckpointConfig {
+    /// Write a checkpoint every this many steps (0: only at stage ends and the end of the run).
+    pub every_steps: u64,
+    /// Checkpoints to keep; the newest valid one is never deleted.
+    pub keep_last: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ValidationConfig {
+    /// Validate every this many epochs (0: only at the end of the run).
+    pub every_epochs: u64,
+    /// Validate on at most this many held-out scenes (0: all of them).
+    pub max_scenes: usize,
+    pub batch_scenes: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GuardConfig {
+    /// Stop when this many steps in a row had a non-finite loss or gradient.
+    pub max_nonfinite_in_row: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// Where `/metrics` and `/healthz` listen (loopback by default; port 0 picks one; empty
+    /// turns the endpoint off).
+    pub addr: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BackendConfig {
+    /// `cpu` (burn's flex backend) or `wgpu`.
+    pub name: String,
+    /// GPU index for `wgpu`.
+    pub device_index: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { job: "default".into(), out: "runs/default".into(), seed: 0 }
+    }
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            train: Vec::new(),
+            train_cache: None,
+            val: Vec::new(),
+            batch_scenes: 28,
+            sampling: "draws=0.25".into(),
+            augment: true,
+            skip_corrupt: false,
+            source: DataSource::InProcess,
+            workers: 1,
+            stall_timeout_s: 600,
+        }
+    }
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig { lr: 2e-4, weight_decay: 0.01, halve_every_epochs: 20, clip_norm: 0.5 }
+    }
+}
+
+impl Default for ScheduleConfig {
+    fn default() -> Self {
+        ScheduleConfig { joint_epochs: 50, marginal_epochs: 40, max_steps: 0 }
+    }
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        CheckpointConfig { every_steps: 1000, keep_last: 3 }
+    }
+}
+
+impl Default for ValidationConfig {
+    fn default() -> Self {
+        ValidationConfig { every_epochs: 1, max_scenes: 0, batch_scenes: 8 }
+    }
+}
+
+impl Default for GuardConfig {
+    fn default() -> Self {
+        GuardConfig { max_nonfinite_in_row: 10 }
+    }
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        MetricsConfig { addr: "127.0.0.1:9100".into() }
+    }
+}
+
+impl Default for BackendConfig {
+    fn default() -> Self {
+        BackendConfig { name: "cpu".into(), device_index: 0 }
+    }
+}
+
+impl TrainConfig {
+    /// Parses `text` (a TOML run config), applies `overrides` (`section.key=value`, the value
+    /// in TOML syntax or a bare string) and checks the result.
+    pub fn parse(text: &str, overrides: &[String]) -> Result<Self, TrainError> {
+        let mut table: toml::Table = text.parse().map_err(|e| TrainError::Config(format!("{e}")))?;
+        for item in overrides {
+            apply_override(&mut table, item)?;
+        }
+        let config: TrainConfig =
+            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| TrainError::Config(e.to_string()))?;
+        config.check()?;
+        Ok(config)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config always serialises")
+    }
+
+    pub fn check(&self) -> Result<(), TrainError> {
+        let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        self.model.check().map_err(|e| TrainError::Config(e.to_string()))?;
+        if self.data.batch_scenes == 0 || self.validation.batch_scenes == 0 {
+            return bad("batch_scenes must be at least 1");
+        }
+        if self.data.train.is_empty() && self.data.train_cache.is_none() {
+            return bad("give the training scenes: data.train or data.train_cache");
+        }
+        if self.data.source == DataSource::Workers && self.data.workers == 0 {
+            return bad("data.workers must be at least 1 with source = \"workers\"");
+        }
+        if self.schedule.joint_epochs + self.schedule.marginal_epochs == 0 {
+            return bad("the run has no epochs: schedule.joint_epochs + schedule.marginal_epochs is 0");
+        }
+        if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) || self.optim.clip_norm < 0.0 {
+            return bad("optim.lr must be positive and optim.clip_norm not negative");
+        }
+        if self.guard.max_nonfinite_in_row == 0 {
+            return bad("guard.max_nonfinite_in_row must be at least 1");
+        }
+        self.sampling()?;
+        Ok(())
+    }
+
+    pub fn sampling(&self) -> Result<scenemotion_samples::order::Sampling, TrainError> {
+        use scenemotion_samples::order::Sampling;
+        let s = self.data.sampling.as_str();
+        if s == "shuffle" {
+            return Ok(Sampling::Shuffle);
+        }
+        match s.strip_prefix("draws=").and_then(|f| f.parse::<f64>().ok()) {
+            Some(fraction) if fraction > 0.0 && fraction.is_finite() => Ok(Sampling::Draws { fraction }),
+            _ => Err(TrainError::Config(format!("data.sampling `{s}`: expected `shuffle` or `draws=F` with F > 0"))),
+        }
+    }
+
+    pub fn epochs(&self) -> u64 {
+        self.schedule.joint_epochs + self.schedule.marginal_epochs
+    }
+}
+
+/// Sets `a.b.c=value` in `table`; `value` is read as TOML (`1e-4`, `true`, `["x"]`, `"s"`),
+/// and as a plain string when it is not valid TOML (`runs/x`).
+fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError> {
+    let (key, raw) =
+        item.split_once('=').ok_or_else(|| TrainError::Config(format!("override `{item}`: expected key=value")))?;
+    let value = format!("v = {raw}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let path: Vec<&str> = key.trim().split('.').collect();
+    let (last, sections) = path.split_last().expect("split gives at least one part");
+    let mut at = table;
+    for section in sections {
+        at = at
+            .entry(section.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| TrainError::Config(format!("override `{item}`: `{section}` is not a section")))?;
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = "[data]\ntrain = [\"a.tfrecord\"]\n";
+
+    #[test]
+    fn overrides_are_typed_like_the_file_and_checked() {
+        let c = TrainConfig::parse(
+            BASE,
+            &[
+                "optim.lr=1e-4".into(),
+                "run.out=runs/x".into(),
+                "data.source=\"workers\"".into(),
+                "model.hidden=64".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.optim.lr, 1e-4);
+        assert_eq!(c.run.out, "runs/x");
+        assert_eq!(c.data.source, DataSource::Workers);
+        assert_eq!(c.model.hidden, 64);
+        assert_eq!(c.optim.weight_decay, 0.01, "the paper's value by default");
+        let unknown = TrainConfig::parse(BASE, &["optim.learning_rate=1".into()]).unwrap_err();
+        assert!(unknown.to_string().contains("learning_rate"), "{unknown}");
+        let bad = TrainConfig::parse(BASE, &["data.sampling=\"draws=0\"".into()]).unwrap_err();
+        assert!(bad.to_string().contains("draws=0"), "{bad}");
+        assert!(TrainConfig::parse("", &[]).is_err(), "no training data");
+    }
+
+    #[test]
+    fn a_resolved_config_reads_back_the_same() {
+        let c = TrainConfig::parse(BASE, &["schedule.max_steps=7".into()]).unwrap();
+        assert_eq!(TrainConfig::parse(&c.to_toml(), &[]).unwrap(), c);
+    }
+}

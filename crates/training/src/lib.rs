@@ -1,0 +1,54 @@
+//! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
+//! clipping and averaging (`grads`), checkpoints (`checkpoint`), validation (`validate`) and
+//! the training loop (`trainer`).
+//!
+//! Invariants: a run is a pure function of its config and its data: batches come in plan
+//! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
+//! checkpoint continues bit for bit. Only complete checkpoints are ever loaded.
+
+pub mod checkpoint;
+pub mod config;
+pub mod grads;
+pub mod trainer;
+pub mod validate;
+
+pub use checkpoint::{Checkpoint, TrainState};
+pub use config::TrainConfig;
+pub use trainer::{StepReport, Trainer};
+pub use validate::{ValidationReport, ValidationSet};
+
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("run config: {0}")]
+    Config(String),
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+    #[error(transparent)]
+    Weights(#[from] scenemotion_model::weights::WeightsError),
+    #[error(transparent)]
+    Model(#[from] scenemotion_model::ModelError),
+    #[error(transparent)]
+    Layout(#[from] scenemotion_samples::LayoutError),
+    #[error(transparent)]
+    Sample(#[from] scenemotion_samples::SampleError),
+    #[error(transparent)]
+    Transport(#[from] scenemotion_transport::TransportError),
+    #[error("reading a tensor: {0}")]
+    Tensor(String),
+    #[error("expected batch {expected}, the data source gave {got}")]
+    OutOfOrder { expected: String, got: String },
+    #[error(
+        "{count} steps in a row had a non-finite loss or gradient (the last at step {step}, batch {batch}); stopping (guard.max_nonfinite_in_row)"
+    )]
+    NonFinite { count: u64, step: u64, batch: String },
+}
+
+impl TrainError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        TrainError::Io { path: path.display().to_string(), source }
+    }
+}

@@ -1,0 +1,377 @@
+//! The training loop of one trainer rank: stages (joint, then marginal fine-tuning), the
+//! step learning-rate schedule, global gradient-norm clipping, the non-finite guard, periodic
+//! validation and checkpoints.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::weights::{load_record, save_record};
+use scenemotion_model::{Inputs, SceneMotion};
+use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
+use scenemotion_transport::{BatchSource, Position};
+
+use crate::checkpoint::{self, Checkpoint, FORMAT_VERSION, TrainState};
+use crate::grads::FlatGradients;
+use crate::validate::{ValidationReport, ValidationSet, scalar};
+use crate::{TrainConfig, TrainError};
+
+/// What one step did.
+#[derive(Clone, Debug)]
+pub struct StepReport {
+    pub step: u64,
+    pub position: Position,
+    pub stage: Winner,
+    pub loss: f64,
+    pub nll: f64,
+    pub cross_entropy: f64,
+    pub learning_rate: f64,
+    /// Before clipping.
+    pub gradient_norm: f64,
+    /// The loss or the gradient was not finite: no update was made.
+    pub skipped: bool,
+    pub scenes: usize,
+    pub data_wait: Duration,
+    pub duration: Duration,
+}
+
+/// Why `run` returned.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RunEnd {
+    /// Every epoch of both stages is done.
+    Finished,
+    /// `schedule.max_steps` was reached.
+    StepLimit,
+}
+
+/// One trainer rank: the model on an autodiff device, its optimizer and the run's state.
+pub struct Trainer {
+    pub config: TrainConfig,
+    device: Device,
+    model: SceneMotion,
+    optimizer: ModuleOptimizer,
+    pub state: TrainState,
+    metrics: Option<TrainerMetrics>,
+    checkpoints: PathBuf,
+    /// Recent data-wait share and throughput, smoothed.
+    wait_share: f64,
+    scenes_per_second: f64,
+    /// The last validation, if any.
+    pub last_validation: Option<ValidationReport>,
+}
+
+fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
+    // PyTorch's AdamW defaults (betas 0.9, 0.999; eps 1e-8) with the paper's weight decay.
+    AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(config.optim.weight_decay).init()
+}
+
+/// The seed of step `step`'s dropout masks.
+fn step_seed(seed: u64, step: u64) -> u64 {
+    scenemotion_rng::Rng::for_item(seed ^ 0x7a11_0000_0000_0000, step).next_u64()
+}
+
+impl Trainer {
+    /// A fresh run: weights initialised from the run seed. `device` is the plain device
+    /// (autodiff is added here).
+    pub fn new(config: TrainConfig, device: &Device, metrics: Option<TrainerMetrics>) -> Self {
+        let device = device.clone().autodiff();
+        device.seed(config.run.seed);
+        let model = SceneMotion::new(&config.model, &device);
+        let state = TrainState {
+            format: FORMAT_VERSION,
+            step: 0,
+            next: Some(Position::default().to_string()),
+            stage: stage_name(stage_of(&config, 0)).into(),
+            epoch: 0,
+            seed: config.run.seed,
+            nonfinite_in_row: 0,
+            skipped_steps: 0,
+            scenes_trained: 0,
+            samples_trained: 0,
+            validated_epochs: 0,
+        };
+        let optimizer = optimizer(&config);
+        Self::assemble(config, device, model, optimizer, state, metrics)
+    }
+
+    /// Continues the run saved in `checkpoint`. `config` must be the checkpoint's config (the
+    /// caller may have changed only what does not alter the run's course: paths, metrics,
+    /// checkpoint cadence, the step limit).
+    pub fn resume(
+        config: TrainConfig,
+        device: &Device,
+        checkpoint: &Checkpoint,
+        metrics: Option<TrainerMetrics>,
+    ) -> Result<Self, TrainError> {
+        let device = device.clone().autodiff();
+        let mut model = SceneMotion::new(&config.model, &device);
+        load_record(&mut model, &checkpoint.model_path())?;
+        let path = checkpoint.optimizer_path();
+        let optimizer = optimizer(&config)
+            .load(&path)
+            .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })?;
+        tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next, "resuming from {}", checkpoint.dir.display());
+        Ok(Self::assemble(config, device, model, optimizer, checkpoint.state.clone(), metrics))
+    }
+
+    fn assemble(
+        config: TrainConfig,
+        device: Device,
+        model: SceneMotion,
+        optimizer: ModuleOptimizer,
+        state: TrainState,
+        metrics: Option<TrainerMetrics>,
+    ) -> Self {
+        let checkpoints = Path::new(&config.run.out).join("checkpoints");
+        Trainer {
+            config,
+            device,
+            model,
+            optimizer,
+            state,
+            metrics,
+            checkpoints,
+            wait_share: 0.0,
+            scenes_per_second: 0.0,
+            last_validation: None,
+        }
+    }
+
+    pub fn model(&self) -> &SceneMotion {
+        &self.model
+    }
+
+    pub fn checkpoint_root(&self) -> &Path {
+        &self.checkpoints
+    }
+
+    /// The next batch the run needs (where a data source must start), `None` when it is over.
+    pub fn next_position(&self) -> Option<Position> {
+        self.state.next.as_deref().and_then(|p| p.parse().ok())
+    }
+
+    /// Learning rate of an epoch: the base rate halved every `halve_every_epochs` epochs of
+    /// the epoch's stage (the schedule restarts with the fine-tuning stage).
+    pub fn learning_rate(&self, epoch: u64) -> f64 {
+        let into_stage = match stage_of(&self.config, epoch) {
+            Winner::Joint => epoch,
+            Winner::Marginal => epoch - self.config.schedule.joint_epochs,
+        };
+        let halvings = into_stage.checked_div(self.config.optim.halve_every_epochs).unwrap_or(0);
+        self.config.optim.lr * 0.5f64.powi(halvings.min(1000) as i32)
+    }
+
+    /// One optimizer step on `batch`, which must be the batch at `self.next_position()`.
+    pub fn step(&mut self, batch: &scenemotion_samples::BatchRef<'_>) -> Result<StepReport, TrainError> {
+        let started = Instant::now();
+        let position = Position { epoch: batch.epoch, batch: batch.batch_index };
+        let stage = stage_of(&self.config, position.epoch);
+        let learning_rate = self.learning_rate(position.epoch);
+        self.device.seed(step_seed(self.state.seed, self.state.step));
+        let x = Inputs::from_batch(batch, &self.device)?;
+        let out = self.model.forward(&x, &self.config.model);
+        let parts = loss(&out, &x.targets, stage);
+        let (total, nll, ce) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
+        let mut gradient_norm = f64::NAN;
+        let mut skipped = !total.is_finite();
+        if !skipped {
+            let grads = GradientsParams::from_grads(parts.total.backward(), &self.model);
+            let mut flat = FlatGradients::collect(&self.model, &grads);
+            drop(grads);
+            gradient_norm = flat.clip(self.config.optim.clip_norm);
+            skipped = !gradient_norm.is_finite();
+            if !skipped {
+                let model = self.model.clone();
+                self.model = self.optimizer.step(learning_rate, model, flat.into_params());
+            }
+        }
+        self.state.step += 1;
+        if skipped {
+            self.state.skipped_steps += 1;
+            self.state.nonfinite_in_row += 1;
+            tracing::warn!(step = self.state.step, batch = %position, loss = total, gradient_norm, "non-finite loss or gradient: step skipped");
+        } else {
+            self.state.nonfinite_in_row = 0;
+            self.state.scenes_trained += batch.scenes as u64;
+            self.state.samples_trained += (batch.scenes * batch.dims.views) as u64;
+        }
+        Ok(StepReport {
+            step: self.state.step,
+            position,
+            stage,
+            loss: total,
+            nll,
+            cross_entropy: ce,
+            learning_rate,
+            gradient_norm,
+            skipped,
+            scenes: batch.scenes,
+            data_wait: Duration::ZERO,
+            duration: started.elapsed(),
+        })
+    }
+
+    /// Trains on `source` (which must start at `self.next_position()`) until the run ends or
+    /// the step limit is reached; validates on `validation` when due and writes checkpoints.
+    /// `on_step` sees every step (progress display).
+    pub fn run(
+        &mut self,
+        source: &mut dyn BatchSource,
+        mut validation: Option<&mut ValidationSet>,
+        on_step: &mut dyn FnMut(&StepReport),
+    ) -> Result<RunEnd, TrainError> {
+        let every = self.config.checkpoint.every_steps;
+        let max_steps = self.config.schedule.max_steps;
+        let mut saved_at = self.state.step;
+        let end = loop {
+            let Some(expected) = self.next_position() else { break RunEnd::Finished };
+            if max_steps > 0 && self.state.step >= max_steps {
+                break RunEnd::StepLimit;
+            }
+            let wait_started = Instant::now();
+            let Some(received) = source.next_batch()? else { break RunEnd::Finished };
+            let data_wait = wait_started.elapsed();
+            let batch = received.batch()?;
+            let got = Position { epoch: batch.epoch, batch: batch.batch_index };
+            if got != expected {
+                return Err(TrainError::OutOfOrder { expected: expected.to_string(), got: got.to_string() });
+            }
+            let mut report = self.step(&batch)?;
+            drop(received);
+            report.data_wait = data_wait;
+            report.duration += data_wait;
+            let next = source.position();
+            self.state.next = next.map(|p| p.to_string());
+            self.state.epoch = next.map_or(expected.epoch, |p| p.epoch);
+            self.state.stage = stage_name(stage_of(&self.config, self.state.epoch)).into();
+            self.observe(&report);
+            on_step(&report);
+            if self.state.nonfinite_in_row >= self.config.guard.max_nonfinite_in_row {
+                return Err(TrainError::NonFinite {
+                    count: self.state.nonfinite_in_row,
+                    step: self.state.step,
+                    batch: expected.to_string(),
+                });
+            }
+            let epoch_done = next.is_none_or(|p| p.epoch != expected.epoch);
+            if epoch_done {
+                let finished = expected.epoch + 1;
+                let due = self.config.validation.every_epochs > 0
+                    && finished.is_multiple_of(self.config.validation.every_epochs);
+                if let Some(set) = validation.as_deref_mut()
+                    && due
+                {
+                    self.validate(set)?;
+                    self.state.validated_epochs = finished;
+                }
+            }
+            let stage_done = epoch_done && next.is_none_or(|p| stage_of(&self.config, p.epoch) != report.stage);
+            if stage_done || (every > 0 && self.state.step.is_multiple_of(every)) {
+                self.save_checkpoint()?;
+                saved_at = self.state.step;
+            }
+        };
+        if saved_at != self.state.step {
+            self.save_checkpoint()?;
+        }
+        if end == RunEnd::Finished
+            && let Some(set) = validation
+            && self.state.validated_epochs < self.config.epochs()
+        {
+            self.validate(set)?;
+            self.state.validated_epochs = self.config.epochs();
+        }
+        Ok(end)
+    }
+
+    fn observe(&mut self, r: &StepReport) {
+        let seconds = r.duration.as_secs_f64().max(1e-9);
+        let alpha = if self.state.step <= 1 { 1.0 } else { 0.1 };
+        self.wait_share += alpha * (r.data_wait.as_secs_f64() / seconds - self.wait_share);
+        self.scenes_per_second += alpha * (r.scenes as f64 / seconds - self.scenes_per_second);
+        let Some(m) = &self.metrics else { return };
+        m.steps.inc();
+        m.step_seconds.observe(seconds);
+        m.data_wait_seconds.observe(r.data_wait.as_secs_f64());
+        m.data_wait_ratio.set(self.wait_share);
+        m.scenes_per_second.set(self.scenes_per_second);
+        m.learning_rate.set(r.learning_rate);
+        m.epoch.set(r.position.epoch as i64);
+        m.stage.set(i64::from(r.stage == Winner::Marginal));
+        if r.skipped {
+            m.skipped_steps.inc();
+        } else {
+            m.loss.set(r.loss);
+            m.nll.set(r.nll);
+            m.cross_entropy.set(r.cross_entropy);
+            m.gradient_norm.set(r.gradient_norm);
+            m.scenes.inc_by(r.scenes as u64);
+            m.samples.inc_by((r.scenes * self.config.model.views_per_scene) as u64);
+        }
+        if let Some(rss) = resident_memory_bytes() {
+            m.resident_memory.set(rss as i64);
+        }
+    }
+
+    /// Validates the current weights with the loss of the current stage.
+    pub fn validate(&mut self, set: &mut ValidationSet) -> Result<ValidationReport, TrainError> {
+        let started = Instant::now();
+        let model = self.model.valid();
+        let device = self.device.clone().inner();
+        let stage = stage_of(&self.config, self.state.epoch.min(self.config.epochs() - 1));
+        let report = set.evaluate(&model, &self.config.model, stage, &device)?;
+        tracing::info!(
+            step = self.state.step,
+            loss = report.loss,
+            min_ade = report.min_ade,
+            min_fde = report.min_fde,
+            cv_ade = report.constant_velocity_ade,
+            seconds = started.elapsed().as_secs_f64(),
+            "validation on {} scenes",
+            report.scenes
+        );
+        if let Some(m) = &self.metrics {
+            m.validation_loss.set(report.loss);
+            m.validation_min_ade.set(report.min_ade);
+            m.validation_min_fde.set(report.min_fde);
+        }
+        self.last_validation = Some(report.clone());
+        Ok(report)
+    }
+
+    /// Writes a checkpoint of the current state and keeps the newest `keep_last`.
+    pub fn save_checkpoint(&mut self) -> Result<Checkpoint, TrainError> {
+        let started = Instant::now();
+        let config_toml = self.config.to_toml();
+        let (model, optimizer) = (&self.model, &self.optimizer);
+        let (saved, bytes) =
+            checkpoint::save(&self.checkpoints, &self.state, &config_toml, self.config.checkpoint.keep_last, |dir| {
+                save_record(model, &dir.join(checkpoint::MODEL_FILE))?;
+                let path = dir.join(checkpoint::OPTIMIZER_FILE);
+                optimizer
+                    .save(&path)
+                    .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })
+            })?;
+        let seconds = started.elapsed().as_secs_f64();
+        tracing::info!(step = self.state.step, bytes, seconds, "checkpoint {}", saved.dir.display());
+        if let Some(m) = &self.metrics {
+            m.checkpoint_seconds.observe(seconds);
+            m.checkpoint_bytes.set(bytes as i64);
+        }
+        Ok(saved)
+    }
+}
+
+/// The stage an epoch belongs to.
+pub fn stage_of(config: &TrainConfig, epoch: u64) -> Winner {
+    if epoch < config.schedule.joint_epochs { Winner::Joint } else { Winner::Marginal }
+}
+
+fn stage_name(stage: Winner) -> &'static str {
+    match stage {
+        Winner::Joint => "joint",
+        Winner::Marginal => "marginal",
+    }
+}

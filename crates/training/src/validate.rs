@@ -1,0 +1,175 @@
+//! Validation on a held-out split: the loss of the current stage and displacement errors
+//! (minADE, minFDE over the modes) of the agents with a role, with a constant-velocity
+//! baseline on the same agents for comparison. The full Waymo metrics are the evaluation
+//! crate's business.
+
+use burn::prelude::*;
+use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
+use scenemotion_samples::{AlignedBytes, Array, BatchRef, Dims, Layout, SceneSource, collate};
+
+use crate::TrainError;
+
+/// Sums of displacement errors over agents; `mean()` turns them into averages.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Displacement {
+    pub ade_sum: f64,
+    pub agents: u64,
+    pub fde_sum: f64,
+    /// Agents whose final step has ground truth (FDE needs it).
+    pub final_agents: u64,
+}
+
+impl Displacement {
+    pub fn add(&mut self, other: Displacement) {
+        self.ade_sum += other.ade_sum;
+        self.agents += other.agents;
+        self.fde_sum += other.fde_sum;
+        self.final_agents += other.final_agents;
+    }
+
+    pub fn ade(&self) -> f64 {
+        self.ade_sum / self.agents.max(1) as f64
+    }
+
+    pub fn fde(&self) -> f64 {
+        self.fde_sum / self.final_agents.max(1) as f64
+    }
+}
+
+/// Seconds between steps.
+const DT: f32 = 0.1;
+/// Features of an agent step: x, y, cos, sin, vx, vy, ...
+const AGENT_FEATURES: usize = 12;
+
+/// minADE / minFDE of `trajectories` ([views, modes, future, channels] in each view's frame,
+/// the first two channels the mean), and of a constant-velocity prediction from the focal
+/// agent's current velocity, over the views with a role and ground truth.
+pub fn displacement(
+    batch: &BatchRef<'_>,
+    trajectories: &[f32],
+    modes: usize,
+    channels: usize,
+) -> Result<(Displacement, Displacement), TrainError> {
+    let d = batch.dims;
+    let views = batch.scenes * d.views;
+    let (f, h) = (d.future, d.history);
+    let target = batch.f32s(Array::Target)?;
+    let valid = batch.u8s(Array::TargetMask);
+    let roles = batch.u8s(Array::Roles);
+    let view_valid = batch.u8s(Array::ViewValid);
+    let focal = batch.f32s(Array::FocalCont)?;
+    let (mut model, mut baseline) = (Displacement::default(), Displacement::default());
+    for v in 0..views {
+        let steps: Vec<usize> = (0..f).filter(|&t| valid[v * f + t] == 1).collect();
+        if view_valid[v] != 1 || !roles[3 * v..3 * v + 3].contains(&1) || steps.is_empty() {
+            continue;
+        }
+        let final_valid = valid[v * f + f - 1] == 1;
+        let gt = |t: usize| (target[(v * f + t) * 2], target[(v * f + t) * 2 + 1]);
+        let errors = |point: &dyn Fn(usize) -> (f32, f32)| {
+            let distance = |t: usize| {
+                let ((x, y), (gx, gy)) = (point(t), gt(t));
+                f64::from(((x - gx).powi(2) + (y - gy).powi(2)).sqrt())
+            };
+            let ade = steps.iter().map(|&t| distance(t)).sum::<f64>() / steps.len() as f64;
+            (ade, distance(f - 1))
+        };
+        let (mut best_ade, mut best_fde) = (f64::INFINITY, f64::INFINITY);
+        for k in 0..modes {
+            let base = (v * modes + k) * f * channels;
+            let (ade, fde) = errors(&|t| (trajectories[base + t * channels], trajectories[base + t * channels + 1]));
+            best_ade = best_ade.min(ade);
+            best_fde = best_fde.min(fde);
+        }
+        let current = (v * h + h - 1) * AGENT_FEATURES;
+        let (vx, vy) = (focal[current + 4], focal[current + 5]);
+        let (cv_ade, cv_fde) = errors(&|t| (vx * DT * (t + 1) as f32, vy * DT * (t + 1) as f32));
+        model.add(Displacement { ade_sum: best_ade, agents: 1, fde_sum: 0.0, final_agents: 0 });
+        baseline.add(Displacement { ade_sum: cv_ade, agents: 1, fde_sum: 0.0, final_agents: 0 });
+        if final_valid {
+            model.add(Displacement { fde_sum: best_fde, final_agents: 1, ..Default::default() });
+            baseline.add(Displacement { fde_sum: cv_fde, final_agents: 1, ..Default::default() });
+        }
+    }
+    Ok((model, baseline))
+}
+
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ValidationReport {
+    pub scenes: usize,
+    pub agents: u64,
+    pub loss: f64,
+    pub nll: f64,
+    pub cross_entropy: f64,
+    pub min_ade: f64,
+    pub min_fde: f64,
+    pub constant_velocity_ade: f64,
+    pub constant_velocity_fde: f64,
+}
+
+/// A held-out split: scenes built with the evaluation ranking and no augmentation.
+pub struct ValidationSet {
+    pub source: Box<dyn SceneSource + Send>,
+    pub dims: Dims,
+    /// Scenes to validate on (the first ones of the split).
+    pub scenes: usize,
+    pub batch_scenes: usize,
+}
+
+impl ValidationSet {
+    pub fn new(source: Box<dyn SceneSource + Send>, dims: Dims, max_scenes: usize, batch_scenes: usize) -> Self {
+        let len = source.len();
+        let scenes = if max_scenes == 0 { len } else { max_scenes.min(len) };
+        ValidationSet { source, dims, scenes, batch_scenes }
+    }
+
+    /// Runs `model` (without autodiff) over the set on `device`.
+    pub fn evaluate(
+        &mut self,
+        model: &SceneMotion,
+        config: &ModelConfig,
+        winner: Winner,
+        device: &Device,
+    ) -> Result<ValidationReport, TrainError> {
+        let mut buffer = AlignedBytes::zeroed(Layout::new(self.dims, self.batch_scenes).total_bytes);
+        let (mut model_sums, mut baseline_sums) = (Displacement::default(), Displacement::default());
+        let (mut loss_sum, mut nll_sum, mut ce_sum) = (0.0, 0.0, 0.0);
+        let indices: Vec<usize> = (0..self.scenes).collect();
+        for (b, chunk) in indices.chunks(self.batch_scenes).enumerate() {
+            let picks: Vec<(u64, usize)> = chunk.iter().map(|&i| (i as u64, i)).collect();
+            let bytes = Layout::new(self.dims, picks.len()).total_bytes;
+            collate(&mut buffer.as_mut_slice()[..bytes], self.dims, self.source.as_mut(), &picks, None, 0, b as u64)?;
+            let batch = BatchRef::parse(&buffer.as_slice()[..bytes])?;
+            let x = Inputs::from_batch(&batch, device)?;
+            let out = model.forward(&x, config);
+            let parts = loss(&out, &x.targets, winner);
+            let weight = picks.len() as f64;
+            loss_sum += weight * scalar(parts.total);
+            nll_sum += weight * scalar(parts.nll);
+            ce_sum += weight * scalar(parts.ce);
+            let [_, modes, _, channels] = out.trajectories.dims();
+            let trajectories = out.trajectories.into_data();
+            let trajectories = trajectories.as_slice::<f32>().map_err(|e| TrainError::Tensor(format!("{e:?}")))?;
+            let (m, cv) = displacement(&batch, trajectories, modes, channels)?;
+            model_sums.add(m);
+            baseline_sums.add(cv);
+        }
+        let scenes = self.scenes.max(1) as f64;
+        Ok(ValidationReport {
+            scenes: self.scenes,
+            agents: model_sums.agents,
+            loss: loss_sum / scenes,
+            nll: nll_sum / scenes,
+            cross_entropy: ce_sum / scenes,
+            min_ade: model_sums.ade(),
+            min_fde: model_sums.fde(),
+            constant_velocity_ade: baseline_sums.ade(),
+            constant_velocity_fde: baseline_sums.fde(),
+        })
+    }
+}
+
+pub(crate) fn scalar(t: Tensor<1>) -> f64 {
+    f64::from(t.into_data().iter::<f32>().next().unwrap_or(f32::NAN))
+}

@@ -1,0 +1,190 @@
+//! The training loop on generated scenes with the tiny model: exact resume, the non-finite
+//! guard, gradient clipping and checkpoint retention.
+
+use std::path::Path;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::prelude::Tensor;
+
+use scenemotion_formats::Scenario;
+use scenemotion_samples::order::{Sampling, Share};
+use scenemotion_samples::{AlignedBytes, Array, Augmentation, Dims, Layout, MemoryScenes, Ranking};
+use scenemotion_training::checkpoint;
+use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
+use scenemotion_transport::{BatchSource, InProcess, Plan, Position, ReceivedBatch, TransportError};
+
+/// burn seeds its CPU backend's generator process-wide: tests that train take turns.
+static ONE_TRAINER_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn scenes(n: u64) -> &'static [Scenario] {
+    Box::leak((0..n).map(|i| scenemotion_synth::generate(11, i)).collect::<Vec<_>>().into_boxed_slice())
+}
+
+fn config(out: &Path, extra: &[&str]) -> TrainConfig {
+    let mut overrides = vec![
+        format!("run.out={:?}", out.display().to_string()),
+        "run.seed=5".into(),
+        "data.train=[\"generated\"]".into(),
+        "data.batch_scenes=2".into(),
+        "data.sampling=\"shuffle\"".into(),
+        "schedule.joint_epochs=2".into(),
+        "schedule.marginal_epochs=1".into(),
+        "checkpoint.every_steps=0".into(),
+        "optim.lr=1e-3".into(),
+        "optim.halve_every_epochs=1".into(),
+    ];
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    let tiny =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/model-tiny.toml")).unwrap();
+    let model: String = tiny.lines().filter(|l| !l.starts_with('#')).map(|l| format!("{l}\n")).collect();
+    // Dropout on, so that resuming must also reproduce the random masks.
+    TrainConfig::parse(&format!("[model]\n{model}"), &[overrides, vec!["model.dropout=0.1".into()]].concat()).unwrap()
+}
+
+fn plan(config: &TrainConfig, scenes: usize) -> Plan {
+    Plan {
+        seed: config.run.seed,
+        epochs: config.epochs(),
+        sampling: Sampling::Shuffle,
+        share: Share { rank: 0, world_size: 1, batch_scenes: config.data.batch_scenes },
+        dims: Dims::WOMD,
+        augmentation: Some(Augmentation::PAPER),
+        scenes,
+    }
+}
+
+fn source(config: &TrainConfig, data: &'static [Scenario], from: Position) -> InProcess {
+    let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
+    InProcess::new(plan(config, data.len()), Box::new(scenes), from)
+}
+
+/// Every weight's bits, in module order (parameter ids differ between runs, values must not).
+fn weights(trainer: &Trainer) -> Vec<u32> {
+    struct Bits(Vec<u32>);
+    impl ModuleVisitor for Bits {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.extend(param.val().into_data().iter::<f32>().map(f32::to_bits));
+        }
+    }
+    let mut bits = Bits(Vec::new());
+    trainer.model().visit(&mut bits);
+    bits.0
+}
+
+fn losses(trainer: &mut Trainer, source: &mut dyn BatchSource) -> Vec<(u64, u64)> {
+    let mut seen = Vec::new();
+    trainer.run(source, None, &mut |r: &StepReport| seen.push((r.step, r.loss.to_bits()))).unwrap();
+    seen
+}
+
+#[test]
+fn a_run_stopped_and_resumed_continues_bit_for_bit() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(6);
+    let device = burn::prelude::Device::flex();
+    // 3 batches an epoch, 3 epochs over two stages: 9 steps.
+    let whole = tempfile::tempdir().unwrap();
+    let config_whole = config(whole.path(), &[]);
+    let mut trainer = Trainer::new(config_whole.clone(), &device, None);
+    let expected = losses(&mut trainer, &mut source(&config_whole, data, Position::default()));
+    assert_eq!(expected.len(), 9);
+    let final_whole = weights(&trainer);
+
+    // The same run stopped after 4 steps (mid-epoch, mid-stage), then resumed from disk.
+    let split = tempfile::tempdir().unwrap();
+    let first_config = config(split.path(), &["schedule.max_steps=4"]);
+    let mut first = Trainer::new(first_config.clone(), &device, None);
+    let mut seen = losses(&mut first, &mut source(&first_config, data, Position::default()));
+    drop(first);
+    let saved = checkpoint::latest(&split.path().join("checkpoints")).unwrap().expect("a checkpoint at the stop");
+    assert_eq!(saved.state.step, 4);
+    assert_eq!(saved.state.next.as_deref(), Some("1:1"));
+    let resumed_config = TrainConfig::parse(&saved.config_text().unwrap(), &["schedule.max_steps=0".into()]).unwrap();
+    let mut resumed = Trainer::resume(resumed_config.clone(), &device, &saved, None).unwrap();
+    let from = resumed.next_position().unwrap();
+    seen.extend(losses(&mut resumed, &mut source(&resumed_config, data, from)));
+    assert_eq!(seen, expected, "losses (step, f32 bits) of the resumed run differ from the uninterrupted one");
+    assert!(final_whole == weights(&resumed), "final weights differ");
+}
+
+/// Gives the batches of an in-process source with NaN written into the focal features of
+/// the batches at the chosen steps.
+struct Poisoned {
+    inner: InProcess,
+    poison: Vec<u64>,
+    taken: u64,
+    buffer: AlignedBytes,
+}
+
+impl BatchSource for Poisoned {
+    fn next_batch(&mut self) -> Result<Option<ReceivedBatch<'_>>, TransportError> {
+        let Some(batch) = self.inner.next_batch()? else { return Ok(None) };
+        let bytes = batch.bytes().to_vec();
+        drop(batch);
+        let layout = Layout::new(Dims::WOMD, scenemotion_samples::BatchRef::parse(&bytes).unwrap().scenes);
+        self.buffer.as_mut_slice()[..bytes.len()].copy_from_slice(&bytes);
+        if self.poison.contains(&self.taken) {
+            let (start, _) = layout.span(Array::FocalCont);
+            self.buffer.as_mut_slice()[start..start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        }
+        self.taken += 1;
+        Ok(Some(ReceivedBatch::local(&self.buffer.as_slice()[..bytes.len()])))
+    }
+
+    fn position(&self) -> Option<Position> {
+        self.inner.position()
+    }
+}
+
+#[test]
+fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(6);
+    let device = burn::prelude::Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let config = config(dir.path(), &["guard.max_nonfinite_in_row=2"]);
+    let poisoned = |steps: Vec<u64>| Poisoned {
+        inner: source(&config, data, Position::default()),
+        poison: steps,
+        taken: 0,
+        buffer: AlignedBytes::zeroed(plan(&config, data.len()).max_batch_bytes()),
+    };
+
+    // One bad batch: skipped, counted, the run goes on and the weights stay finite.
+    let mut trainer = Trainer::new(config.clone(), &device, None);
+    let mut reports = Vec::new();
+    trainer.run(&mut poisoned(vec![1]), None, &mut |r: &StepReport| reports.push(r.clone())).unwrap();
+    assert_eq!(reports.len(), 9);
+    assert!(reports[1].skipped && !reports[1].loss.is_finite());
+    assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())));
+    assert_eq!(trainer.state.skipped_steps, 1);
+
+    // Two in a row: a clear error naming the step and batch.
+    let mut trainer = Trainer::new(config.clone(), &device, None);
+    let err = trainer.run(&mut poisoned(vec![3, 4]), None, &mut |_: &StepReport| {}).unwrap_err();
+    assert!(matches!(err, TrainError::NonFinite { count: 2, step: 5, .. }), "{err}");
+    assert!(err.to_string().contains("batch 1:1"), "{err}");
+}
+
+#[test]
+fn checkpoints_keep_the_newest_and_ignore_partial_ones() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(6);
+    let device = burn::prelude::Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let config = config(dir.path(), &["checkpoint.every_steps=2", "checkpoint.keep_last=2"]);
+    let mut trainer = Trainer::new(config.clone(), &device, None);
+    losses(&mut trainer, &mut source(&config, data, Position::default()));
+    let root = dir.path().join("checkpoints");
+    let steps: Vec<u64> = checkpoint::list(&root).unwrap().iter().map(|c| c.state.step).collect();
+    assert_eq!(steps, vec![8, 9]);
+
+    // What a crash mid-save leaves: a partial folder, and a step folder missing its files.
+    std::fs::create_dir(root.join(".partial-step-00000010")).unwrap();
+    std::fs::write(root.join(".partial-step-00000010/model.bpk"), b"half a file").unwrap();
+    std::fs::create_dir(root.join("step-00000011")).unwrap();
+    let latest = checkpoint::latest(&root).unwrap().unwrap();
+    assert_eq!(latest.state.step, 9, "the newest complete checkpoint is found");
+    let resumed = Trainer::resume(config.clone(), &device, &latest, None).unwrap();
+    assert_eq!(resumed.next_position(), None, "the run was over");
+}

@@ -1,0 +1,219 @@
+//! `scenemotion train`: one trainer rank, from a run config with `key=value` overrides.
+
+use std::path::{Path, PathBuf};
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use scenemotion_samples::cache::SampleCache;
+use scenemotion_samples::order::Share;
+use scenemotion_samples::{Augmentation, Dims, Ranking, SceneSource};
+use scenemotion_telemetry::trainer::TrainerMetrics;
+use scenemotion_training::checkpoint::{self, Checkpoint};
+use scenemotion_training::config::DataSource;
+use scenemotion_training::trainer::RunEnd;
+use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
+use scenemotion_transport::shm::ShmSource;
+use scenemotion_transport::{BatchSource, InProcess, IndexedSource, Plan, Position};
+
+use super::progress;
+use crate::inputs::open_scenarios;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The run config (TOML), for example configs/train-paper.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// `auto` (the newest complete checkpoint of the run, or a fresh start), `none`, or a
+    /// checkpoint folder. A resumed run takes the checkpoint's config; overrides still apply.
+    #[arg(long, default_value = "auto")]
+    resume: String,
+    /// `cpu` or `wgpu` (shorthand for `backend.name=...`).
+    #[arg(long)]
+    backend: Option<String>,
+    /// GPU index for `wgpu` on a machine with several (shorthand for `backend.device_index=...`).
+    #[arg(long)]
+    device_index: Option<usize>,
+    /// Overrides of the config: `section.key=value`, e.g. `optim.lr=1e-4 run.out=runs/x`.
+    overrides: Vec<String>,
+}
+
+/// What a finished `train` call did.
+pub struct Outcome {
+    pub trainer: Trainer,
+    pub first_loss: Option<f64>,
+    pub last_losses: Vec<f64>,
+    pub steps: u64,
+    pub scenes: u64,
+    pub seconds: f64,
+    pub metrics_addr: Option<std::net::SocketAddr>,
+    pub end: RunEnd,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
+    let mut overrides = args.overrides.clone();
+    overrides.extend(args.backend.map(|b| format!("backend.name={b:?}")));
+    overrides.extend(args.device_index.map(|i| format!("backend.device_index={i}")));
+    let outcome = train(&text, &overrides, &args.resume)?;
+    let t = &outcome.trainer;
+    let end = match outcome.end {
+        RunEnd::Finished => "run complete",
+        RunEnd::StepLimit => "stopped at schedule.max_steps",
+    };
+    println!(
+        "{end}: {} steps ({} scenes) in {:.1} s: {:.2} scenes/s; loss {} -> {}; {} skipped steps in all",
+        outcome.steps,
+        outcome.scenes,
+        outcome.seconds,
+        outcome.scenes as f64 / outcome.seconds.max(1e-9),
+        outcome.first_loss.map_or("-".into(), |l| format!("{l:.3}")),
+        mean(&outcome.last_losses).map_or("-".into(), |l| format!("{l:.3}")),
+        t.state.skipped_steps
+    );
+    if let Some(v) = &t.last_validation {
+        println!(
+            "validation on {} scenes ({} agents): loss {:.3}, minADE {:.3} m, minFDE {:.3} m (constant velocity: ADE {:.3} m, FDE {:.3} m)",
+            v.scenes, v.agents, v.loss, v.min_ade, v.min_fde, v.constant_velocity_ade, v.constant_velocity_fde
+        );
+    }
+    if let Some(c) = checkpoint::latest(t.checkpoint_root())? {
+        println!("checkpoint: {}", c.dir.display());
+    }
+    Ok(())
+}
+
+pub fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn find_checkpoint(config: &TrainConfig, resume: &str) -> anyhow::Result<Option<Checkpoint>> {
+    match resume {
+        "none" => Ok(None),
+        "auto" => Ok(checkpoint::latest(&Path::new(&config.run.out).join("checkpoints"))?),
+        path => Ok(Some(Checkpoint::open(Path::new(path))?)),
+    }
+}
+
+fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + Send>> {
+    if let Some(dir) = &config.data.train_cache {
+        let cache = SampleCache::open(Path::new(dir))?;
+        if cache.ranking != Ranking::Training {
+            bail!("{dir} was built with the {:?} ranking; training needs the training ranking", cache.ranking);
+        }
+        return Ok(Box::new(cache));
+    }
+    let scenarios = open_scenarios(&config.data.train, config.data.skip_corrupt)?;
+    Ok(Box::new(IndexedSource::new(scenarios, Dims::WOMD, Ranking::Training, config.data.skip_corrupt)))
+}
+
+pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize) -> anyhow::Result<Plan> {
+    anyhow::ensure!(scenes >= world_size, "{scenes} training scenes cannot feed {world_size} trainers");
+    Ok(Plan {
+        seed: config.run.seed,
+        epochs: config.epochs(),
+        sampling: config.sampling()?,
+        share: Share { rank, world_size, batch_scenes: config.data.batch_scenes },
+        dims: Dims::WOMD,
+        augmentation: config.data.augment.then_some(Augmentation::PAPER),
+        scenes,
+    })
+}
+
+/// Runs (or resumes) a training run; relative data paths are read from the working folder.
+pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<Outcome> {
+    let mut config = TrainConfig::parse(text, overrides)?;
+    let found = find_checkpoint(&config, resume)?;
+    if let Some(c) = &found {
+        // The checkpoint's config is the run's; the command line's overrides still apply.
+        config = TrainConfig::parse(&c.config_text()?, overrides)?;
+    }
+    let device = crate::backend::device_for(&config.backend.name, config.backend.device_index)?;
+    let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", "0".into())])?;
+    let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;
+    let metrics_addr = match config.metrics.addr.as_str() {
+        "" => None,
+        addr => {
+            let (bound, _) = scenemotion_telemetry::serve(registry.clone(), addr)?;
+            tracing::info!("metrics on http://{bound}/metrics");
+            Some(bound)
+        }
+    };
+    let mut trainer = match &found {
+        Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
+        None => Trainer::new(config.clone(), &device, Some(metrics)),
+    };
+    let scenes = open_train(&config)?;
+    let plan = plan(&config, scenes.len(), 0, 1)?;
+    let from = trainer.next_position().unwrap_or(Position { epoch: plan.epochs, batch: 0 });
+    let mut source: Box<dyn BatchSource> = match config.data.source {
+        DataSource::InProcess => Box::new(InProcess::new(plan.clone(), scenes, from)),
+        DataSource::Workers => {
+            drop(scenes);
+            Box::new(ShmSource::new(
+                &config.run.job,
+                0,
+                config.data.workers,
+                plan.clone(),
+                from,
+                Duration::from_secs(config.data.stall_timeout_s),
+            )?)
+        }
+    };
+    let mut validation = if config.data.val.is_empty() {
+        None
+    } else {
+        let scenarios = open_scenarios(&config.data.val, config.data.skip_corrupt)?;
+        let source = IndexedSource::new(scenarios, Dims::WOMD, Ranking::Evaluation, config.data.skip_corrupt);
+        Some(ValidationSet::new(
+            Box::new(source),
+            Dims::WOMD,
+            config.validation.max_scenes,
+            config.validation.batch_scenes,
+        ))
+    };
+
+    let total = plan.epochs * plan.batches_per_epoch();
+    let limit = if config.schedule.max_steps > 0 { total.min(config.schedule.max_steps) } else { total };
+    let bar = progress(limit, "training");
+    bar.set_position(trainer.state.step.min(limit));
+    tracing::info!(
+        steps = limit,
+        done = trainer.state.step,
+        from = %from,
+        batches_per_epoch = plan.batches_per_epoch(),
+        epochs = plan.epochs,
+        "training on {} scenes, {} parameters",
+        plan.scenes,
+        burn::module::Module::num_params(trainer.model())
+    );
+    let started = Instant::now();
+    let (mut first_loss, mut last_losses, mut steps, mut trained) = (None, Vec::new(), 0u64, 0u64);
+    let end = trainer.run(source.as_mut(), validation.as_mut(), &mut |r: &StepReport| {
+        steps += 1;
+        if !r.skipped {
+            trained += r.scenes as u64;
+            first_loss.get_or_insert(r.loss);
+            last_losses.push(r.loss);
+            if last_losses.len() > 20 {
+                last_losses.remove(0);
+            }
+        }
+        bar.set_position(r.step);
+        bar.set_message(format!("training, loss {:.3}", r.loss));
+        if r.step.is_multiple_of(50) {
+            tracing::info!(step = r.step, batch = %r.position, loss = r.loss, lr = r.learning_rate, grad_norm = r.gradient_norm, "step");
+        }
+    })?;
+    bar.finish_and_clear();
+    Ok(Outcome {
+        trainer,
+        first_loss,
+        last_losses,
+        steps,
+        scenes: trained,
+        seconds: started.elapsed().as_secs_f64(),
+        metrics_addr,
+        end,
+    })
+}
