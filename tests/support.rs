@@ -148,3 +148,29 @@ pub fn generated_splits(dir: &Path, train: u64, val: u64) -> (String, String) {
     }
     (format!("{out}/training.tfrecord-*"), format!("{out}/validation.tfrecord-*"))
 }
+
+/// The tensors of a safetensors file (F32 only), by name.
+pub fn read_safetensors(path: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).expect("JSON header");
+    let data = &bytes[8 + header_len..];
+    header
+        .as_object()
+        .expect("an object")
+        .iter()
+        .filter(|(name, _)| *name != "__metadata__")
+        .map(|(name, t)| {
+            assert_eq!(t["dtype"], "F32", "{name}");
+            let (start, end) =
+                (t["data_offsets"][0].as_u64().unwrap() as usize, t["data_offsets"][1].as_u64().unwrap() as usize);
+            let values = data[start..end].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+            (name.clone(), values)
+        })
+        .collect()
+}
+
+/// A free TCP port on loopback (free when asked; good enough for tests).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}

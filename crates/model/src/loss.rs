@@ -33,6 +33,25 @@ fn counted_steps(x: &Targets) -> Tensor<2> {
     x.target_valid.clone().float() * x.has_role.clone().float().reshape([n, 1])
 }
 
+/// What the loss is divided by: valid agent-steps with a role (for the NLL) and agents with a
+/// role and ground truth (for the cross-entropy). Data-parallel trainers sum these over ranks
+/// first, so that the sum of the ranks' losses is the loss of the union of their batches.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LossCounts {
+    pub steps: f32,
+    pub agents: f32,
+}
+
+impl LossCounts {
+    /// The counts of this batch.
+    pub fn of(x: &Targets) -> Self {
+        let steps = counted_steps(x);
+        let agents = steps.clone().sum_dim(1).greater_elem(0.0).float().sum();
+        let read = |t: Tensor<1>| t.into_data().iter::<f32>().next().unwrap_or(0.0);
+        LossCounts { steps: read(steps.sum()), agents: read(agents) }
+    }
+}
+
 /// The winning mode of each view [N, 1]: least displacement summed over valid steps, per
 /// agent (marginal) or summed over the scene's agents (joint). No gradient flows through it.
 pub fn winners(out: &Output, x: &Targets, winner: Winner) -> Tensor<2, Int> {
@@ -51,7 +70,13 @@ pub fn winners(out: &Output, x: &Targets, winner: Winner) -> Tensor<2, Int> {
     }
 }
 
+/// The loss of the batch, normalised by its own counts.
 pub fn loss(out: &Output, x: &Targets, winner: Winner) -> LossParts {
+    loss_normalised(out, x, winner, None)
+}
+
+/// The loss with the given denominators (at least 1 each), or the batch's own when `None`.
+pub fn loss_normalised(out: &Output, x: &Targets, winner: Winner, counts: Option<LossCounts>) -> LossParts {
     let [n, k, f, _] = out.trajectories.dims();
     let device = out.trajectories.device();
     let steps = counted_steps(x);
@@ -71,11 +96,19 @@ pub fn loss(out: &Output, x: &Targets, winner: Winner) -> LossParts {
     let z1 = (gx - mu_x) / sigma_x.clone();
     let z2 = (gy - mu_y - corr * z1.clone()) / sigma_y.clone();
     let nll = sigma_x.log() + sigma_y.log() + (z1.powi_scalar(2) + z2.powi_scalar(2)).mul_scalar(0.5) + LOG_TWO_PI;
-    let nll = (nll * steps.clone()).sum() / steps.clone().sum().clamp_min(1.0);
+    let nll = (nll * steps.clone()).sum();
+    let nll = match counts {
+        Some(c) => nll.div_scalar(c.steps.max(1.0)),
+        None => nll / steps.clone().sum().clamp_min(1.0),
+    };
 
     // Agents with loss: a role and at least one valid step.
     let agents = steps.sum_dim(1).reshape([n]).greater_elem(0.0).float();
     let ce = (log_softmax(out.logits.clone(), 1) * chosen).sum_dim(1).reshape([n]).neg();
-    let ce = (ce * agents.clone()).sum() / agents.sum().clamp_min(1.0);
+    let ce = (ce * agents.clone()).sum();
+    let ce = match counts {
+        Some(c) => ce.div_scalar(c.agents.max(1.0)),
+        None => ce / agents.sum().clamp_min(1.0),
+    };
     LossParts { total: nll.clone() + ce.clone(), nll, ce }
 }

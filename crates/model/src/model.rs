@@ -60,9 +60,21 @@ fn tokens(rows: usize, c: &ModelConfig, device: &Device) -> Param<Tensor<2>> {
     Initializer::XavierNormal { gain: 5.0 }.init_with([rows, c.hidden], Some(rows), Some(c.hidden), device)
 }
 
+/// Touches every parameter, which draws the lazily initialised ones.
+struct Materialise;
+
+impl burn::module::ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
 impl SceneMotion {
+    /// A model with fresh weights from the device's generator. Every parameter is drawn here,
+    /// in module order (burn otherwise draws lazily, on first use, so the weights would depend
+    /// on which code touched them first).
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
-        SceneMotion {
+        let model = SceneMotion {
             encoder: LocalEncoder::new(c, device),
             red_tokens: tokens(c.red_tokens, c, device),
             reduction: (0..c.reduction_layers).map(|_| DecoderLayer::new(c, device)).collect(),
@@ -73,7 +85,9 @@ impl SceneMotion {
             motion: (0..c.motion_layers).map(|_| DecoderLayer::new(c, device)).collect(),
             pred: Head::new(c, c.future * 5, device),
             conf: Head::new(c, 1, device),
-        }
+        };
+        model.visit(&mut Materialise);
+        model
     }
 
     pub fn forward(&self, x: &Inputs, c: &ModelConfig) -> Output {

@@ -27,6 +27,8 @@ pub struct TrainerMetrics {
     pub validation_min_ade: Gauge,
     pub validation_min_fde: Gauge,
     pub resident_memory: IntGauge,
+    pub allreduce_seconds: Histogram,
+    pub allreduce_bytes: IntCounter,
     pub build_info: IntGauge,
 }
 
@@ -102,6 +104,16 @@ impl TrainerMetrics {
                 "minFDE over 6 modes on the held-out split",
             )?,
             resident_memory: int_gauge(registry, "process_resident_memory_bytes", "Resident memory of the process")?,
+            allreduce_seconds: histogram(
+                registry,
+                "allreduce_seconds",
+                "Time a step spent in collectives with the other ranks (gradient all-reduce included)",
+            )?,
+            allreduce_bytes: counter(
+                registry,
+                "allreduce_sent_bytes_total",
+                "Bytes this rank sent to its ring neighbour",
+            )?,
             build_info,
         })
     }

@@ -20,6 +20,7 @@ pub struct TrainConfig {
     pub guard: GuardConfig,
     pub metrics: MetricsConfig,
     pub backend: BackendConfig,
+    pub distributed: DistributedConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -128,6 +129,36 @@ pub struct BackendConfig {
     pub name: String,
     /// GPU index for `wgpu`.
     pub device_index: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistributedConfig {
+    /// How long any send or receive between ranks may wait before the job stops.
+    pub timeout_s: u64,
+    /// How long all ranks may take to join.
+    pub join_timeout_s: u64,
+    /// Gradient all-reduce bucket size.
+    pub bucket_mb: f64,
+    /// Message size on the ring.
+    pub chunk_kb: usize,
+    /// Compare parameter hashes across ranks every this many steps (0: never).
+    pub hash_every_steps: u64,
+    /// Interface the store and the ring listen on.
+    pub bind_host: String,
+}
+
+impl Default for DistributedConfig {
+    fn default() -> Self {
+        DistributedConfig {
+            timeout_s: 120,
+            join_timeout_s: 600,
+            bucket_mb: 25.0,
+            chunk_kb: 1024,
+            hash_every_steps: 100,
+            bind_host: "0.0.0.0".into(),
+        }
+    }
 }
 
 impl Default for RunConfig {

@@ -5,6 +5,7 @@
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
+use scenemotion_collective::{Collective, CollectiveError, Pending};
 
 /// One parameter's place in the buffer.
 #[derive(Clone, Debug)]
@@ -23,12 +24,31 @@ pub struct FlatGradients {
     device: Option<Device>,
 }
 
-struct Collect<'a> {
+struct Collect<'a, 'c> {
     grads: &'a GradientsParams,
     out: &'a mut FlatGradients,
+    /// Buckets handed to the collective while the rest is still being copied out.
+    reduce: Option<Reduce<'c>>,
 }
 
-impl ModuleVisitor for Collect<'_> {
+struct Reduce<'a> {
+    collective: &'a Collective,
+    bucket_elements: usize,
+    bucket_start: usize,
+    pending: Vec<(usize, Pending<Vec<f32>>)>,
+}
+
+impl Reduce<'_> {
+    fn submit(&mut self, values: &[f32], upto: usize) {
+        if upto > self.bucket_start {
+            let bucket = values[self.bucket_start..upto].to_vec();
+            self.pending.push((self.bucket_start, self.collective.all_reduce_sum(bucket)));
+            self.bucket_start = upto;
+        }
+    }
+}
+
+impl ModuleVisitor for Collect<'_, '_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let shape = param.shape().dims::<D>().to_vec();
         let len: usize = shape.iter().product();
@@ -47,6 +67,12 @@ impl ModuleVisitor for Collect<'_> {
             None => self.out.values.resize(offset + len, 0.0),
         }
         self.out.slots.push(Slot { id: param.id, shape, offset, present });
+        if let Some(r) = &mut self.reduce {
+            let filled = self.out.values.len();
+            if filled - r.bucket_start >= r.bucket_elements {
+                r.submit(&self.out.values, filled);
+            }
+        }
     }
 }
 
@@ -55,8 +81,31 @@ impl FlatGradients {
     pub fn collect<M: Module>(module: &M, grads: &GradientsParams) -> Self {
         let mut out =
             FlatGradients { values: Vec::with_capacity(module.num_params()), slots: Vec::new(), device: None };
-        module.visit(&mut Collect { grads, out: &mut out });
+        module.visit(&mut Collect { grads, out: &mut out, reduce: None });
         out
+    }
+
+    /// Copies the gradients out and sums them over all ranks of `collective`, bucket by
+    /// bucket: each full bucket is reduced while the next one is copied.
+    pub fn collect_summed<M: Module>(
+        module: &M,
+        grads: &GradientsParams,
+        collective: &Collective,
+        bucket_elements: usize,
+    ) -> Result<Self, CollectiveError> {
+        let mut out =
+            FlatGradients { values: Vec::with_capacity(module.num_params()), slots: Vec::new(), device: None };
+        let reduce =
+            Reduce { collective, bucket_elements: bucket_elements.max(1), bucket_start: 0, pending: Vec::new() };
+        let mut visitor = Collect { grads, out: &mut out, reduce: Some(reduce) };
+        module.visit(&mut visitor);
+        let mut reduce = visitor.reduce.take().expect("set above");
+        reduce.submit(&out.values, out.values.len());
+        for (start, pending) in reduce.pending {
+            let summed = pending.wait()?;
+            out.values[start..start + summed.len()].copy_from_slice(&summed);
+        }
+        Ok(out)
     }
 
     /// The global L2 norm, in f64 so that millions of squares do not lose precision; not finite

@@ -8,6 +8,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod distributed;
 pub mod grads;
 pub mod trainer;
 pub mod validate;
@@ -41,6 +42,10 @@ pub enum TrainError {
     Tensor(String),
     #[error("expected batch {expected}, the data source gave {got}")]
     OutOfOrder { expected: String, got: String },
+    #[error(transparent)]
+    Collective(#[from] scenemotion_collective::CollectiveError),
+    #[error("data-parallel ranks diverged: {0}")]
+    Diverged(String),
     #[error(
         "{count} steps in a row had a non-finite loss or gradient (the last at step {step}, batch {batch}); stopping (guard.max_nonfinite_in_row)"
     )]

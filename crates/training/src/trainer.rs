@@ -7,15 +7,16 @@ use std::time::{Duration, Instant};
 
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::loss::{LossCounts, Winner, loss_normalised};
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
 use scenemotion_transport::{BatchSource, Position};
 
 use crate::checkpoint::{self, Checkpoint, FORMAT_VERSION, TrainState};
+use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
-use crate::validate::{ValidationReport, ValidationSet, scalar};
+use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
 
 /// What one step did.
@@ -34,6 +35,9 @@ pub struct StepReport {
     pub skipped: bool,
     pub scenes: usize,
     pub data_wait: Duration,
+    /// Time in collectives (loss counts, the loss, the gradient all-reduce).
+    pub communication: Duration,
+    pub bytes_sent: u64,
     pub duration: Duration,
 }
 
@@ -60,6 +64,8 @@ pub struct Trainer {
     scenes_per_second: f64,
     /// The last validation, if any.
     pub last_validation: Option<ValidationReport>,
+    /// Peers, when this is one rank of a data-parallel job.
+    dp: Option<DataParallel>,
 }
 
 fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
@@ -136,7 +142,33 @@ impl Trainer {
             wait_share: 0.0,
             scenes_per_second: 0.0,
             last_validation: None,
+            dp: None,
         }
+    }
+
+    /// Makes this trainer one rank of a data-parallel job: checks that every rank starts from
+    /// the same step, then takes rank 0's parameters.
+    pub fn with_data_parallel(mut self, dp: DataParallel) -> Result<Self, TrainError> {
+        let steps = dp.collective.all_gather_u64(self.state.step).wait()?;
+        if steps.iter().any(|&s| s != self.state.step) {
+            return Err(TrainError::Diverged(format!(
+                "ranks start from different steps {steps:?} (checkpoints differ)"
+            )));
+        }
+        let params = dp.collective.broadcast(flatten_params(&self.model)).wait()?;
+        self.model = load_params(self.model, &params);
+        tracing::info!(
+            rank = dp.rank(),
+            world_size = dp.world_size(),
+            step = self.state.step,
+            "joined the data-parallel job"
+        );
+        self.dp = Some(dp);
+        Ok(self)
+    }
+
+    pub fn rank(&self) -> usize {
+        self.dp.as_ref().map_or(0, DataParallel::rank)
     }
 
     pub fn model(&self) -> &SceneMotion {
@@ -169,16 +201,54 @@ impl Trainer {
         let position = Position { epoch: batch.epoch, batch: batch.batch_index };
         let stage = stage_of(&self.config, position.epoch);
         let learning_rate = self.learning_rate(position.epoch);
-        self.device.seed(step_seed(self.state.seed, self.state.step));
+        self.device.seed(step_seed(self.state.seed ^ ((self.rank() as u64) << 48), self.state.step));
         let x = Inputs::from_batch(batch, &self.device)?;
+        let mut communication = Duration::ZERO;
+        let bytes_before = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent());
+        // With peers, the loss is normalised by the counts of every rank's batch, so that the
+        // summed gradients are those of the union of the batches.
+        let counts = match &self.dp {
+            Some(dp) => {
+                let local = LossCounts::of(&x.targets);
+                let t = Instant::now();
+                let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
+                communication += t.elapsed();
+                Some(LossCounts { steps: global[0], agents: global[1] })
+            }
+            None => None,
+        };
         let out = self.model.forward(&x, &self.config.model);
-        let parts = loss(&out, &x.targets, stage);
-        let (total, nll, ce) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
+        let parts = loss_normalised(&out, &x.targets, stage, counts);
+        let (mut total, mut nll, mut ce) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
+        let grads = total.is_finite().then(|| GradientsParams::from_grads(parts.total.backward(), &self.model));
+        if let Some(dp) = &self.dp {
+            // Every rank learns the job's loss and whether any rank's was not finite.
+            let local = if total.is_finite() {
+                vec![total as f32, nll as f32, ce as f32, 0.0]
+            } else {
+                vec![0.0, 0.0, 0.0, 1.0]
+            };
+            let t = Instant::now();
+            let job = dp.collective.all_reduce_sum(local).wait()?;
+            communication += t.elapsed();
+            (total, nll, ce) = if job[3] > 0.0 {
+                (f64::NAN, f64::NAN, f64::NAN)
+            } else {
+                (f64::from(job[0]), f64::from(job[1]), f64::from(job[2]))
+            };
+        }
         let mut gradient_norm = f64::NAN;
-        let mut skipped = !total.is_finite();
-        if !skipped {
-            let grads = GradientsParams::from_grads(parts.total.backward(), &self.model);
-            let mut flat = FlatGradients::collect(&self.model, &grads);
+        let mut skipped = true;
+        if let (true, Some(grads)) = (total.is_finite(), grads) {
+            let mut flat = match &self.dp {
+                Some(dp) => {
+                    let t = Instant::now();
+                    let flat = FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?;
+                    communication += t.elapsed();
+                    flat
+                }
+                None => FlatGradients::collect(&self.model, &grads),
+            };
             drop(grads);
             gradient_norm = flat.clip(self.config.optim.clip_norm);
             skipped = !gradient_norm.is_finite();
@@ -187,6 +257,7 @@ impl Trainer {
                 self.model = self.optimizer.step(learning_rate, model, flat.into_params());
             }
         }
+        let bytes_sent = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent()) - bytes_before;
         self.state.step += 1;
         if skipped {
             self.state.skipped_steps += 1;
@@ -209,6 +280,8 @@ impl Trainer {
             skipped,
             scenes: batch.scenes,
             data_wait: Duration::ZERO,
+            communication,
+            bytes_sent,
             duration: started.elapsed(),
         })
     }
@@ -255,6 +328,7 @@ impl Trainer {
                     batch: expected.to_string(),
                 });
             }
+            self.check_parameters_agree()?;
             let epoch_done = next.is_none_or(|p| p.epoch != expected.epoch);
             if epoch_done {
                 let finished = expected.epoch + 1;
@@ -286,6 +360,22 @@ impl Trainer {
         Ok(end)
     }
 
+    /// Every `hash_every_steps` steps, compares a hash of the parameters across ranks.
+    fn check_parameters_agree(&self) -> Result<(), TrainError> {
+        let Some(dp) = &self.dp else { return Ok(()) };
+        if dp.hash_every_steps == 0 || !self.state.step.is_multiple_of(dp.hash_every_steps) {
+            return Ok(());
+        }
+        let hashes = dp.collective.all_gather_u64(params_hash(&self.model)).wait()?;
+        if hashes.iter().any(|&h| h != hashes[0]) {
+            return Err(TrainError::Diverged(format!(
+                "parameters differ across ranks at step {}: hashes {hashes:x?}",
+                self.state.step
+            )));
+        }
+        Ok(())
+    }
+
     fn observe(&mut self, r: &StepReport) {
         let seconds = r.duration.as_secs_f64().max(1e-9);
         let alpha = if self.state.step <= 1 { 1.0 } else { 0.1 };
@@ -296,6 +386,10 @@ impl Trainer {
         m.step_seconds.observe(seconds);
         m.data_wait_seconds.observe(r.data_wait.as_secs_f64());
         m.data_wait_ratio.set(self.wait_share);
+        if self.dp.is_some() {
+            m.allreduce_seconds.observe(r.communication.as_secs_f64());
+            m.allreduce_bytes.inc_by(r.bytes_sent);
+        }
         m.scenes_per_second.set(self.scenes_per_second);
         m.learning_rate.set(r.learning_rate);
         m.epoch.set(r.position.epoch as i64);
@@ -321,7 +415,12 @@ impl Trainer {
         let model = self.model.valid();
         let device = self.device.clone().inner();
         let stage = stage_of(&self.config, self.state.epoch.min(self.config.epochs() - 1));
-        let report = set.evaluate(&model, &self.config.model, stage, &device)?;
+        let shard = self.dp.as_ref().map_or((0, 1), |dp| (dp.rank(), dp.world_size()));
+        let mut sums = set.evaluate(&model, &self.config.model, stage, &device, shard)?;
+        if let Some(dp) = &self.dp {
+            sums = ValidationSums::from_slice(&dp.collective.all_reduce_sum(sums.to_vec()).wait()?);
+        }
+        let report = sums.report();
         tracing::info!(
             step = self.state.step,
             loss = report.loss,
@@ -341,8 +440,12 @@ impl Trainer {
         Ok(report)
     }
 
-    /// Writes a checkpoint of the current state and keeps the newest `keep_last`.
-    pub fn save_checkpoint(&mut self) -> Result<Checkpoint, TrainError> {
+    /// Writes a checkpoint of the current state and keeps the newest `keep_last`; only rank 0
+    /// writes (every rank's state is the same).
+    pub fn save_checkpoint(&mut self) -> Result<Option<Checkpoint>, TrainError> {
+        if self.rank() != 0 {
+            return Ok(None);
+        }
         let started = Instant::now();
         let config_toml = self.config.to_toml();
         let (model, optimizer) = (&self.model, &self.optimizer);
@@ -360,7 +463,7 @@ impl Trainer {
             m.checkpoint_seconds.observe(seconds);
             m.checkpoint_bytes.set(bytes as i64);
         }
-        Ok(saved)
+        Ok(Some(saved))
     }
 }
 

@@ -108,6 +108,60 @@ pub struct ValidationReport {
     pub constant_velocity_fde: f64,
 }
 
+/// Sums over validated scenes; ranks validate disjoint shares and add their sums.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ValidationSums {
+    pub scenes: f64,
+    /// Loss parts summed over batches, each weighted by its scene count.
+    pub loss: f64,
+    pub nll: f64,
+    pub cross_entropy: f64,
+    pub model: Displacement,
+    pub baseline: Displacement,
+}
+
+impl ValidationSums {
+    pub fn to_vec(&self) -> Vec<f32> {
+        let d = |x: &Displacement| [x.ade_sum as f32, x.agents as f32, x.fde_sum as f32, x.final_agents as f32];
+        let mut v = vec![self.scenes as f32, self.loss as f32, self.nll as f32, self.cross_entropy as f32];
+        v.extend(d(&self.model));
+        v.extend(d(&self.baseline));
+        v
+    }
+
+    pub fn from_slice(v: &[f32]) -> Self {
+        let d = |x: &[f32]| Displacement {
+            ade_sum: f64::from(x[0]),
+            agents: x[1] as u64,
+            fde_sum: f64::from(x[2]),
+            final_agents: x[3] as u64,
+        };
+        ValidationSums {
+            scenes: f64::from(v[0]),
+            loss: f64::from(v[1]),
+            nll: f64::from(v[2]),
+            cross_entropy: f64::from(v[3]),
+            model: d(&v[4..8]),
+            baseline: d(&v[8..12]),
+        }
+    }
+
+    pub fn report(&self) -> ValidationReport {
+        let scenes = self.scenes.max(1.0);
+        ValidationReport {
+            scenes: self.scenes as usize,
+            agents: self.model.agents,
+            loss: self.loss / scenes,
+            nll: self.nll / scenes,
+            cross_entropy: self.cross_entropy / scenes,
+            min_ade: self.model.ade(),
+            min_fde: self.model.fde(),
+            constant_velocity_ade: self.baseline.ade(),
+            constant_velocity_fde: self.baseline.fde(),
+        }
+    }
+}
+
 /// A held-out split: scenes built with the evaluation ranking and no augmentation.
 pub struct ValidationSet {
     pub source: Box<dyn SceneSource + Send>,
@@ -124,18 +178,19 @@ impl ValidationSet {
         ValidationSet { source, dims, scenes, batch_scenes }
     }
 
-    /// Runs `model` (without autodiff) over the set on `device`.
+    /// Runs `model` (without autodiff) on `device` over share `rank` of `world_size` of the
+    /// set (scenes rank, rank + world_size, ...).
     pub fn evaluate(
         &mut self,
         model: &SceneMotion,
         config: &ModelConfig,
         winner: Winner,
         device: &Device,
-    ) -> Result<ValidationReport, TrainError> {
+        (rank, world_size): (usize, usize),
+    ) -> Result<ValidationSums, TrainError> {
         let mut buffer = AlignedBytes::zeroed(Layout::new(self.dims, self.batch_scenes).total_bytes);
-        let (mut model_sums, mut baseline_sums) = (Displacement::default(), Displacement::default());
-        let (mut loss_sum, mut nll_sum, mut ce_sum) = (0.0, 0.0, 0.0);
-        let indices: Vec<usize> = (0..self.scenes).collect();
+        let mut sums = ValidationSums::default();
+        let indices: Vec<usize> = (rank..self.scenes).step_by(world_size.max(1)).collect();
         for (b, chunk) in indices.chunks(self.batch_scenes).enumerate() {
             let picks: Vec<(u64, usize)> = chunk.iter().map(|&i| (i as u64, i)).collect();
             let bytes = Layout::new(self.dims, picks.len()).total_bytes;
@@ -145,28 +200,18 @@ impl ValidationSet {
             let out = model.forward(&x, config);
             let parts = loss(&out, &x.targets, winner);
             let weight = picks.len() as f64;
-            loss_sum += weight * scalar(parts.total);
-            nll_sum += weight * scalar(parts.nll);
-            ce_sum += weight * scalar(parts.ce);
+            sums.scenes += weight;
+            sums.loss += weight * scalar(parts.total);
+            sums.nll += weight * scalar(parts.nll);
+            sums.cross_entropy += weight * scalar(parts.ce);
             let [_, modes, _, channels] = out.trajectories.dims();
             let trajectories = out.trajectories.into_data();
             let trajectories = trajectories.as_slice::<f32>().map_err(|e| TrainError::Tensor(format!("{e:?}")))?;
             let (m, cv) = displacement(&batch, trajectories, modes, channels)?;
-            model_sums.add(m);
-            baseline_sums.add(cv);
+            sums.model.add(m);
+            sums.baseline.add(cv);
         }
-        let scenes = self.scenes.max(1) as f64;
-        Ok(ValidationReport {
-            scenes: self.scenes,
-            agents: model_sums.agents,
-            loss: loss_sum / scenes,
-            nll: nll_sum / scenes,
-            cross_entropy: ce_sum / scenes,
-            min_ade: model_sums.ade(),
-            min_fde: model_sums.fde(),
-            constant_velocity_ade: baseline_sums.ade(),
-            constant_velocity_fde: baseline_sums.fde(),
-        })
+        Ok(sums)
     }
 }
 

@@ -5,12 +5,14 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::cache::SampleCache;
 use scenemotion_samples::order::Share;
 use scenemotion_samples::{Augmentation, Dims, Ranking, SceneSource};
 use scenemotion_telemetry::trainer::TrainerMetrics;
 use scenemotion_training::checkpoint::{self, Checkpoint};
 use scenemotion_training::config::DataSource;
+use scenemotion_training::distributed::DataParallel;
 use scenemotion_training::trainer::RunEnd;
 use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
 use scenemotion_transport::shm::ShmSource;
@@ -107,6 +109,39 @@ fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + Send
     Ok(Box::new(IndexedSource::new(scenarios, Dims::WOMD, Ranking::Training, config.data.skip_corrupt)))
 }
 
+/// `host:port` with the port moved up by the local rank, so that trainers sharing a machine
+/// do not collide (port 0 stays 0: any free port).
+fn per_local_rank(addr: &str, local_rank: usize) -> anyhow::Result<String> {
+    let (host, port) = addr.rsplit_once(':').with_context(|| format!("metrics.addr {addr:?} is not host:port"))?;
+    let port: u16 = port.parse().with_context(|| format!("metrics.addr {addr:?}: bad port"))?;
+    let port = if port == 0 { 0 } else { port + local_rank as u16 };
+    Ok(format!("{host}:{port}"))
+}
+
+/// Joins the data-parallel job of the rendezvous; the job's token comes from
+/// `SCENEMOTION_JOB_TOKEN`.
+fn join_job(trainer: Trainer, rv: &Rendezvous, config: &TrainConfig) -> anyhow::Result<Trainer> {
+    let token = std::env::var("SCENEMOTION_JOB_TOKEN").context(
+        "SCENEMOTION_JOB_TOKEN is not set: every rank of a job needs the same secret token (the launcher sets it)",
+    )?;
+    let d = &config.distributed;
+    let options = Options {
+        token,
+        timeout: Duration::from_secs(d.timeout_s),
+        join_timeout: Duration::from_secs(d.join_timeout_s),
+        chunk_bytes: d.chunk_kb * 1024,
+        bind_host: d.bind_host.clone(),
+    };
+    tracing::info!(rank = rv.rank, world_size = rv.world_size, store = %format!("{}:{}", rv.master_addr, rv.master_port), origin = rv.origin, "joining the job");
+    let collective = Collective::connect(rv, options)?;
+    let dp = DataParallel {
+        collective,
+        bucket_elements: (d.bucket_mb * 1e6 / 4.0) as usize,
+        hash_every_steps: d.hash_every_steps,
+    };
+    Ok(trainer.with_data_parallel(dp)?)
+}
+
 pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize) -> anyhow::Result<Plan> {
     anyhow::ensure!(scenes >= world_size, "{scenes} training scenes cannot feed {world_size} trainers");
     Ok(Plan {
@@ -128,14 +163,16 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         // The checkpoint's config is the run's; the command line's overrides still apply.
         config = TrainConfig::parse(&c.config_text()?, overrides)?;
     }
-    let device = crate::backend::device_for(&config.backend.name, config.backend.device_index)?;
-    let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", "0".into())])?;
+    let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
+    let device = crate::backend::device_for(&config.backend.name, config.backend.device_index + rv.local_rank)?;
+    let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", rv.rank.to_string())])?;
     let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;
     let metrics_addr = match config.metrics.addr.as_str() {
         "" => None,
         addr => {
-            let (bound, _) = scenemotion_telemetry::serve(registry.clone(), addr)?;
-            tracing::info!("metrics on http://{bound}/metrics");
+            let addr = per_local_rank(addr, rv.local_rank)?;
+            let (bound, _) = scenemotion_telemetry::serve(registry.clone(), &addr)?;
+            tracing::info!(rank = rv.rank, "metrics on http://{bound}/metrics");
             Some(bound)
         }
     };
@@ -143,8 +180,11 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
         None => Trainer::new(config.clone(), &device, Some(metrics)),
     };
+    if rv.world_size > 1 {
+        trainer = join_job(trainer, &rv, &config)?;
+    }
     let scenes = open_train(&config)?;
-    let plan = plan(&config, scenes.len(), 0, 1)?;
+    let plan = plan(&config, scenes.len(), rv.rank, rv.world_size)?;
     let from = trainer.next_position().unwrap_or(Position { epoch: plan.epochs, batch: 0 });
     let mut source: Box<dyn BatchSource> = match config.data.source {
         DataSource::InProcess => Box::new(InProcess::new(plan.clone(), scenes, from)),
@@ -152,7 +192,7 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
             drop(scenes);
             Box::new(ShmSource::new(
                 &config.run.job,
-                0,
+                rv.rank,
                 config.data.workers,
                 plan.clone(),
                 from,

@@ -1,0 +1,150 @@
+//! Data-parallel `scenemotion train` processes on loopback: the job's update equals one
+//! process trained on the union of the ranks' batches, and a dead peer stops the others.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use scenemotion_e2e::{free_port, generated_splits, read_safetensors, run_ok, scenemotion_bin, workspace_root};
+
+/// The tiny model without dropout (dropout masks differ between ranks), batches of
+/// `batch_scenes`, one joint and one marginal epoch.
+fn args(out: &Path, train: &str, batch_scenes: usize, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        workspace_root().join("configs/smoke.toml").display().to_string(),
+        format!("run.out={:?}", out.display().to_string()),
+        format!("data.train=[{train:?}]"),
+        format!("data.batch_scenes={batch_scenes}"),
+        "model.hidden=32".into(),
+        "model.feed_forward=64".into(),
+        "model.red_tokens=8".into(),
+        "model.motion_layers=1".into(),
+        "model.head_hidden=64".into(),
+        "model.dropout=0.0".into(),
+        "schedule.joint_epochs=1".into(),
+        "schedule.marginal_epochs=1".into(),
+        "metrics.addr=\"\"".into(),
+        "distributed.bind_host=\"127.0.0.1\"".into(),
+        "distributed.hash_every_steps=1".into(),
+        "distributed.bucket_mb=0.1".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn spawn_rank(args: &[String], rank: usize, world_size: usize, port: u16) -> Child {
+    Command::new(scenemotion_bin())
+        .args(args)
+        .env("RANK", rank.to_string())
+        .env("WORLD_SIZE", world_size.to_string())
+        .env("LOCAL_RANK", rank.to_string())
+        .env("MASTER_ADDR", "127.0.0.1")
+        .env("MASTER_PORT", port.to_string())
+        .env("SCENEMOTION_JOB_TOKEN", "e2e-token")
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("scenemotion starts")
+}
+
+fn finished(child: Child) -> Output {
+    child.wait_with_output().expect("waits")
+}
+
+fn export(checkpoint: &Path, out: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    run_ok(&["model", "export", "--checkpoint", checkpoint.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    read_safetensors(out)
+}
+
+fn latest(run: &Path) -> PathBuf {
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("step-"))
+        .collect();
+    steps.sort();
+    steps.pop().expect("a checkpoint")
+}
+
+fn check_union(world_size: usize) {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 12, 2);
+    let job = dir.path().join("job");
+    let port = free_port();
+    let job_args = args(&job, &train, 2, &[]);
+    let ranks: Vec<Child> = (0..world_size).map(|r| spawn_rank(&job_args, r, world_size, port)).collect();
+    for (rank, out) in ranks.into_iter().map(finished).enumerate() {
+        assert!(out.status.success(), "rank {rank} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+    // One process whose batches are the union of the ranks' batches (a job of one rank).
+    let single = dir.path().join("single");
+    let out = finished(spawn_rank(&args(&single, &train, 2 * world_size, &[]), 0, 1, free_port()));
+    assert!(out.status.success(), "the single process failed:\n{}", String::from_utf8_lossy(&out.stderr));
+
+    let (a, b) = (latest(&job), latest(&single));
+    assert_eq!(a.file_name(), b.file_name(), "both took the same number of steps");
+    let job_weights = export(&a, &dir.path().join("job.safetensors"));
+    let single_weights = export(&b, &dir.path().join("single.safetensors"));
+    assert_eq!(job_weights.len(), single_weights.len());
+    let mut worst = (0.0f64, String::new());
+    for (name, x) in &job_weights {
+        // Biases that shift every logit of a softmax alike have a zero gradient: attention key
+        // biases (every key's score moves by the same q.b) and the confidence head's output bias.
+        // Their gradient is rounding noise, which AdamW scales up to full steps: nothing to compare.
+        if name == "conf.fc3.bias" || name.ends_with(".key.bias") {
+            continue;
+        }
+        let y = &single_weights[name];
+        let scale = y.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let diff = x.iter().zip(y).fold(0.0f32, |m, (p, q)| m.max((p - q).abs()));
+        if f64::from(diff / scale) > worst.0 {
+            worst = (f64::from(diff / scale), name.clone());
+        }
+    }
+    assert!(worst.0 <= 1e-5, "{world_size} ranks: {} differs by {:.2e} of its scale", worst.1, worst.0);
+    eprintln!(
+        "{world_size} ranks against one process on the union: largest relative difference {:.2e} ({})",
+        worst.0, worst.1
+    );
+}
+
+#[test]
+fn two_trainers_make_the_update_of_the_union_of_their_batches() {
+    check_union(2);
+}
+
+#[test]
+fn three_trainers_make_the_update_of_the_union_of_their_batches() {
+    check_union(3);
+}
+
+#[test]
+fn a_killed_peer_stops_the_other_rank_with_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);
+    let job = dir.path().join("job");
+    let port = free_port();
+    let job_args =
+        args(&job, &train, 2, &["schedule.joint_epochs=20", "distributed.timeout_s=10", "checkpoint.every_steps=2"]);
+    let rank0 = spawn_rank(&job_args, 0, 2, port);
+    let mut rank1 = spawn_rank(&job_args, 1, 2, port);
+    // Let them train a little (rank 0 writes checkpoints), then kill rank 1.
+    let started = Instant::now();
+    while !job.join("checkpoints/step-00000004").exists() {
+        assert!(started.elapsed() < Duration::from_secs(120), "the job made no progress");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    rank1.kill().unwrap();
+    let killed = Instant::now();
+    let out = finished(rank0);
+    assert!(killed.elapsed() < Duration::from_secs(15), "rank 0 took {:?} to stop", killed.elapsed());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "rank 0 should fail");
+    assert!(stderr.contains("rank 1"), "the error names the dead rank:\n{stderr}");
+    let _ = rank1.wait();
+}
