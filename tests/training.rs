@@ -58,6 +58,8 @@ const TRAINER_METRICS: &[&str] = &[
     "scenemotion_train_scenes_per_second",
     "scenemotion_train_epoch",
     "scenemotion_train_stage",
+    "scenemotion_train_next_epoch",
+    "scenemotion_train_next_batch",
     "scenemotion_checkpoint_write_seconds_count",
     "scenemotion_checkpoint_size_bytes",
     "scenemotion_validation_loss",
@@ -81,7 +83,7 @@ fn a_short_run_on_generated_scenes_learns_and_serves_its_metrics() {
         let mut all = String::new();
         for line in stderr.lines().map_while(Result::ok) {
             if let Some(rest) = line.split("metrics on http://").nth(1) {
-                let _ = addr_tx.send(rest.trim_end_matches("/metrics").to_string());
+                let _ = addr_tx.send(rest.split("/metrics").next().unwrap_or(rest).to_string());
             }
             all.push_str(&line);
             all.push('\n');

@@ -21,6 +21,10 @@ pub struct TrainerMetrics {
     pub scenes_per_second: Gauge,
     pub epoch: IntGauge,
     pub stage: IntGauge,
+    /// The next batch the trainer needs, as epoch and batch index: where a restarted worker
+    /// resumes.
+    pub next_epoch: IntGauge,
+    pub next_batch: IntGauge,
     pub checkpoint_seconds: Histogram,
     pub checkpoint_bytes: IntGauge,
     pub validation_loss: Gauge,
@@ -90,6 +94,12 @@ impl TrainerMetrics {
             scenes_per_second: gauge(registry, "train_scenes_per_second", "Scenes trained per second, recent steps")?,
             epoch: int_gauge(registry, "train_epoch", "Epoch of the last step")?,
             stage: int_gauge(registry, "train_stage", "Stage of the last step: 0 joint, 1 marginal")?,
+            next_epoch: int_gauge(registry, "train_next_epoch", "Epoch of the next batch the trainer needs")?,
+            next_batch: int_gauge(
+                registry,
+                "train_next_batch",
+                "Index in its epoch of the next batch the trainer needs",
+            )?,
             checkpoint_seconds: histogram(registry, "checkpoint_write_seconds", "Time to write and sync a checkpoint")?,
             checkpoint_bytes: int_gauge(registry, "checkpoint_size_bytes", "Size of the last checkpoint")?,
             validation_loss: gauge(registry, "validation_loss", "Loss on the held-out split")?,

@@ -394,6 +394,10 @@ impl Trainer {
         m.learning_rate.set(r.learning_rate);
         m.epoch.set(r.position.epoch as i64);
         m.stage.set(i64::from(r.stage == Winner::Marginal));
+        if let Some(next) = self.next_position() {
+            m.next_epoch.set(next.epoch as i64);
+            m.next_batch.set(next.batch as i64);
+        }
         if r.skipped {
             m.skipped_steps.inc();
         } else {

@@ -116,7 +116,6 @@ pub struct BatchPublisher {
     publisher: Publisher<ipc::Service, [u8], ()>,
     trainer_gone: Arc<AtomicBool>,
     connected: bool,
-    delivered_once: bool,
     connect_timeout: Duration,
 }
 
@@ -155,7 +154,6 @@ impl BatchPublisher {
             publisher,
             trainer_gone,
             connected: false,
-            delivered_once: false,
             connect_timeout: stall_timeout,
         })
     }
@@ -178,9 +176,9 @@ impl BatchPublisher {
     }
 
     /// Loans `bytes` of shared memory, lets `build` write the batch in place, and sends it.
-    /// Blocks while the trainer's queue is full; returns how long the send waited. Until the
-    /// first batch is delivered, a send that reached nobody (the connection was not yet
-    /// complete) is built and sent again.
+    /// Blocks while the trainer's queue is full; returns how long the send waited. A send
+    /// that reached nobody (a connection not yet complete) is built and sent again, up to the
+    /// stall timeout.
     pub fn publish<E>(
         &mut self,
         bytes: usize,
@@ -198,15 +196,20 @@ impl BatchPublisher {
             }
             let sending = Instant::now();
             match sample.send() {
-                Ok(n) if n > 0 => {
-                    self.delivered_once = true;
-                    return Ok(Ok(sending.elapsed()));
-                }
-                Ok(_) if !self.delivered_once && started.elapsed() < self.connect_timeout => {
+                Ok(n) if n > 0 => return Ok(Ok(sending.elapsed())),
+                // Reached nobody: the connection is being (re)established, for instance while the
+                // trainer's subscriber takes in a restarted worker. Build and send it again; a
+                // copy that arrives twice is dropped by the trainer as stale.
+                Ok(_) if started.elapsed() < self.connect_timeout => {
                     std::thread::sleep(Duration::from_millis(5));
                     self.publisher.update_connections().map_err(|e| TransportError::ipc("connect", e))?;
                 }
-                Ok(_) => return Err(TransportError::TrainerGone("the trainer's subscriber disconnected".into())),
+                Ok(_) => {
+                    return Err(TransportError::TrainerGone(format!(
+                        "no batch reached the trainer's subscriber for {} s",
+                        self.connect_timeout.as_secs()
+                    )));
+                }
                 Err(e) if self.trainer_gone.load(Ordering::Relaxed) => {
                     return Err(TransportError::TrainerGone(format!(
                         "it took no batch within the stall timeout ({e:?})"

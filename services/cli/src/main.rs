@@ -34,6 +34,8 @@ enum Command {
     Worker(commands::worker::Args),
     /// Train one trainer rank from a run config (TOML) with `key=value` overrides.
     Train(commands::train::Args),
+    /// Start and supervise a data-parallel job on this machine: trainers and their workers.
+    Launch(commands::launch::Args),
     /// The whole pipeline in one process on the CPU: generated data, training, validation, a report.
     Smoke(commands::smoke::Args),
     /// The SceneMotion model: parameter summary, safetensors export.
@@ -62,6 +64,7 @@ fn main() -> ExitCode {
         Command::Worker(args) => commands::worker::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Smoke(args) => commands::smoke::run(args),
+        Command::Launch(args) => commands::launch::run(args),
         Command::Model(command) => commands::model::run(command),
         Command::Bench(bench) => commands::bench::run(bench),
     };

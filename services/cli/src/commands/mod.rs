@@ -2,6 +2,7 @@ pub mod bench;
 pub mod data;
 pub mod index;
 pub mod inspect;
+pub mod launch;
 pub mod model;
 pub mod model_bench;
 pub mod preprocess;

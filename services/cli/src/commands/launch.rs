@@ -1,0 +1,360 @@
+//! `scenemotion launch`: a whole data-parallel job on this machine. Starts R trainer ranks
+//! and W preprocessing workers per rank (each publishing to its rank's iceoryx2 service),
+//! merges their logs with a prefix, writes Prometheus file-based service discovery for them,
+//! and supervises: a dead worker is restarted at its trainer's position; a dead trainer stops
+//! the job, which restarts from the last checkpoint (a bounded number of times); Ctrl-C stops
+//! everything cleanly.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use scenemotion_training::{TrainConfig, checkpoint};
+use scenemotion_transport::Position;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The run config (TOML), as for `scenemotion train`.
+    #[arg(long)]
+    config: PathBuf,
+    /// Trainer ranks (one per GPU, or CPU trainers).
+    #[arg(long, default_value_t = 1)]
+    trainers: usize,
+    /// Preprocessing workers per trainer (0: each trainer builds its batches in process).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Times the job restarts from its last checkpoint after a trainer dies.
+    #[arg(long, default_value_t = 3)]
+    max_restarts: usize,
+    /// Times one worker is restarted before the job gives up.
+    #[arg(long, default_value_t = 10)]
+    max_worker_restarts: usize,
+    /// First metrics port: trainer r serves on BASE + r, worker w of trainer r on
+    /// BASE + trainers + r * workers + w.
+    #[arg(long, default_value_t = 9100)]
+    metrics_base_port: u16,
+    /// CPU threads per trainer (RAYON_NUM_THREADS); by default the cores shared out.
+    #[arg(long)]
+    threads_per_trainer: Option<usize>,
+    /// Overrides of the config, as for `scenemotion train`.
+    overrides: Vec<String>,
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_interrupt(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    Trainer(usize),
+    Worker(usize, usize),
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Role::Trainer(r) => write!(f, "trainer {r}"),
+            Role::Worker(r, w) => write!(f, "worker {r}.{w}"),
+        }
+    }
+}
+
+struct Process {
+    role: Role,
+    child: Child,
+    restarts: usize,
+    done: bool,
+}
+
+struct Job {
+    args: Args,
+    config_path: PathBuf,
+    config: TrainConfig,
+    token: String,
+    master_port: u16,
+    threads: usize,
+}
+
+fn random_token() -> anyhow::Result<String> {
+    let mut bytes = [0u8; 16];
+    std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut bytes)?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// Forwards a child's output line by line with a prefix.
+fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdout: bool) {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines().map_while(Result::ok) {
+            if to_stdout {
+                println!("[{prefix}] {line}");
+            } else {
+                eprintln!("[{prefix}] {line}");
+            }
+        }
+    });
+}
+
+fn signal(child: &Child, sig: libc::c_int) {
+    // SAFETY: kill(2) on a pid this process spawned and has not reaped yet.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+impl Job {
+    fn metrics_port(&self, role: Role) -> u16 {
+        let base = self.args.metrics_base_port;
+        match role {
+            Role::Trainer(r) => base + r as u16,
+            Role::Worker(r, w) => base + (self.args.trainers + r * self.args.workers + w) as u16,
+        }
+    }
+
+    fn spawn(&self, role: Role, from: Position) -> anyhow::Result<Child> {
+        let exe = std::env::current_exe().context("finding the scenemotion binary")?;
+        let mut cmd = Command::new(exe);
+        let c = &self.config;
+        match role {
+            Role::Trainer(rank) => {
+                cmd.arg("train").arg("--config").arg(&self.config_path).args(["--resume", "auto"]);
+                cmd.args(&self.args.overrides);
+                if self.args.workers > 0 {
+                    cmd.arg("data.source=\"workers\"").arg(format!("data.workers={}", self.args.workers));
+                }
+                // Each trainer adds its local rank to the port it is given.
+                cmd.arg(format!("metrics.addr=\"127.0.0.1:{}\"", self.args.metrics_base_port));
+                cmd.env("RANK", rank.to_string())
+                    .env("WORLD_SIZE", self.args.trainers.to_string())
+                    .env("LOCAL_RANK", rank.to_string())
+                    .env("MASTER_ADDR", "127.0.0.1")
+                    .env("MASTER_PORT", self.master_port.to_string())
+                    .env("SCENEMOTION_JOB_TOKEN", &self.token)
+                    .env("RAYON_NUM_THREADS", self.threads.to_string());
+            }
+            Role::Worker(rank, w) => {
+                cmd.arg("worker");
+                match &c.data.train_cache {
+                    Some(cache) => cmd.arg("--cache").arg(cache),
+                    None => cmd.arg("--data").args(&c.data.train),
+                };
+                cmd.args(["--job", &c.run.job])
+                    .args(["--rank", &rank.to_string(), "--world-size", &self.args.trainers.to_string()])
+                    .args(["--worker", &w.to_string(), "--workers", &self.args.workers.to_string()])
+                    .args(["--seed", &c.run.seed.to_string(), "--epochs", &c.epochs().to_string()])
+                    .args(["--batch-scenes", &c.data.batch_scenes.to_string(), "--sampling", &c.data.sampling])
+                    .args(["--from", &from.to_string()])
+                    .args(["--stall-timeout-s", &c.data.stall_timeout_s.to_string()])
+                    .args(["--metrics-addr", &format!("127.0.0.1:{}", self.metrics_port(role))]);
+                if !c.data.augment {
+                    cmd.arg("--no-augment");
+                }
+                if c.data.skip_corrupt {
+                    cmd.arg("--skip-corrupt");
+                }
+                cmd.env("RAYON_NUM_THREADS", "1");
+            }
+        }
+        let mut child =
+            cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().with_context(|| format!("starting {role}"))?;
+        forward(role.to_string(), child.stdout.take().expect("piped"), true);
+        forward(role.to_string(), child.stderr.take().expect("piped"), false);
+        tracing::info!(pid = child.id(), from = %from, "started {role}");
+        Ok(child)
+    }
+
+    /// Where the run stands on disk: the next batch of the newest checkpoint.
+    fn checkpoint_position(&self) -> anyhow::Result<Position> {
+        let root = Path::new(&self.config.run.out).join("checkpoints");
+        Ok(checkpoint::latest(&root)?.and_then(|c| c.state.next.and_then(|n| n.parse().ok())).unwrap_or_default())
+    }
+
+    /// The next batch trainer `rank` needs, read from its metrics; the checkpoint's position
+    /// when it cannot be read (older batches a worker sends again are dropped by the trainer).
+    fn trainer_position(&self, rank: usize) -> Position {
+        let read = || -> Option<Position> {
+            let body = http_get(&format!("127.0.0.1:{}", self.metrics_port(Role::Trainer(rank))), "/metrics")?;
+            let value = |name: &str| -> Option<u64> {
+                body.lines()
+                    .find(|l| l.starts_with(name) && l[name.len()..].starts_with('{'))?
+                    .rsplit(' ')
+                    .next()?
+                    .parse::<f64>()
+                    .ok()
+                    .map(|v| v as u64)
+            };
+            Some(Position {
+                epoch: value("scenemotion_train_next_epoch")?,
+                batch: value("scenemotion_train_next_batch")?,
+            })
+        };
+        read().or_else(|| self.checkpoint_position().ok()).unwrap_or_default()
+    }
+
+    /// Prometheus file-based service discovery for every process of the job.
+    fn write_targets(&self) -> anyhow::Result<PathBuf> {
+        let dir = Path::new(&self.config.run.out).join("prometheus");
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut groups = Vec::new();
+        for r in 0..self.args.trainers {
+            groups.push(serde_json::json!({
+                "targets": [format!("127.0.0.1:{}", self.metrics_port(Role::Trainer(r)))],
+                "labels": {"role": "trainer"},
+            }));
+            for w in 0..self.args.workers {
+                groups.push(serde_json::json!({
+                    "targets": [format!("127.0.0.1:{}", self.metrics_port(Role::Worker(r, w)))],
+                    "labels": {"role": "worker"},
+                }));
+            }
+        }
+        let path = dir.join("targets.json");
+        let partial = dir.join(".targets.json.partial");
+        std::fs::write(&partial, serde_json::to_string_pretty(&groups)?)?;
+        std::fs::rename(&partial, &path)?;
+        Ok(path)
+    }
+
+    fn start_all(&mut self) -> anyhow::Result<Vec<Process>> {
+        self.master_port = free_port()?;
+        let from = self.checkpoint_position()?;
+        let mut procs = Vec::new();
+        for r in 0..self.args.trainers {
+            procs.push(Process {
+                role: Role::Trainer(r),
+                child: self.spawn(Role::Trainer(r), from)?,
+                restarts: 0,
+                done: false,
+            });
+            for w in 0..self.args.workers {
+                let role = Role::Worker(r, w);
+                procs.push(Process { role, child: self.spawn(role, from)?, restarts: 0, done: false });
+            }
+        }
+        Ok(procs)
+    }
+}
+
+/// Asks every process to stop (SIGTERM), then kills what is left after `grace`.
+fn stop_all(procs: &mut [Process], grace: Duration) {
+    for p in procs.iter_mut().filter(|p| !p.done) {
+        signal(&p.child, libc::SIGTERM);
+    }
+    let deadline = Instant::now() + grace;
+    for p in procs.iter_mut().filter(|p| !p.done) {
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = p.child.try_wait() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = p.child.kill();
+        let _ = p.child.wait();
+        p.done = true;
+    }
+}
+
+fn http_get(addr: &str, path: &str) -> Option<String> {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect_timeout(&addr.parse().ok()?, Duration::from_secs(2)).ok()?;
+    stream.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes()).ok()?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response).ok()?;
+    response.split_once("\r\n\r\n").map(|(_, body)| body.to_string())
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.trainers > 0, "--trainers must be at least 1");
+    let text = std::fs::read_to_string(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
+    let config = TrainConfig::parse(&text, &args.overrides)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = args.threads_per_trainer.unwrap_or((cores / args.trainers).max(1));
+    let mut job =
+        Job { config_path: args.config.clone(), config, token: random_token()?, master_port: 0, threads, args };
+    // SAFETY: installs a handler that only stores to an atomic.
+    unsafe {
+        libc::signal(libc::SIGINT, on_interrupt as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_interrupt as *const () as libc::sighandler_t);
+    }
+    let targets = job.write_targets()?;
+    tracing::info!(
+        trainers = job.args.trainers,
+        workers_per_trainer = job.args.workers,
+        threads_per_trainer = threads,
+        "launching job {}; Prometheus targets in {}",
+        job.config.run.job,
+        targets.display()
+    );
+    let mut restarts = 0;
+    let mut procs = job.start_all()?;
+    loop {
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            tracing::warn!("interrupted: stopping every process");
+            stop_all(&mut procs, Duration::from_secs(10));
+            bail!("interrupted");
+        }
+        let mut trainer_failed = None;
+        for i in 0..procs.len() {
+            let p = &mut procs[i];
+            if p.done {
+                continue;
+            }
+            let Some(status) = p.child.try_wait()? else { continue };
+            match p.role {
+                _ if status.success() => {
+                    p.done = true;
+                    tracing::info!("{} finished", p.role);
+                }
+                Role::Trainer(r) => {
+                    p.done = true;
+                    trainer_failed = Some((r, status));
+                }
+                Role::Worker(r, w) => {
+                    if p.restarts >= job.args.max_worker_restarts {
+                        stop_all(&mut procs, Duration::from_secs(10));
+                        bail!("worker {r}.{w} failed {} times ({status})", job.args.max_worker_restarts + 1);
+                    }
+                    let from = job.trainer_position(r);
+                    tracing::warn!("worker {r}.{w} died ({status}): restarting it at its trainer's position {from}");
+                    let restarts = p.restarts + 1;
+                    procs[i] = Process {
+                        role: Role::Worker(r, w),
+                        child: job.spawn(Role::Worker(r, w), from)?,
+                        restarts,
+                        done: false,
+                    };
+                }
+            }
+        }
+        if let Some((rank, status)) = trainer_failed {
+            stop_all(&mut procs, Duration::from_secs(10));
+            if restarts >= job.args.max_restarts {
+                bail!("trainer {rank} failed ({status}) and the job was restarted {restarts} times already");
+            }
+            restarts += 1;
+            tracing::warn!(
+                "trainer {rank} died ({status}): restarting the job from its last checkpoint (restart {restarts} of {})",
+                job.args.max_restarts
+            );
+            procs = job.start_all()?;
+            continue;
+        }
+        let trainers_done = procs.iter().filter(|p| matches!(p.role, Role::Trainer(_))).all(|p| p.done);
+        if trainers_done {
+            // Workers finish with their last batch; stop any that still wait.
+            stop_all(&mut procs, Duration::from_secs(10));
+            tracing::info!("job {} complete", job.config.run.job);
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

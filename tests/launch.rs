@@ -1,0 +1,248 @@
+//! `scenemotion launch` supervising a job on this machine: a dead worker is restarted where
+//! its trainer needs it, a dead trainer restarts the job from its checkpoint, Ctrl-C stops
+//! everything, and a real Prometheus server scrapes both trainers through the launcher's
+//! service discovery.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use scenemotion_e2e::{free_port, generated_splits, http_get, scenemotion_bin, workspace_root};
+
+static JOBS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+struct Launch {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    log: Vec<String>,
+}
+
+fn launch(out: &Path, train: &str, trainers: usize, workers: usize, extra: &[&str]) -> Launch {
+    let mut args: Vec<String> = vec![
+        "launch".into(),
+        "--config".into(),
+        workspace_root().join("configs/smoke.toml").display().to_string(),
+        "--trainers".into(),
+        trainers.to_string(),
+        "--workers".into(),
+        workers.to_string(),
+        "--metrics-base-port".into(),
+        free_port().to_string(),
+        "--threads-per-trainer".into(),
+        "1".into(),
+        format!("run.out={:?}", out.display().to_string()),
+        // A job name of its own: iceoryx2 services are named after the job.
+        format!(
+            "run.job=\"launch-e2e-{}-{}\"",
+            std::process::id(),
+            JOBS.fetch_add(1, std::sync::atomic::Ordering::SeqCst)
+        ),
+        format!("data.train=[{train:?}]"),
+        "data.batch_scenes=2".into(),
+        "model.hidden=32".into(),
+        "model.feed_forward=64".into(),
+        "model.red_tokens=8".into(),
+        "model.motion_layers=1".into(),
+        "model.head_hidden=64".into(),
+        "checkpoint.every_steps=2".into(),
+        "checkpoint.keep_last=2".into(),
+        "distributed.bind_host=\"127.0.0.1\"".into(),
+        "distributed.timeout_s=10".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let mut child = Command::new(scenemotion_bin())
+        .args(&args)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("launch starts");
+    let (tx, lines) = mpsc::channel();
+    let stderr = child.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    Launch { child, lines, log: Vec::new() }
+}
+
+impl Launch {
+    /// Reads log lines until one contains `needle`; returns it.
+    fn wait_for(&mut self, needle: &str, within: Duration) -> String {
+        let deadline = Instant::now() + within;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.log.push(line.clone());
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(_) => panic!("no `{needle}` in the launcher's log:\n{}", self.log.join("\n")),
+            }
+        }
+    }
+
+    fn pid_of(&mut self, role: &str) -> i32 {
+        let line = self.wait_for(&format!("started {role} pid="), Duration::from_secs(60));
+        line.split("pid=").nth(1).and_then(|s| s.split_whitespace().next()).unwrap().parse().unwrap()
+    }
+
+    /// Waits for the launcher to exit; returns success and the whole log.
+    fn finish(mut self, within: Duration) -> (bool, String) {
+        let deadline = Instant::now() + within;
+        loop {
+            while let Ok(line) = self.lines.try_recv() {
+                self.log.push(line);
+            }
+            if let Some(status) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(200));
+                while let Ok(line) = self.lines.try_recv() {
+                    self.log.push(line);
+                }
+                return (status.success(), self.log.join("\n"));
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("the launcher did not finish:\n{}", self.log.join("\n"));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+fn kill(pid: i32, signal: &str) {
+    let status = Command::new("kill").args([signal, &pid.to_string()]).status().unwrap();
+    assert!(status.success(), "kill {signal} {pid}");
+}
+
+fn alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.contains(") Z "))
+}
+
+fn wait_for_file(path: &Path, within: Duration) {
+    let deadline = Instant::now() + within;
+    while !path.exists() {
+        assert!(Instant::now() < deadline, "{} did not appear", path.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_dead_worker_is_restarted_where_its_trainer_needs_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);
+    let out = dir.path().join("run");
+    let mut job = launch(&out, &train, 1, 2, &["schedule.joint_epochs=3", "schedule.marginal_epochs=1"]);
+    let worker = job.pid_of("worker 0.1");
+    wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
+    kill(worker, "-KILL");
+    // 4 epochs of 12 batches; the trainer errs on any lost or repeated batch.
+    let (ok, log) = job.finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    assert!(log.contains("worker 0.1 died") && log.contains("restarting it at its trainer's position"), "{log}");
+    assert!(log.contains("trainer 0 finished"), "{log}");
+    assert!(out.join("checkpoints/step-00000048/model.bpk").is_file(), "all 48 steps: {log}");
+}
+
+#[test]
+fn a_dead_trainer_restarts_the_job_from_its_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let out = dir.path().join("run");
+    let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=3", "schedule.marginal_epochs=1"]);
+    let trainer = job.pid_of("trainer 1");
+    wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
+    kill(trainer, "-KILL");
+    let (ok, log) = job.finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    assert!(log.contains("trainer 1 died") && log.contains("restarting the job from its last checkpoint"), "{log}");
+    assert!(log.contains("resuming from"), "{log}");
+    // 16 scenes over 2 ranks in batches of 2: 4 steps an epoch, 16 in all.
+    assert!(out.join("checkpoints/step-00000016/model.bpk").is_file(), "{log}");
+}
+
+#[test]
+fn ctrl_c_stops_the_launcher_and_every_process_it_started() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let out = dir.path().join("run");
+    let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=200"]);
+    let pids: Vec<i32> = ["trainer 0", "worker 0.0", "trainer 1", "worker 1.0"].iter().map(|r| job.pid_of(r)).collect();
+    wait_for_file(&out.join("checkpoints/step-00000002"), Duration::from_secs(120));
+    kill(job.child.id() as i32, "-INT");
+    let started = Instant::now();
+    let (ok, log) = job.finish(Duration::from_secs(30));
+    assert!(!ok, "an interrupted job does not report success");
+    assert!(started.elapsed() < Duration::from_secs(20), "{log}");
+    for pid in pids {
+        assert!(!alive(pid), "process {pid} outlived the launcher");
+    }
+}
+
+#[test]
+fn prometheus_scrapes_both_trainers_of_a_launched_job() {
+    let Ok(prometheus) = which("prometheus") else {
+        eprintln!(
+            "prometheus_scrapes_both_trainers_of_a_launched_job: skipped, no `prometheus` on PATH (.ci/run installs Debian's package)"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let out = dir.path().join("run");
+    let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=200"]);
+    job.wait_for("launching job", Duration::from_secs(30));
+    let targets = out.join("prometheus/targets.json");
+    let config = dir.path().join("prometheus.yml");
+    std::fs::write(
+        &config,
+        format!(
+            "global:\n  scrape_interval: 1s\nscrape_configs:\n  - job_name: scenemotion\n    honor_labels: true\n    file_sd_configs:\n      - files: [{:?}]\n        refresh_interval: 1s\n",
+            targets.display().to_string()
+        ),
+    )
+    .unwrap();
+    let port = free_port();
+    let mut server = Command::new(prometheus)
+        .arg(format!("--config.file={}", config.display()))
+        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
+        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("prometheus starts");
+    let addr = format!("127.0.0.1:{port}");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let ranks = loop {
+        let body = http_get(&addr, "/api/v1/query?query=scenemotion_train_loss").map(|(_, b)| b).unwrap_or_default();
+        let ranks: Vec<String> = serde_json::from_str::<serde_json::Value>(&body)
+            .ok()
+            .and_then(|v| v["data"]["result"].as_array().cloned())
+            .unwrap_or_default()
+            .iter()
+            .filter_map(|r| r["metric"]["rank"].as_str().map(str::to_string))
+            .collect();
+        if ranks.len() >= 2 || Instant::now() > deadline {
+            break ranks;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    let _ = server.kill();
+    let _ = server.wait();
+    kill(job.child.id() as i32, "-INT");
+    let _ = job.finish(Duration::from_secs(30));
+    let mut ranks = ranks;
+    ranks.sort();
+    assert_eq!(ranks, vec!["0", "1"], "Prometheus should hold the loss series of both ranks");
+}
+
+fn which(program: &str) -> Result<std::path::PathBuf, ()> {
+    std::env::var_os("PATH")
+        .and_then(|paths| std::env::split_paths(&paths).map(|d| d.join(program)).find(|p| p.is_file()))
+        .ok_or(())
+}
