@@ -127,8 +127,8 @@ pub struct MetricsConfig {
 pub struct BackendConfig {
     /// `cpu` (burn's flex backend) or `wgpu`.
     pub name: String,
-    /// GPU index for `wgpu`.
-    pub device_index: usize,
+    /// GPU index for `wgpu`; by default the local rank (one GPU per trainer of a machine).
+    pub device_index: Option<usize>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -222,7 +222,7 @@ impl Default for MetricsConfig {
 
 impl Default for BackendConfig {
     fn default() -> Self {
-        BackendConfig { name: "cpu".into(), device_index: 0 }
+        BackendConfig { name: "cpu".into(), device_index: None }
     }
 }
 

@@ -9,6 +9,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -67,8 +68,24 @@ impl std::fmt::Display for Role {
 struct Process {
     role: Role,
     child: Child,
+    /// The threads copying its output; joined once it exits, so no last line is lost.
+    output: Vec<JoinHandle<()>>,
     restarts: usize,
     done: bool,
+}
+
+impl Process {
+    fn new(role: Role, (child, output): (Child, Vec<JoinHandle<()>>), restarts: usize) -> Self {
+        Process { role, child, output, restarts, done: false }
+    }
+
+    /// Marks it done once it has exited, after its last output line.
+    fn finished(&mut self) {
+        self.done = true;
+        for t in self.output.drain(..) {
+            let _ = t.join();
+        }
+    }
 }
 
 struct Job {
@@ -90,8 +107,8 @@ fn free_port() -> anyhow::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
-/// Forwards a child's output line by line with a prefix.
-fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdout: bool) {
+/// Forwards a child's output line by line with a prefix, until the child closes it.
+fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdout: bool) -> JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines().map_while(Result::ok) {
             if to_stdout {
@@ -100,7 +117,7 @@ fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdou
                 eprintln!("[{prefix}] {line}");
             }
         }
-    });
+    })
 }
 
 fn signal(child: &Child, sig: libc::c_int) {
@@ -119,7 +136,7 @@ impl Job {
         }
     }
 
-    fn spawn(&self, role: Role, from: Position) -> anyhow::Result<Child> {
+    fn spawn(&self, role: Role, from: Position) -> anyhow::Result<(Child, Vec<JoinHandle<()>>)> {
         let exe = std::env::current_exe().context("finding the scenemotion binary")?;
         let mut cmd = Command::new(exe);
         let c = &self.config;
@@ -141,34 +158,26 @@ impl Job {
                     .env("RAYON_NUM_THREADS", self.threads.to_string());
             }
             Role::Worker(rank, w) => {
-                cmd.arg("worker");
-                match &c.data.train_cache {
-                    Some(cache) => cmd.arg("--cache").arg(cache),
-                    None => cmd.arg("--data").args(&c.data.train),
-                };
-                cmd.args(["--job", &c.run.job])
-                    .args(["--rank", &rank.to_string(), "--world-size", &self.args.trainers.to_string()])
-                    .args(["--worker", &w.to_string(), "--workers", &self.args.workers.to_string()])
-                    .args(["--seed", &c.run.seed.to_string(), "--epochs", &c.epochs().to_string()])
-                    .args(["--batch-scenes", &c.data.batch_scenes.to_string(), "--sampling", &c.data.sampling])
+                // The worker reads the data and the plan from the same config and overrides.
+                cmd.arg("worker").arg("--config").arg(&self.config_path);
+                cmd.args(["--worker", &w.to_string(), "--workers", &self.args.workers.to_string()])
                     .args(["--from", &from.to_string()])
                     .args(["--stall-timeout-s", &c.data.stall_timeout_s.to_string()])
-                    .args(["--metrics-addr", &format!("127.0.0.1:{}", self.metrics_port(role))]);
-                if !c.data.augment {
-                    cmd.arg("--no-augment");
-                }
-                if c.data.skip_corrupt {
-                    cmd.arg("--skip-corrupt");
-                }
-                cmd.env("RAYON_NUM_THREADS", "1");
+                    .args(["--metrics-addr", &format!("127.0.0.1:{}", self.metrics_port(role))])
+                    .args(&self.args.overrides);
+                cmd.env("RANK", rank.to_string())
+                    .env("WORLD_SIZE", self.args.trainers.to_string())
+                    .env("RAYON_NUM_THREADS", "1");
             }
         }
         let mut child =
             cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().with_context(|| format!("starting {role}"))?;
-        forward(role.to_string(), child.stdout.take().expect("piped"), true);
-        forward(role.to_string(), child.stderr.take().expect("piped"), false);
+        let output = vec![
+            forward(role.to_string(), child.stdout.take().expect("piped"), true),
+            forward(role.to_string(), child.stderr.take().expect("piped"), false),
+        ];
         tracing::info!(pid = child.id(), from = %from, "started {role}");
-        Ok(child)
+        Ok((child, output))
     }
 
     /// Where the run stands on disk: the next batch of the newest checkpoint.
@@ -228,15 +237,10 @@ impl Job {
         let from = self.checkpoint_position()?;
         let mut procs = Vec::new();
         for r in 0..self.args.trainers {
-            procs.push(Process {
-                role: Role::Trainer(r),
-                child: self.spawn(Role::Trainer(r), from)?,
-                restarts: 0,
-                done: false,
-            });
+            procs.push(Process::new(Role::Trainer(r), self.spawn(Role::Trainer(r), from)?, 0));
             for w in 0..self.args.workers {
                 let role = Role::Worker(r, w);
-                procs.push(Process { role, child: self.spawn(role, from)?, restarts: 0, done: false });
+                procs.push(Process::new(role, self.spawn(role, from)?, 0));
             }
         }
         Ok(procs)
@@ -258,7 +262,7 @@ fn stop_all(procs: &mut [Process], grace: Duration) {
         }
         let _ = p.child.kill();
         let _ = p.child.wait();
-        p.done = true;
+        p.finished();
     }
 }
 
@@ -311,11 +315,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let Some(status) = p.child.try_wait()? else { continue };
             match p.role {
                 _ if status.success() => {
-                    p.done = true;
+                    p.finished();
                     tracing::info!("{} finished", p.role);
                 }
                 Role::Trainer(r) => {
-                    p.done = true;
+                    p.finished();
                     trainer_failed = Some((r, status));
                 }
                 Role::Worker(r, w) => {
@@ -325,13 +329,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     }
                     let from = job.trainer_position(r);
                     tracing::warn!("worker {r}.{w} died ({status}): restarting it at its trainer's position {from}");
+                    p.finished();
                     let restarts = p.restarts + 1;
-                    procs[i] = Process {
-                        role: Role::Worker(r, w),
-                        child: job.spawn(Role::Worker(r, w), from)?,
-                        restarts,
-                        done: false,
-                    };
+                    procs[i] = Process::new(Role::Worker(r, w), job.spawn(Role::Worker(r, w), from)?, restarts);
                 }
             }
         }

@@ -1,3 +1,4 @@
+pub mod allreduce_bench;
 pub mod bench;
 pub mod data;
 pub mod index;

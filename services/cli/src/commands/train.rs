@@ -97,7 +97,7 @@ fn find_checkpoint(config: &TrainConfig, resume: &str) -> anyhow::Result<Option<
     }
 }
 
-fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + Send>> {
+pub fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + Send>> {
     if let Some(dir) = &config.data.train_cache {
         let cache = SampleCache::open(Path::new(dir))?;
         if cache.ranking != Ranking::Training {
@@ -164,7 +164,8 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         config = TrainConfig::parse(&c.config_text()?, overrides)?;
     }
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
-    let device = crate::backend::device_for(&config.backend.name, config.backend.device_index + rv.local_rank)?;
+    let device =
+        crate::backend::device_for(&config.backend.name, config.backend.device_index.unwrap_or(rv.local_rank))?;
     let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", rv.rank.to_string())])?;
     let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;
     let metrics_addr = match config.metrics.addr.as_str() {

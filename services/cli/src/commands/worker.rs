@@ -1,7 +1,11 @@
 use std::time::{Duration, Instant};
 
+use std::path::{Path, PathBuf};
+
 use anyhow::Context;
+use scenemotion_collective::Rendezvous;
 use scenemotion_telemetry::worker::WorkerMetrics;
+use scenemotion_training::{TrainConfig, checkpoint};
 use scenemotion_transport::Position;
 use scenemotion_transport::shm::BatchPublisher;
 
@@ -9,11 +13,19 @@ use super::data::{DataArgs, PlanArgs};
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// Take the data, the plan and the job name from the trainer's run config (TOML) and its
+    /// overrides, so worker and trainer cannot disagree; the rank comes from the rendezvous
+    /// variables (RANK, SLURM_PROCID, JOB_COMPLETION_INDEX) or --rank.
+    #[arg(long, conflicts_with_all = ["data", "cache"])]
+    config: Option<PathBuf>,
+    /// Overrides of the run config (`section.key=value`), with --config.
+    #[arg(requires = "config")]
+    overrides: Vec<String>,
     #[command(flatten)]
     data: DataArgs,
     #[command(flatten)]
     plan: PlanArgs,
-    /// Name of the job: trainers and workers of one job share it.
+    /// Name of the job: trainers and workers of one job share it (with --config: run.job).
     #[arg(long, default_value = "default")]
     job: String,
     /// This worker's number among its trainer's workers.
@@ -21,9 +33,10 @@ pub struct Args {
     worker: usize,
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Resume at this position (EPOCH:BATCH): the next batch the trainer needs.
+    /// Resume at this position (EPOCH:BATCH): the next batch the trainer needs; with
+    /// --config, `auto` is the next batch of the run's newest checkpoint (0:0 without one).
     #[arg(long, default_value = "0:0")]
-    from: Position,
+    from: String,
     /// Serve Prometheus metrics on this address (for example 127.0.0.1:9101).
     #[arg(long)]
     metrics_addr: Option<String>,
@@ -34,11 +47,33 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.worker < args.workers, "--worker must be below --workers");
-    let mut source = args.data.open()?;
-    let plan = args.plan.plan(source.len())?;
+    let (mut source, plan, job, from) = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            let config = TrainConfig::parse(&text, &args.overrides)?;
+            let rv = Rendezvous::from_env()?;
+            let (rank, world_size) = rv.map_or((args.plan.rank, args.plan.world_size), |r| (r.rank, r.world_size));
+            let source = super::train::open_train(&config)?;
+            let plan = super::train::plan(&config, source.len(), rank, world_size)?;
+            let from = match args.from.as_str() {
+                "auto" => checkpoint::latest(&Path::new(&config.run.out).join("checkpoints"))?
+                    .and_then(|c| c.state.next.and_then(|n| n.parse().ok()))
+                    .unwrap_or_default(),
+                p => p.parse().map_err(anyhow::Error::msg)?,
+            };
+            (source, plan, config.run.job, from)
+        }
+        None => {
+            let source = args.data.open()?;
+            let plan = args.plan.plan(source.len())?;
+            let from: Position = args.from.parse().map_err(anyhow::Error::msg)?;
+            (source, plan, args.job.clone(), from)
+        }
+    };
+    let rank = plan.share.rank;
     let registry = scenemotion_telemetry::registry(&[
-        ("job", args.job.clone()),
-        ("rank", args.plan.rank.to_string()),
+        ("job", job.clone()),
+        ("rank", rank.to_string()),
         ("worker", args.worker.to_string()),
     ])?;
     let metrics = WorkerMetrics::register(&registry)?;
@@ -46,21 +81,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (bound, _) = scenemotion_telemetry::serve(registry.clone(), addr)?;
         tracing::info!("metrics on http://{bound}/metrics");
     }
-    let mut publisher = BatchPublisher::new(
-        &args.job,
-        args.plan.rank,
-        args.worker,
-        plan.max_batch_bytes(),
-        Duration::from_secs(args.stall_timeout_s),
-    )
-    .context("opening the trainer's batch service")?;
-    let positions = plan.worker_positions(args.worker, args.workers, args.from);
+    let mut publisher =
+        BatchPublisher::new(&job, rank, args.worker, plan.max_batch_bytes(), Duration::from_secs(args.stall_timeout_s))
+            .context("opening the trainer's batch service")?;
+    let positions = plan.worker_positions(args.worker, args.workers, from);
     tracing::info!(
-        job = args.job,
-        rank = args.plan.rank,
+        job = job,
+        rank = rank,
         worker = args.worker,
         batches = positions.len(),
-        from = %args.from,
+        from = %from,
         "worker starts"
     );
     let mut order: Option<(u64, Vec<usize>)> = None;

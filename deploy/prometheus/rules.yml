@@ -1,0 +1,45 @@
+groups:
+  - name: scenemotion-recording
+    rules:
+      - record: scenemotion:train_scenes_per_second:sum
+        expr: sum by (job) (rate(scenemotion_train_scenes_total[2m]))
+      - record: scenemotion:train_step_seconds:p50_5m
+        expr: histogram_quantile(0.5, sum by (job, rank, le) (rate(scenemotion_train_step_seconds_bucket[5m])))
+      - record: scenemotion:allreduce_seconds:p50_5m
+        expr: histogram_quantile(0.5, sum by (job, rank, le) (rate(scenemotion_allreduce_seconds_bucket[5m])))
+      - record: scenemotion:data_wait_share:5m
+        expr: rate(scenemotion_train_data_wait_seconds_sum[5m]) / rate(scenemotion_train_step_seconds_sum[5m])
+      - record: scenemotion:worker_batches_per_second:sum
+        expr: sum by (job, rank) (rate(scenemotion_worker_batches_published_total[2m]))
+
+  - name: scenemotion-alerts
+    rules:
+      - alert: ScenemotionTrainerDown
+        expr: up{role="trainer"} == 0
+        for: 2m
+        labels: {severity: critical}
+        annotations:
+          summary: "Trainer {{ $labels.instance }} is not answering its metrics endpoint"
+      - alert: ScenemotionDataStarvation
+        expr: scenemotion:data_wait_share:5m > 0.3
+        for: 10m
+        labels: {severity: warning}
+        annotations:
+          summary: "Rank {{ $labels.rank }} of {{ $labels.job }} waits for data {{ $value | humanizePercentage }} of its step time: add workers"
+      - alert: ScenemotionNonFiniteLoss
+        expr: increase(scenemotion_train_skipped_steps_total[10m]) > 0
+        labels: {severity: warning}
+        annotations:
+          summary: "Rank {{ $labels.rank }} of {{ $labels.job }} skipped steps for a NaN or infinite loss or gradient"
+      - alert: ScenemotionStepTimeRegression
+        expr: scenemotion:train_step_seconds:p50_5m > 1.5 * (scenemotion:train_step_seconds:p50_5m offset 1h)
+        for: 15m
+        labels: {severity: warning}
+        annotations:
+          summary: "Median step time of rank {{ $labels.rank }} is 1.5 times what it was an hour ago"
+      - alert: ScenemotionAllReduceSlow
+        expr: scenemotion:allreduce_seconds:p50_5m > 0.5 * scenemotion:train_step_seconds:p50_5m
+        for: 15m
+        labels: {severity: warning}
+        annotations:
+          summary: "Rank {{ $labels.rank }} spends over half its step in the gradient all-reduce"
