@@ -93,37 +93,35 @@ fn broadcast_all_gather_and_barrier() {
 fn a_connection_without_the_token_is_refused_and_the_job_still_forms() {
     use std::io::{Read, Write};
     let port = free_port();
-    let ranks: Vec<_> = (0..2)
-        .map(|rank| {
-            std::thread::spawn(move || {
-                let c = Collective::connect(&rendezvous(rank, 2, port), options("secret"))?;
-                c.all_reduce_sum(vec![1.0; 4]).wait()
-            })
+    let rank = move |rank: usize| {
+        std::thread::spawn(move || {
+            let c = Collective::connect(&rendezvous(rank, 2, port), options("secret"))?;
+            c.all_reduce_sum(vec![1.0; 4]).wait()
         })
-        .collect();
-    // A stranger: the right greeting, the wrong token.
-    let stranger = std::thread::spawn(move || {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        let mut stream = loop {
-            match std::net::TcpStream::connect(("127.0.0.1", port)) {
-                Ok(s) => break s,
-                Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
-                Err(e) => panic!("{e}"),
-            }
-        };
-        let mut hello = b"SMSTORE1".to_vec();
-        hello.extend_from_slice(&5u32.to_le_bytes());
-        hello.extend_from_slice(b"guess");
-        for v in [1u64, 2, 4000] {
-            hello.extend_from_slice(&v.to_le_bytes());
+    };
+    // Rank 0 opens the store; a stranger (the right greeting, the wrong token) comes before
+    // rank 1, while the store still listens.
+    let rank0 = rank(0);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut stream = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("{e}"),
         }
-        stream.write_all(&hello).unwrap();
-        let mut status = [9u8];
-        stream.read_exact(&mut status).unwrap();
-        status[0]
-    });
-    assert_eq!(stranger.join().unwrap(), 0, "the store answers a stranger with a refusal");
-    for r in ranks {
+    };
+    let mut hello = b"SMSTORE1".to_vec();
+    hello.extend_from_slice(&5u32.to_le_bytes());
+    hello.extend_from_slice(b"guess");
+    for v in [1u64, 2, 4000] {
+        hello.extend_from_slice(&v.to_le_bytes());
+    }
+    stream.write_all(&hello).unwrap();
+    let mut status = [9u8];
+    stream.read_exact(&mut status).unwrap();
+    assert_eq!(status[0], 0, "the store answers a stranger with a refusal");
+    let rank1 = rank(1);
+    for r in [rank0, rank1] {
         assert_eq!(r.join().unwrap().unwrap(), vec![2.0; 4]);
     }
 
