@@ -1,0 +1,419 @@
+//! The official Waymo motion metrics, natively (METRICS.md sections 1 to 3): minADE, minFDE,
+//! miss rate, overlap rate, mAP and soft mAP, per object type and measurement step, for
+//! marginal (one agent a group) and joint (the agents predicted together) predictions.
+//!
+//! Invariants: pure functions of the ground-truth scenarios and the predictions; the first
+//! `MAX_MODES` predictions are used in the order given; empty breakdowns report -1.
+
+pub mod ap;
+pub mod geometry;
+
+use std::collections::BTreeMap;
+use std::f64::consts::PI;
+
+use scenemotion_formats::{ObjectType, Scenario, Track};
+
+use crate::ap::{Sample, average_precision};
+use crate::geometry::{OrientedBox, intersection_area};
+
+/// Predicted points per trajectory (2 Hz, 0.5 s to 8 s).
+pub const PREDICTION_STEPS: usize = 16;
+/// At most this many predictions per group count.
+pub const MAX_MODES: usize = 6;
+/// The measurement steps (2 Hz indices) and their horizons in seconds.
+pub const MEASUREMENT_STEPS: [(usize, u32); 3] = [(5, 3), (9, 5), (15, 8)];
+/// Track step of the current time.
+pub const CURRENT_STEP: usize = 10;
+
+/// The scenario step of prediction point `p`.
+pub fn track_step(p: usize) -> usize {
+    (p + 1) * 5 + CURRENT_STEP
+}
+
+fn thresholds(m: usize) -> (f64, f64) {
+    match m {
+        5 => (1.0, 2.0),
+        9 => (1.8, 3.6),
+        _ => (3.0, 6.0),
+    }
+}
+
+/// The speed scale of the miss thresholds, from the ground-truth speed at the current step.
+pub fn speed_scale(speed: f64) -> f64 {
+    if speed < 1.4 {
+        0.5
+    } else if speed > 11.0 {
+        1.0
+    } else {
+        0.5 + 0.5 * (speed - 1.4) / 9.6
+    }
+}
+
+/// One of a group's predictions: a trajectory per agent (in the group's agent order) and
+/// one confidence.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JointMode {
+    pub confidence: f32,
+    pub trajectories: Vec<[[f32; 2]; PREDICTION_STEPS]>,
+}
+
+/// The predictions of one group: one agent (marginal) or the agents predicted jointly.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GroupPrediction {
+    /// Index of the scenario in the ground truth.
+    pub scenario: usize,
+    /// Indices of the group's tracks in that scenario.
+    pub tracks: Vec<usize>,
+    pub modes: Vec<JointMode>,
+}
+
+/// The metrics of one breakdown (object type x measurement step); -1 where nothing counted.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Metrics {
+    pub min_ade: f64,
+    pub min_fde: f64,
+    pub miss_rate: f64,
+    pub overlap_rate: f64,
+    pub mean_average_precision: f64,
+    pub soft_mean_average_precision: f64,
+}
+
+impl Metrics {
+    const EMPTY: Metrics = Metrics {
+        min_ade: -1.0,
+        min_fde: -1.0,
+        miss_rate: -1.0,
+        overlap_rate: -1.0,
+        mean_average_precision: -1.0,
+        soft_mean_average_precision: -1.0,
+    };
+
+    /// The mean of each metric over the cells that have it.
+    fn average(cells: &[Metrics]) -> Metrics {
+        let mean = |f: fn(&Metrics) -> f64| {
+            let v: Vec<f64> = cells.iter().map(f).filter(|&x| x >= 0.0).collect();
+            if v.is_empty() { -1.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+        };
+        Metrics {
+            min_ade: mean(|m| m.min_ade),
+            min_fde: mean(|m| m.min_fde),
+            miss_rate: mean(|m| m.miss_rate),
+            overlap_rate: mean(|m| m.overlap_rate),
+            mean_average_precision: mean(|m| m.mean_average_precision),
+            soft_mean_average_precision: mean(|m| m.soft_mean_average_precision),
+        }
+    }
+}
+
+/// Trajectory types of the mAP buckets, in priority order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum TrajectoryType {
+    Stationary,
+    Straight,
+    StraightRight,
+    StraightLeft,
+    RightTurn,
+    LeftTurn,
+    LeftUTurn,
+    RightUTurn,
+}
+
+impl TrajectoryType {
+    /// The mAP bucket: right U-turns count as right turns.
+    fn bucket(self) -> usize {
+        match self {
+            TrajectoryType::RightUTurn => TrajectoryType::RightTurn as usize,
+            t => t as usize,
+        }
+    }
+}
+
+fn wrap_angle(a: f64) -> f64 {
+    let mut a = (a + PI) % (2.0 * PI);
+    if a < 0.0 {
+        a += 2.0 * PI;
+    }
+    a - PI
+}
+
+/// The trajectory type of a track's ground truth, from the current step to its last valid
+/// state after it.
+pub fn trajectory_type(track: &Track) -> TrajectoryType {
+    let start = &track.states[CURRENT_STEP];
+    let end = track
+        .states
+        .iter()
+        .skip(CURRENT_STEP + 1)
+        .rposition(|s| s.valid)
+        .map_or(start, |i| &track.states[CURRENT_STEP + 1 + i]);
+    let (dx_world, dy_world) = (end.center_x - start.center_x, end.center_y - start.center_y);
+    let h = f64::from(start.heading);
+    let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
+    let heading_change = wrap_angle(f64::from(end.heading) - h);
+    let speed = |s: &scenemotion_formats::ObjectState| f64::from(s.velocity_x).hypot(f64::from(s.velocity_y));
+    let max_speed = speed(start).max(speed(end));
+    if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
+        TrajectoryType::Stationary
+    } else if heading_change.abs() < PI / 6.0 {
+        if dy.abs() < 2.5 {
+            TrajectoryType::Straight
+        } else if dy < 0.0 {
+            TrajectoryType::StraightRight
+        } else {
+            TrajectoryType::StraightLeft
+        }
+    } else if dy < 0.0 {
+        if dx < 0.0 { TrajectoryType::RightUTurn } else { TrajectoryType::RightTurn }
+    } else if dx < 0.0 {
+        TrajectoryType::LeftUTurn
+    } else {
+        TrajectoryType::LeftTurn
+    }
+}
+
+fn type_priority(t: ObjectType) -> u8 {
+    match t {
+        ObjectType::Unset => 0,
+        ObjectType::Other => 1,
+        ObjectType::Vehicle => 2,
+        ObjectType::Pedestrian => 3,
+        ObjectType::Cyclist => 4,
+    }
+}
+
+/// Everything one group contributes at one measurement step.
+#[derive(Clone, Debug, Default)]
+struct GroupStep {
+    min_ade: Option<f64>,
+    min_fde: Option<f64>,
+    miss: Option<bool>,
+    overlap: bool,
+    /// (confidence, match result) of the candidates in confidence order.
+    candidates: Vec<(f32, bool)>,
+}
+
+fn point(t: &[[f32; 2]; PREDICTION_STEPS], p: usize) -> (f64, f64) {
+    (f64::from(t[p][0]), f64::from(t[p][1]))
+}
+
+/// ADE and FDE of one trajectory of one track up to step `m`.
+fn displacement(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> (Option<f64>, Option<f64>) {
+    let error = |p: usize| {
+        let s = &track.states[track_step(p)];
+        s.valid.then(|| {
+            let (x, y) = point(t, p);
+            (x - s.center_x).hypot(y - s.center_y)
+        })
+    };
+    let errors: Vec<f64> = (0..=m).filter_map(error).collect();
+    let ade = (!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64);
+    (ade, error(m))
+}
+
+/// Whether one trajectory of one track is within the miss thresholds at `m` (None when the
+/// ground truth is invalid there).
+fn within(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> Option<bool> {
+    let s = &track.states[track_step(m)];
+    if !s.valid {
+        return None;
+    }
+    let now = &track.states[CURRENT_STEP];
+    let scale = speed_scale(f64::from(now.velocity_x).hypot(f64::from(now.velocity_y)));
+    let (lat_threshold, lon_threshold) = thresholds(m);
+    let (x, y) = point(t, m);
+    let (ex, ey) = (x - s.center_x, y - s.center_y);
+    let h = f64::from(s.heading);
+    let (lon, lat) = (ex * h.cos() + ey * h.sin(), -ex * h.sin() + ey * h.cos());
+    Some(lat.abs() <= lat_threshold * scale && lon.abs() <= lon_threshold * scale)
+}
+
+/// Headings along a predicted trajectory: forward difference at the first point, backward at
+/// the last, the mean angle of both in between.
+fn headings(t: &[[f32; 2]; PREDICTION_STEPS]) -> [f64; PREDICTION_STEPS] {
+    let angle = |a: usize, b: usize| {
+        let ((x0, y0), (x1, y1)) = (point(t, a), point(t, b));
+        (y1 - y0).atan2(x1 - x0)
+    };
+    std::array::from_fn(|p| match p {
+        0 => angle(0, 1),
+        p if p == PREDICTION_STEPS - 1 => angle(p - 1, p),
+        p => {
+            let (a, b) = (angle(p - 1, p), angle(p, p + 1));
+            (a.sin() + b.sin()).atan2(a.cos() + b.cos())
+        }
+    })
+}
+
+fn overlaps(scenario: &Scenario, group: &GroupPrediction, mode: &JointMode, m: usize) -> bool {
+    for (agent, &track_index) in group.tracks.iter().enumerate() {
+        let t = &mode.trajectories[agent];
+        let heading = headings(t);
+        let track = &scenario.tracks[track_index];
+        for (p, &heading) in heading.iter().enumerate().take(m + 1) {
+            let step = track_step(p);
+            let own = &track.states[step];
+            if !own.valid {
+                continue;
+            }
+            let (x, y) = point(t, p);
+            let predicted = OrientedBox { x, y, heading, length: f64::from(own.length), width: f64::from(own.width) };
+            let hit = scenario.tracks.iter().enumerate().any(|(i, other)| {
+                let s = &other.states[step];
+                i != track_index
+                    && other.states[CURRENT_STEP].valid
+                    && s.valid
+                    && intersection_area(
+                        &predicted,
+                        &OrientedBox {
+                            x: s.center_x,
+                            y: s.center_y,
+                            heading: f64::from(s.heading),
+                            length: f64::from(s.length),
+                            width: f64::from(s.width),
+                        },
+                    ) > 0.0
+            });
+            if hit {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+fn group_step(scenario: &Scenario, group: &GroupPrediction, m: usize) -> GroupStep {
+    let modes = &group.modes[..group.modes.len().min(MAX_MODES)];
+    let tracks: Vec<&Track> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
+    let mut out = GroupStep::default();
+    let mut matches = Vec::with_capacity(modes.len());
+    for mode in modes {
+        let per_agent: Vec<(Option<f64>, Option<f64>)> =
+            tracks.iter().zip(&mode.trajectories).map(|(track, t)| displacement(track, t, m)).collect();
+        let mean = |values: Vec<Option<f64>>| -> Option<f64> {
+            let v: Option<Vec<f64>> = values.into_iter().collect();
+            v.map(|v| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        if let Some(ade) = mean(per_agent.iter().map(|d| d.0).collect()) {
+            out.min_ade = Some(out.min_ade.map_or(ade, |a: f64| a.min(ade)));
+        }
+        if let Some(fde) = mean(per_agent.iter().map(|d| d.1).collect()) {
+            out.min_fde = Some(out.min_fde.map_or(fde, |a: f64| a.min(fde)));
+        }
+        let matched: Option<Vec<bool>> =
+            tracks.iter().zip(&mode.trajectories).map(|(track, t)| within(track, t, m)).collect();
+        matches.push(matched.map(|v| v.iter().all(|&w| w)));
+    }
+    out.miss = if matches.contains(&Some(true)) {
+        Some(false)
+    } else if matches.iter().any(Option::is_some) {
+        Some(true)
+    } else {
+        None
+    };
+    // Overlap of the most confident prediction (confidences normalised over all of them).
+    let total: f32 = group.modes.iter().map(|p| p.confidence).sum();
+    let normalised = |c: f32| if total > 0.0 { c / total } else { 1.0 / group.modes.len() as f32 };
+    let best = (0..modes.len()).fold(None::<usize>, |best, i| match best {
+        Some(b) if normalised(modes[b].confidence) >= normalised(modes[i].confidence) => Some(b),
+        _ => Some(i),
+    });
+    out.overlap = best.is_some_and(|b| overlaps(scenario, group, &modes[b], m));
+    // mAP candidates: by raw confidence, highest first (stable among equals).
+    let mut order: Vec<usize> = (0..modes.len()).collect();
+    order.sort_by(|&a, &b| modes[b].confidence.total_cmp(&modes[a].confidence));
+    out.candidates = order.iter().filter_map(|&i| matches[i].map(|m| (modes[i].confidence, m))).collect();
+    out
+}
+
+/// Accumulates one breakdown.
+#[derive(Default)]
+struct Cell {
+    ade: Vec<f64>,
+    fde: Vec<f64>,
+    misses: Vec<f64>,
+    overlaps: Vec<f64>,
+    /// Per trajectory-type bucket: samples and ground truths, for mAP and soft mAP.
+    buckets: BTreeMap<usize, (Vec<Sample>, Vec<Sample>, usize)>,
+}
+
+impl Cell {
+    fn add(&mut self, s: GroupStep, bucket: usize) {
+        self.ade.extend(s.min_ade);
+        self.fde.extend(s.min_fde);
+        self.misses.extend(s.miss.map(f64::from));
+        self.overlaps.push(f64::from(u8::from(s.overlap)));
+        if s.candidates.is_empty() {
+            return;
+        }
+        let (hard, soft, truths) = self.buckets.entry(bucket).or_default();
+        *truths += 1;
+        let mut found = false;
+        for (confidence, matched) in s.candidates {
+            let first = matched && !found;
+            found |= matched;
+            hard.push(Sample { confidence, true_positive: first });
+            if first || !matched {
+                soft.push(Sample { confidence, true_positive: first });
+            }
+        }
+    }
+
+    fn metrics(&self) -> Metrics {
+        if self.overlaps.is_empty() {
+            return Metrics::EMPTY;
+        }
+        let mean = |v: &[f64]| if v.is_empty() { -1.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+        let map = |soft: bool| {
+            let aps: Vec<f64> = self
+                .buckets
+                .values()
+                .map(|(hard, soft_samples, truths)| average_precision(if soft { soft_samples } else { hard }, *truths))
+                .collect();
+            mean(&aps)
+        };
+        Metrics {
+            min_ade: mean(&self.ade),
+            min_fde: mean(&self.fde),
+            miss_rate: mean(&self.misses),
+            overlap_rate: mean(&self.overlaps),
+            mean_average_precision: map(false),
+            soft_mean_average_precision: map(true),
+        }
+    }
+}
+
+/// Breakdowns named like `TYPE_VEHICLE_5`, the per-type averages over the three horizons
+/// (`TYPE_VEHICLE`) and the average over all nine cells (`ALL`).
+pub type Report = BTreeMap<String, Metrics>;
+
+pub const REPORTED_TYPES: [(ObjectType, &str); 3] =
+    [(ObjectType::Vehicle, "VEHICLE"), (ObjectType::Pedestrian, "PEDESTRIAN"), (ObjectType::Cyclist, "CYCLIST")];
+
+/// Evaluates `groups` against `scenarios`. Groups must be valid (see `check` in the
+/// submission reader): track indices in range, trajectories of `PREDICTION_STEPS` points.
+pub fn evaluate(scenarios: &[Scenario], groups: &[GroupPrediction]) -> Report {
+    let mut cells: BTreeMap<(u8, usize), Cell> = BTreeMap::new();
+    for group in groups {
+        let scenario = &scenarios[group.scenario];
+        let tracks: Vec<&Track> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
+        let object_type = tracks.iter().map(|t| type_priority(t.object_type)).max().unwrap_or(0);
+        let bucket = tracks.iter().map(|t| trajectory_type(t)).max().unwrap_or(TrajectoryType::Stationary).bucket();
+        for (m, _) in MEASUREMENT_STEPS {
+            cells.entry((object_type, m)).or_default().add(group_step(scenario, group, m), bucket);
+        }
+    }
+    let mut report = Report::new();
+    let mut all = Vec::new();
+    for (object_type, name) in REPORTED_TYPES {
+        let mut per_type = Vec::new();
+        for (m, _) in MEASUREMENT_STEPS {
+            let metrics = cells.get(&(type_priority(object_type), m)).map_or(Metrics::EMPTY, Cell::metrics);
+            report.insert(format!("TYPE_{name}_{m}"), metrics);
+            per_type.push(metrics);
+        }
+        report.insert(format!("TYPE_{name}"), Metrics::average(&per_type));
+        all.extend(per_type);
+    }
+    report.insert("ALL".into(), Metrics::average(&all));
+    report
+}

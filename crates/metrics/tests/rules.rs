@@ -1,0 +1,199 @@
+//! The metric rules case by case, on constructed scenarios with known answers.
+
+use scenemotion_formats::{ObjectState, ObjectType, Scenario, Track};
+use scenemotion_metrics::{
+    GroupPrediction, JointMode, PREDICTION_STEPS, TrajectoryType, evaluate, speed_scale, track_step, trajectory_type,
+};
+
+/// A track driving along +x at `speed` m/s from `(x0, y0)`, valid at every step.
+fn straight(id: i64, object_type: ObjectType, x0: f64, y0: f64, speed: f32) -> Track {
+    let states = (0..91)
+        .map(|t| ObjectState {
+            center_x: x0 + f64::from(speed) * (t as f64 - 10.0) * 0.1,
+            center_y: y0,
+            length: 4.5,
+            width: 2.0,
+            height: 1.5,
+            heading: 0.0,
+            velocity_x: speed,
+            valid: true,
+            ..Default::default()
+        })
+        .collect();
+    Track { id, object_type, states }
+}
+
+fn scenario(tracks: Vec<Track>) -> Scenario {
+    Scenario { scenario_id: "s".into(), tracks, current_time_index: 10, ..Default::default() }
+}
+
+/// The ground truth of track `t` at the 16 prediction points, shifted by (dx, dy).
+fn truth_shifted(track: &Track, dx: f32, dy: f32) -> [[f32; 2]; PREDICTION_STEPS] {
+    std::array::from_fn(|p| {
+        let s = &track.states[track_step(p)];
+        [s.center_x as f32 + dx, s.center_y as f32 + dy]
+    })
+}
+
+fn group(tracks: Vec<usize>, modes: Vec<(f32, Vec<[[f32; 2]; PREDICTION_STEPS]>)>) -> GroupPrediction {
+    GroupPrediction {
+        scenario: 0,
+        tracks,
+        modes: modes.into_iter().map(|(confidence, trajectories)| JointMode { confidence, trajectories }).collect(),
+    }
+}
+
+#[test]
+fn a_perfect_prediction_scores_perfectly_and_empty_breakdowns_are_minus_one() {
+    let s = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0)]);
+    let exact = truth_shifted(&s.tracks[0], 0.0, 0.0);
+    let report = evaluate(&[s], &[group(vec![0], vec![(1.0, vec![exact])])]);
+    for m in [5, 9, 15] {
+        let r = report[&format!("TYPE_VEHICLE_{m}")];
+        assert_eq!((r.min_ade, r.min_fde, r.miss_rate, r.overlap_rate), (0.0, 0.0, 0.0, 0.0), "step {m}");
+        assert_eq!((r.mean_average_precision, r.soft_mean_average_precision), (1.0, 1.0));
+    }
+    assert_eq!(report["TYPE_PEDESTRIAN_5"].min_ade, -1.0);
+    assert_eq!(report["TYPE_CYCLIST"].mean_average_precision, -1.0);
+    assert_eq!(report["ALL"].min_ade, 0.0, "the average skips empty cells");
+}
+
+#[test]
+fn min_ade_takes_the_best_of_the_first_six_in_the_order_given() {
+    let s = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0)]);
+    let t = &s.tracks[0];
+    // Modes 1 m, 3 m and (seventh, ignored) 0 m off to the side; confidences do not matter.
+    let mut modes: Vec<(f32, Vec<_>)> =
+        vec![(0.9, vec![truth_shifted(t, 0.0, 3.0)]), (0.1, vec![truth_shifted(t, 0.0, 1.0)])];
+    modes.extend((0..4).map(|_| (0.0, vec![truth_shifted(t, 0.0, 5.0)])));
+    modes.push((1.0, vec![truth_shifted(t, 0.0, 0.0)]));
+    let report = evaluate(std::slice::from_ref(&s), &[group(vec![0], modes)]);
+    let r = report["TYPE_VEHICLE_15"];
+    assert!((r.min_ade - 1.0).abs() < 1e-6 && (r.min_fde - 1.0).abs() < 1e-6, "{r:?}");
+}
+
+#[test]
+fn invalid_ground_truth_steps_are_left_out_and_give_null_results() {
+    let mut t = straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0);
+    let shifted = {
+        let mut p = truth_shifted(&t, 0.0, 0.0);
+        p[0][1] += 2.0; // 2 m off at the first point only
+        p
+    };
+    t.states[track_step(0)].valid = false; // ... where the ground truth is invalid
+    t.states[track_step(5)].valid = false; // and the 3 s point is invalid
+    let s = scenario(vec![t]);
+    let report = evaluate(&[s], &[group(vec![0], vec![(1.0, vec![shifted])])]);
+    let at3 = report["TYPE_VEHICLE_5"];
+    assert_eq!(at3.min_ade, 0.0, "the invalid first point does not count");
+    assert_eq!(at3.min_fde, -1.0, "no FDE without ground truth at the step");
+    assert_eq!(at3.miss_rate, -1.0, "no miss result either");
+    assert_eq!(at3.mean_average_precision, -1.0, "nor an mAP sample");
+    assert_eq!(at3.overlap_rate, 0.0, "the overlap is always counted");
+    assert_eq!(report["TYPE_VEHICLE_9"].miss_rate, 0.0);
+}
+
+#[test]
+fn misses_use_speed_scaled_lateral_and_longitudinal_thresholds() {
+    assert_eq!(speed_scale(1.0), 0.5);
+    assert_eq!(speed_scale(20.0), 1.0);
+    assert!((speed_scale(6.2) - 0.75).abs() < 1e-12);
+    // At 20 m/s the scale is 1: lateral 3.0 m and longitudinal 6.0 m at 8 s.
+    let s = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 20.0)]);
+    let t = &s.tracks[0];
+    let rate = |dx: f32, dy: f32| {
+        evaluate(std::slice::from_ref(&s), &[group(vec![0], vec![(1.0, vec![truth_shifted(t, dx, dy)])])])["TYPE_VEHICLE_15"].miss_rate
+    };
+    assert_eq!(rate(0.0, 2.9), 0.0);
+    assert_eq!(rate(0.0, 3.1), 1.0);
+    assert_eq!(rate(5.9, 0.0), 0.0);
+    assert_eq!(rate(6.1, 0.0), 1.0);
+    // At 1 m/s the scale is 0.5: lateral 1.5 m.
+    let slow = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 1.0)]);
+    let t = &slow.tracks[0];
+    let r = evaluate(std::slice::from_ref(&slow), &[group(vec![0], vec![(1.0, vec![truth_shifted(t, 0.0, 1.6)])])]);
+    assert_eq!(r["TYPE_VEHICLE_15"].miss_rate, 1.0);
+}
+
+#[test]
+fn map_counts_only_the_first_match_soft_map_drops_later_ones() {
+    let s = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 20.0)]);
+    let t = &s.tracks[0];
+    // By confidence: a miss (0.5), a match (0.3), a second match (0.2).
+    let modes = vec![
+        (0.3, vec![truth_shifted(t, 0.0, 0.0)]),
+        (0.5, vec![truth_shifted(t, 0.0, 10.0)]),
+        (0.2, vec![truth_shifted(t, 0.0, 0.5)]),
+    ];
+    let r = evaluate(std::slice::from_ref(&s), &[group(vec![0], modes)])["TYPE_VEHICLE_15"];
+    // Samples (0.5 F, 0.3 T, 0.2 F), one ground truth: precision 1/2 at full recall.
+    assert!((r.mean_average_precision - 0.5).abs() < 1e-9, "{r:?}");
+    // Soft: (0.5 F, 0.3 T): also 1/2 here; the later match is not a false positive.
+    assert!((r.soft_mean_average_precision - 0.5).abs() < 1e-9, "{r:?}");
+    assert_eq!(r.miss_rate, 0.0);
+}
+
+#[test]
+fn trajectory_types_including_u_turns() {
+    let mut stopped = straight(1, ObjectType::Vehicle, 0.0, 0.0, 0.0);
+    assert_eq!(trajectory_type(&stopped), TrajectoryType::Stationary);
+    assert_eq!(trajectory_type(&straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0)), TrajectoryType::Straight);
+    // A U-turn to the left: ends 10 m to the left, facing back, behind the start.
+    let last = stopped.states.len() - 1;
+    stopped.states[last] = ObjectState {
+        center_x: -5.0,
+        center_y: 10.0,
+        heading: std::f32::consts::PI,
+        velocity_x: -5.0,
+        valid: true,
+        ..stopped.states[10]
+    };
+    assert_eq!(trajectory_type(&stopped), TrajectoryType::LeftUTurn);
+    stopped.states[last] = ObjectState {
+        center_x: 20.0,
+        center_y: -15.0,
+        heading: -1.4,
+        velocity_x: 5.0,
+        valid: true,
+        ..stopped.states[10]
+    };
+    assert_eq!(trajectory_type(&stopped), TrajectoryType::RightTurn);
+    stopped.states[last] =
+        ObjectState { center_x: 60.0, center_y: 4.0, heading: 0.1, velocity_x: 8.0, valid: true, ..stopped.states[10] };
+    assert_eq!(trajectory_type(&stopped), TrajectoryType::StraightLeft);
+}
+
+#[test]
+fn overlap_with_another_track_is_counted_for_the_most_confident_prediction() {
+    // A parked car 30 m ahead in the lane of a car doing 10 m/s.
+    let s = scenario(vec![
+        straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0),
+        straight(2, ObjectType::Vehicle, 30.0, 0.0, 0.0),
+    ]);
+    let t = &s.tracks[0];
+    // Driving on at 10 m/s reaches the parked car at 3 s; swerving 5 m to the left does not.
+    let through = truth_shifted(t, 0.0, 0.0);
+    let around = truth_shifted(t, 0.0, 5.0);
+    let rate = |modes| evaluate(std::slice::from_ref(&s), &[group(vec![0], modes)])["TYPE_VEHICLE_15"].overlap_rate;
+    assert_eq!(rate(vec![(0.9, vec![through]), (0.1, vec![around])]), 1.0);
+    assert_eq!(rate(vec![(0.1, vec![through]), (0.9, vec![around])]), 0.0);
+}
+
+#[test]
+fn a_joint_prediction_misses_when_either_agent_misses() {
+    let s = scenario(vec![
+        straight(1, ObjectType::Vehicle, 0.0, 0.0, 20.0),
+        straight(2, ObjectType::Cyclist, 0.0, 10.0, 20.0),
+    ]);
+    let (a, b) = (&s.tracks[0], &s.tracks[1]);
+    let joint =
+        |dy_b: f32| group(vec![0, 1], vec![(1.0, vec![truth_shifted(a, 0.0, 0.0), truth_shifted(b, 0.0, dy_b)])]);
+    let hit = evaluate(std::slice::from_ref(&s), &[joint(0.0)]);
+    // The group's type is its highest: the cyclist.
+    assert_eq!(hit["TYPE_CYCLIST_15"].miss_rate, 0.0);
+    assert_eq!(hit["TYPE_VEHICLE_15"].min_ade, -1.0);
+    let missed = evaluate(std::slice::from_ref(&s), &[joint(4.0)])["TYPE_CYCLIST_15"];
+    assert_eq!(missed.miss_rate, 1.0);
+    // ADE is averaged over both agents: 0 m and 4 m.
+    assert!((missed.min_ade - 2.0).abs() < 1e-6, "{missed:?}");
+}
