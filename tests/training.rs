@@ -137,6 +137,31 @@ fn a_short_run_on_generated_scenes_learns_and_serves_its_metrics() {
     let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
     assert_eq!(header["anchors"]["shape"], serde_json::json!([6, 32]), "{header}");
     assert_eq!(header["pred.fc3.weight"]["dtype"], "F32");
+
+    // The checkpoint predicts a submission that the metrics read (6 modes a track).
+    let submission = dir.path().join("model.bin");
+    run_ok(&[
+        "submit",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--data",
+        &val,
+        "--out",
+        submission.to_str().unwrap(),
+    ]);
+    let s = scenemotion_formats::submission::decode_submission(&std::fs::read(&submission).unwrap()).unwrap();
+    assert_eq!(s.scenarios.len(), 8);
+    assert!(s.scenarios.iter().all(|p| p.single.iter().all(|o| o.trajectories.len() == 6)));
+    let report: serde_json::Value = serde_json::from_str(&run_ok(&[
+        "metrics",
+        "--submission",
+        submission.to_str().unwrap(),
+        "--data",
+        &val,
+        "--json",
+    ]))
+    .unwrap();
+    assert!(report["ALL"]["min_ade"].as_f64().unwrap() > 0.0, "{report}");
 }
 
 #[test]

@@ -82,6 +82,8 @@ pub enum DecodeErrorKind {
     NoTimestamps,
     #[error("no tracks")]
     NoTracks,
+    #[error("a scenario holds both single and joint predictions")]
+    Mixed,
 }
 
 impl DecodeError {

@@ -9,6 +9,7 @@ pub mod error;
 pub mod index;
 pub mod report;
 pub mod scenario;
+pub mod submission;
 pub mod tfrecord;
 pub mod wire;
 pub mod womd;

@@ -7,6 +7,7 @@
 
 pub mod ap;
 pub mod geometry;
+pub mod submission;
 
 use std::collections::BTreeMap;
 use std::f64::consts::PI;

@@ -20,6 +20,9 @@ pub fn suppression_threshold(type_index: u8) -> f32 {
 /// One mode of one agent, in the world frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mode {
+    /// The scene-wide mode this is (modes are scene-wide: mode k of every agent of a scene
+    /// belong together, as a joint prediction).
+    pub scene_mode: usize,
     pub score: f32,
     /// (x, y) per future step.
     pub positions: Vec<[f64; 2]>,
@@ -107,7 +110,7 @@ pub fn postprocess(out: &Output, batch: &BatchRef<'_>) -> Result<Vec<ScenePredic
                         let yy = sn * sn * a + 2.0 * c * sn * b + c * c * d;
                         covariances.push([xx, xy, yy]);
                     }
-                    agent.modes.push(Mode { score, positions, covariances });
+                    agent.modes.push(Mode { scene_mode: m, score, positions, covariances });
                 }
                 agent.modes.sort_by(|a, b| b.score.total_cmp(&a.score));
             }

@@ -38,6 +38,12 @@ enum Command {
     Launch(commands::launch::Args),
     /// The whole pipeline in one process on the CPU: generated data, training, validation, a report.
     Smoke(commands::smoke::Args),
+    /// Waymo's motion metrics of a submission against the ground-truth scenarios.
+    Metrics(commands::evaluate::MetricsArgs),
+    /// Write a submission (Waymo's format) from a checkpoint or the constant-velocity baseline.
+    Submit(commands::evaluate::SubmitArgs),
+    /// Submit then metrics in one go.
+    Eval(commands::evaluate::EvalArgs),
     /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
@@ -65,6 +71,9 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::run(args),
         Command::Smoke(args) => commands::smoke::run(args),
         Command::Launch(args) => commands::launch::run(args),
+        Command::Metrics(args) => commands::evaluate::metrics(args),
+        Command::Submit(args) => commands::evaluate::submit(args),
+        Command::Eval(args) => commands::evaluate::eval(args),
         Command::Model(command) => commands::model::run(command),
         Command::Bench(bench) => commands::bench::run(bench),
     };

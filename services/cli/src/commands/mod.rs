@@ -1,6 +1,7 @@
 pub mod allreduce_bench;
 pub mod bench;
 pub mod data;
+pub mod evaluate;
 pub mod index;
 pub mod inspect;
 pub mod launch;
