@@ -6,6 +6,9 @@ use std::path::Path;
 use scenemotion_e2e::{run, run_ok, shared_data, womd_sample};
 use scenemotion_formats::submission::{Submission, decode_submission, encode_submission};
 
+/// A change that makes a submission inconsistent.
+type Corruption = Box<dyn Fn(&mut Submission)>;
+
 fn write(path: &Path, s: &Submission) {
     std::fs::write(path, encode_submission(s)).unwrap();
 }
@@ -73,7 +76,7 @@ fn inconsistent_submissions_are_refused_naming_the_entry() {
     ]);
     let base = decode_submission(&std::fs::read(&good).unwrap()).unwrap();
     let object = base.scenarios[0].single[0].object_id;
-    let cases: Vec<(&str, Box<dyn Fn(&mut Submission)>, &str)> = vec![
+    let cases: Vec<(&str, Corruption, &str)> = vec![
         ("unknown scenario", Box::new(|s| s.scenarios[0].scenario_id = "nope".into()), "scenario nope"),
         ("unknown object", Box::new(|s| s.scenarios[0].single[0].object_id = 987_654_321), "object 987654321"),
         (
