@@ -162,6 +162,55 @@ fn a_short_run_on_generated_scenes_learns_and_serves_its_metrics() {
     ]))
     .unwrap();
     assert!(report["ALL"]["min_ade"].as_f64().unwrap() > 0.0, "{report}");
+
+    // The waypoint-cluster analysis of the same checkpoint.
+    let clusters: serde_json::Value = serde_json::from_str(&run_ok(&[
+        "interactions",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--data",
+        &val,
+        "--json",
+    ]))
+    .unwrap();
+    let t = &clusters["table"];
+    assert!(t["agents"].as_u64().unwrap() > 8, "{clusters}");
+    for row in ["all_modes_merged", "top_1", "top_3", "top_6", "avg_within_modes", "avg_random_mode_per_trajectory"] {
+        let v = t[row].as_f64().unwrap();
+        assert!((0.0..=100.0).contains(&v), "{row} = {v}");
+    }
+    assert!(t["top_1"].as_f64() <= t["top_6"].as_f64() && t["top_6"].as_f64() <= t["all_modes_merged"].as_f64(), "{t}");
+    assert_eq!(clusters["scenes"].as_array().unwrap().len(), 8);
+
+    // Pictures: PNGs of the requested size with a drawing on them.
+    let pictures = dir.path().join("pictures");
+    run_ok(&[
+        "render",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--data",
+        &val,
+        "--out",
+        pictures.to_str().unwrap(),
+        "--scenes",
+        "2",
+        "--size",
+        "512",
+    ]);
+    let files: Vec<_> = std::fs::read_dir(&pictures).unwrap().flatten().map(|e| e.path()).collect();
+    assert_eq!(files.len(), 2);
+    for file in files {
+        let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&file).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut pixels).unwrap();
+        assert_eq!((info.width, info.height, info.color_type), (512, 512, png::ColorType::Rgb));
+        let background = [pixels[0], pixels[1], pixels[2]];
+        let drawn = pixels.chunks(3).filter(|p| *p != background).count();
+        let colours: std::collections::BTreeSet<&[u8]> = pixels.chunks(3).collect();
+        assert!(drawn > 512 * 512 / 50, "{}: only {drawn} pixels drawn", file.display());
+        assert!(colours.len() > 20, "{}: {} colours", file.display(), colours.len());
+    }
 }
 
 #[test]

@@ -7,6 +7,7 @@
 
 pub mod ap;
 pub mod geometry;
+pub mod interactions;
 pub mod submission;
 
 use std::collections::BTreeMap;

@@ -44,6 +44,10 @@ enum Command {
     Submit(commands::evaluate::SubmitArgs),
     /// Submit then metrics in one go.
     Eval(commands::evaluate::EvalArgs),
+    /// The waypoint-cluster interaction analysis (the paper's Table III) of a checkpoint.
+    Interactions(commands::evaluate::InteractionsArgs),
+    /// PNG pictures of scenes with a checkpoint's forecasts and the waypoint clusters.
+    Render(commands::evaluate::RenderArgs),
     /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
@@ -74,6 +78,8 @@ fn main() -> ExitCode {
         Command::Metrics(args) => commands::evaluate::metrics(args),
         Command::Submit(args) => commands::evaluate::submit(args),
         Command::Eval(args) => commands::evaluate::eval(args),
+        Command::Interactions(args) => commands::evaluate::interactions(args),
+        Command::Render(args) => commands::evaluate::render(args),
         Command::Model(command) => commands::model::run(command),
         Command::Bench(bench) => commands::bench::run(bench),
     };

@@ -16,6 +16,8 @@ pub enum Bench {
     Model(super::model_bench::Args),
     /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
     Transport(super::transport_bench::Args),
+    /// The complete predict step of one scene (views, forward, post-processing) by focal agents.
+    Latency(super::latency_bench::Args),
     /// The ring all-reduce of a gradient-sized buffer between ranks on this machine.
     Allreduce(super::allreduce_bench::Args),
 }
@@ -37,6 +39,7 @@ pub fn run(bench: Bench) -> anyhow::Result<()> {
         Bench::Transport(args) => super::transport_bench::run(args),
         Bench::Model(args) => super::model_bench::run(args),
         Bench::Allreduce(args) => super::allreduce_bench::run(args),
+        Bench::Latency(args) => super::latency_bench::run(args),
     }
 }
 

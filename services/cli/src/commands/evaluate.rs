@@ -10,8 +10,10 @@ use scenemotion_formats::submission::{
     JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Submission, Trajectory,
     decode_submission, encode_submission,
 };
+use scenemotion_metrics::interactions::{AgentForecast, SceneInteractions, analyse_scene, table};
 use scenemotion_metrics::{PREDICTION_STEPS, Report, evaluate, track_step};
 use scenemotion_model::SceneMotion;
+use scenemotion_model::predict::ScenePrediction;
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 use scenemotion_training::{Checkpoint, TrainConfig};
 
@@ -151,14 +153,26 @@ fn constant_velocity(s: &Scenario, track: usize) -> Trajectory {
 /// Predictions per scenario and track to predict: (track id, modes of (scene mode, score, 16 points)).
 type Predicted = Vec<Vec<(i64, Vec<(usize, f32, Trajectory)>)>>;
 
-fn predict_model(choice: &ModelChoice, checkpoint: &Path, scenarios: &[Scenario]) -> anyhow::Result<Predicted> {
+/// The model of a checkpoint on a device.
+pub fn load_model(checkpoint: &Path, backend: &str) -> anyhow::Result<(SceneMotion, TrainConfig, Device)> {
     let checkpoint = Checkpoint::open(checkpoint)?;
     let config = TrainConfig::parse(&checkpoint.config_text()?, &[])?;
-    let device: Device = crate::backend::device_for(&choice.backend, 0)?;
+    let device: Device = crate::backend::device_for(backend, 0)?;
     let mut model = SceneMotion::new(&config.model, &device);
     scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
+    Ok((model, config, device))
+}
+
+/// Scene-wide forecasts of every focal agent (tracks to predict first), in the world frame.
+pub fn forecast(
+    checkpoint: &Path,
+    backend: &str,
+    batch_scenes: usize,
+    scenarios: &[Scenario],
+) -> anyhow::Result<Vec<ScenePrediction>> {
+    let (model, config, device) = load_model(checkpoint, backend)?;
     let dims = Dims::WOMD;
-    let batch_scenes = choice.batch_scenes.max(1);
+    let batch_scenes = batch_scenes.max(1);
     let mut buffer = AlignedBytes::zeroed(Layout::new(dims, batch_scenes).total_bytes);
     let mut source = MemoryScenes { scenarios, dims, ranking: Ranking::Evaluation };
     let bar = progress(scenarios.len() as u64, "predicting");
@@ -170,31 +184,105 @@ fn predict_model(choice: &ModelChoice, checkpoint: &Path, scenarios: &[Scenario]
         collate(&mut buffer.as_mut_slice()[..bytes], dims, &mut source, &picks, None, 0, 0)?;
         let batch = BatchRef::parse(&buffer.as_slice()[..bytes])?;
         let x = scenemotion_model::Inputs::from_batch(&batch, &device)?;
-        let predictions = scenemotion_model::predict::postprocess(&model.forward(&x, &config.model), &batch)?;
-        for (scene, &i) in predictions.iter().zip(chunk) {
-            let s = &scenarios[i];
-            let mut tracks = Vec::new();
-            for required in &s.tracks_to_predict {
-                let id = s.tracks[required.track_index].id;
-                let agent = scene
-                    .agents
-                    .iter()
-                    .find(|a| a.track_id == id && !a.modes.is_empty())
-                    .with_context(|| format!("scenario {}: track {id} to predict has no view", s.scenario_id))?;
-                // The model's 80 steps are 0.1 s apart; the submission takes every fifth.
-                let modes = agent
-                    .modes
-                    .iter()
-                    .map(|m| (m.scene_mode, m.score, trajectory((0..PREDICTION_STEPS).map(|p| m.positions[p * 5 + 4]))))
-                    .collect();
-                tracks.push((id, modes));
-            }
-            out.push(tracks);
-        }
+        out.extend(scenemotion_model::predict::postprocess(&model.forward(&x, &config.model), &batch)?);
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();
     Ok(out)
+}
+
+fn predict_model(choice: &ModelChoice, checkpoint: &Path, scenarios: &[Scenario]) -> anyhow::Result<Predicted> {
+    let predictions = forecast(checkpoint, &choice.backend, choice.batch_scenes, scenarios)?;
+    let mut out = Vec::with_capacity(scenarios.len());
+    for (scene, s) in predictions.iter().zip(scenarios) {
+        let mut tracks = Vec::new();
+        for required in &s.tracks_to_predict {
+            let id = s.tracks[required.track_index].id;
+            let agent = scene
+                .agents
+                .iter()
+                .find(|a| a.track_id == id && !a.modes.is_empty())
+                .with_context(|| format!("scenario {}: track {id} to predict has no view", s.scenario_id))?;
+            // The model's 80 steps are 0.1 s apart; the submission takes every fifth.
+            let modes = agent
+                .modes
+                .iter()
+                .map(|m| (m.scene_mode, m.score, trajectory((0..PREDICTION_STEPS).map(|p| m.positions[p * 5 + 4]))))
+                .collect();
+            tracks.push((id, modes));
+        }
+        out.push(tracks);
+    }
+    Ok(out)
+}
+
+#[derive(clap::Args)]
+pub struct InteractionsArgs {
+    /// A checkpoint folder written by `scenemotion train`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[command(flatten)]
+    data: GroundTruth,
+    /// Seed of the random mode reassignment.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 8)]
+    batch_scenes: usize,
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+    /// The table and, per scene, the agent pairs that cluster, as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The forecasts of a scene as the interaction analysis takes them.
+pub fn agent_forecasts(scene: &ScenePrediction) -> Vec<AgentForecast> {
+    scene
+        .agents
+        .iter()
+        .filter(|a| !a.modes.is_empty())
+        .map(|a| AgentForecast {
+            track_id: a.track_id,
+            modes: a.modes.iter().map(|m| (m.scene_mode, m.score, m.positions.clone())).collect(),
+        })
+        .collect()
+}
+
+pub fn interactions(args: InteractionsArgs) -> anyhow::Result<()> {
+    let scenarios = read_scenarios(&args.data)?;
+    let predictions = forecast(&args.checkpoint, &args.backend, args.batch_scenes, &scenarios)?;
+    let scenes: Vec<SceneInteractions> = predictions
+        .iter()
+        .enumerate()
+        .map(|(i, scene)| {
+            let mut rng = scenemotion_rng::Rng::for_item(args.seed, i as u64);
+            analyse_scene(&scene.scenario_id, &agent_forecasts(scene), &mut |n| rng.int(0, n - 1))
+        })
+        .collect();
+    let t = table(&scenes);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "table": t, "scenes": scenes }))?);
+        return Ok(());
+    }
+    println!(
+        "agents with clustered waypoints ({} agents in {} scenes; DBSCAN eps 2.5 m, min 2):",
+        t.agents,
+        scenes.len()
+    );
+    for (name, value) in [
+        ("all modes merged", t.all_modes_merged),
+        ("top-1 mode", t.top_1),
+        ("top-3 modes", t.top_3),
+        ("top-6 modes", t.top_6),
+        ("avg within modes", t.avg_within_modes),
+        ("avg random mode per trajectory", t.avg_random_mode_per_trajectory),
+    ] {
+        println!("  {name:<32} {value:>6.2} %");
+    }
+    for s in scenes.iter().filter(|s| !s.pairs.is_empty()) {
+        println!("  scenario {}: {:?}", s.scenario_id, s.pairs);
+    }
+    Ok(())
 }
 
 fn submission(choice: &ModelChoice, scenarios: &[Scenario], joint: bool) -> anyhow::Result<Submission> {
@@ -269,4 +357,50 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         std::fs::write(out, encode_submission(&s)).with_context(|| format!("writing {}", out.display()))?;
     }
     print(&metrics_of(&s, &scenarios)?, args.json)
+}
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    /// A checkpoint folder written by `scenemotion train`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[command(flatten)]
+    data: GroundTruth,
+    /// Folder for the pictures (`<scenario id>.png`).
+    #[arg(long)]
+    out: PathBuf,
+    /// Draw at most this many scenes (0: all).
+    #[arg(long, default_value_t = 0)]
+    scenes: usize,
+    /// Pixels per side.
+    #[arg(long, default_value_t = 1024)]
+    size: u32,
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+}
+
+pub fn render(args: RenderArgs) -> anyhow::Result<()> {
+    let mut scenarios = read_scenarios(&args.data)?;
+    if args.scenes > 0 {
+        scenarios.truncate(args.scenes);
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let predictions = forecast(&args.checkpoint, &args.backend, 8, &scenarios)?;
+    for (scene, scenario) in predictions.iter().zip(&scenarios) {
+        let agents = agent_forecasts(scene);
+        let forecasts: Vec<scenemotion_render::Forecast> = agents
+            .iter()
+            .map(|a| scenemotion_render::Forecast {
+                track_id: a.track_id,
+                modes: a.modes.iter().map(|(_, score, p)| (*score, p.clone())).collect(),
+            })
+            .collect();
+        let clustered = scenemotion_metrics::interactions::clustered_waypoints(&agents);
+        let path = args.out.join(format!("{}.png", scenario.scenario_id));
+        let picture =
+            scenemotion_render::Picture { scenario, forecasts: &forecasts, clustered: &clustered, size: args.size };
+        scenemotion_render::write_png(&picture, &path)?;
+    }
+    println!("wrote {} pictures to {}", predictions.len(), args.out.display());
+    Ok(())
 }

@@ -4,6 +4,7 @@ pub mod data;
 pub mod evaluate;
 pub mod index;
 pub mod inspect;
+pub mod latency_bench;
 pub mod launch;
 pub mod model;
 pub mod model_bench;

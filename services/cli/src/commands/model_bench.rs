@@ -37,7 +37,7 @@ pub struct Args {
     device_index: usize,
 }
 
-fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
+pub fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
     if inputs.is_empty() {
         return Ok(scenemotion_synth::generate(0, 0));
     }
