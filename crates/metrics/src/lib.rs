@@ -139,22 +139,18 @@ fn wrap_angle(a: f64) -> f64 {
 }
 
 /// The trajectory type of a track's ground truth, from the current step to its last valid
-/// state after it.
-pub fn trajectory_type(track: &Track) -> TrajectoryType {
-    let start = &track.states[CURRENT_STEP];
-    let end = track
-        .states
-        .iter()
-        .skip(CURRENT_STEP + 1)
-        .rposition(|s| s.valid)
-        .map_or(start, |i| &track.states[CURRENT_STEP + 1 + i]);
+/// state after it; none when either is missing.
+pub fn trajectory_type(track: &Track) -> Option<TrajectoryType> {
+    let start = track.states.get(CURRENT_STEP).filter(|s| s.valid)?;
+    let last = track.states.iter().skip(CURRENT_STEP + 1).rposition(|s| s.valid)?;
+    let end = &track.states[CURRENT_STEP + 1 + last];
     let (dx_world, dy_world) = (end.center_x - start.center_x, end.center_y - start.center_y);
     let h = f64::from(start.heading);
     let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
     let heading_change = wrap_angle(f64::from(end.heading) - h);
     let speed = |s: &scenemotion_formats::ObjectState| f64::from(s.velocity_x).hypot(f64::from(s.velocity_y));
     let max_speed = speed(start).max(speed(end));
-    if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
+    Some(if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
         TrajectoryType::Stationary
     } else if heading_change.abs() < PI / 6.0 {
         if dy.abs() < 2.5 {
@@ -170,7 +166,7 @@ pub fn trajectory_type(track: &Track) -> TrajectoryType {
         TrajectoryType::LeftUTurn
     } else {
         TrajectoryType::LeftTurn
-    }
+    })
 }
 
 fn type_priority(t: ObjectType) -> u8 {
@@ -339,14 +335,14 @@ struct Cell {
 }
 
 impl Cell {
-    fn add(&mut self, s: GroupStep, bucket: usize) {
+    /// Adds a group; one without a trajectory type (no valid ground truth after the current
+    /// step) takes no part in mAP.
+    fn add(&mut self, s: GroupStep, bucket: Option<usize>) {
         self.ade.extend(s.min_ade);
         self.fde.extend(s.min_fde);
         self.misses.extend(s.miss.map(f64::from));
         self.overlaps.push(f64::from(u8::from(s.overlap)));
-        if s.candidates.is_empty() {
-            return;
-        }
+        let Some(bucket) = bucket.filter(|_| !s.candidates.is_empty()) else { return };
         let (hard, soft, truths) = self.buckets.entry(bucket).or_default();
         *truths += 1;
         let mut found = false;
@@ -399,7 +395,8 @@ pub fn evaluate(scenarios: &[Scenario], groups: &[GroupPrediction]) -> Report {
         let scenario = &scenarios[group.scenario];
         let tracks: Vec<&Track> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
         let object_type = tracks.iter().map(|t| type_priority(t.object_type)).max().unwrap_or(0);
-        let bucket = tracks.iter().map(|t| trajectory_type(t)).max().unwrap_or(TrajectoryType::Stationary).bucket();
+        let types: Option<Vec<TrajectoryType>> = tracks.iter().map(|t| trajectory_type(t)).collect();
+        let bucket = types.and_then(|t| t.into_iter().max()).map(TrajectoryType::bucket);
         for (m, _) in MEASUREMENT_STEPS {
             cells.entry((object_type, m)).or_default().add(group_step(scenario, group, m), bucket);
         }

@@ -136,8 +136,8 @@ fn map_counts_only_the_first_match_soft_map_drops_later_ones() {
 #[test]
 fn trajectory_types_including_u_turns() {
     let mut stopped = straight(1, ObjectType::Vehicle, 0.0, 0.0, 0.0);
-    assert_eq!(trajectory_type(&stopped), TrajectoryType::Stationary);
-    assert_eq!(trajectory_type(&straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0)), TrajectoryType::Straight);
+    assert_eq!(trajectory_type(&stopped), Some(TrajectoryType::Stationary));
+    assert_eq!(trajectory_type(&straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0)), Some(TrajectoryType::Straight));
     // A U-turn to the left: ends 10 m to the left, facing back, behind the start.
     let last = stopped.states.len() - 1;
     stopped.states[last] = ObjectState {
@@ -148,7 +148,7 @@ fn trajectory_types_including_u_turns() {
         valid: true,
         ..stopped.states[10]
     };
-    assert_eq!(trajectory_type(&stopped), TrajectoryType::LeftUTurn);
+    assert_eq!(trajectory_type(&stopped), Some(TrajectoryType::LeftUTurn));
     stopped.states[last] = ObjectState {
         center_x: 20.0,
         center_y: -15.0,
@@ -157,10 +157,15 @@ fn trajectory_types_including_u_turns() {
         valid: true,
         ..stopped.states[10]
     };
-    assert_eq!(trajectory_type(&stopped), TrajectoryType::RightTurn);
+    assert_eq!(trajectory_type(&stopped), Some(TrajectoryType::RightTurn));
     stopped.states[last] =
         ObjectState { center_x: 60.0, center_y: 4.0, heading: 0.1, velocity_x: 8.0, valid: true, ..stopped.states[10] };
-    assert_eq!(trajectory_type(&stopped), TrajectoryType::StraightLeft);
+    assert_eq!(trajectory_type(&stopped), Some(TrajectoryType::StraightLeft));
+    // No valid state after the current one: no type.
+    for st in &mut stopped.states[11..] {
+        st.valid = false;
+    }
+    assert_eq!(trajectory_type(&stopped), None);
 }
 
 #[test]

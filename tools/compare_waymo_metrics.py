@@ -1,0 +1,137 @@
+#!/usr/bin/env python3
+"""Compares `scenemotion metrics --json` with Waymo's official motion metrics op on the same
+submission and scenarios.
+
+Needs the waymo-open-dataset package (with TensorFlow), which the project itself does not:
+    python3 -m venv /tmp/wod && /tmp/wod/bin/pip install waymo-open-dataset-tf-2-12-0
+    /tmp/wod/bin/python tools/compare_waymo_metrics.py --submission S --scenarios F.tfrecord \
+        --ours ours.json
+Exits non-zero when any breakdown differs by more than --tolerance (default 1e-4).
+"""
+import argparse
+import json
+import sys
+
+import numpy as np
+import tensorflow as tf
+from google.protobuf import text_format
+from waymo_open_dataset.metrics.ops import py_metrics_ops
+from waymo_open_dataset.metrics.python import config_util_py
+from waymo_open_dataset.protos import motion_metrics_pb2, motion_submission_pb2, scenario_pb2
+
+CONFIG = """
+track_steps_per_second: 10
+prediction_steps_per_second: 2
+track_history_samples: 10
+track_future_samples: 80
+speed_lower_bound: 1.4
+speed_upper_bound: 11.0
+speed_scale_lower: 0.5
+speed_scale_upper: 1.0
+step_configurations { measurement_step: 5 lateral_miss_threshold: 1.0 longitudinal_miss_threshold: 2.0 }
+step_configurations { measurement_step: 9 lateral_miss_threshold: 1.8 longitudinal_miss_threshold: 3.6 }
+step_configurations { measurement_step: 15 lateral_miss_threshold: 3.0 longitudinal_miss_threshold: 6.0 }
+max_predictions: 6
+"""
+
+
+def groups(p):
+    """(object ids, [(confidence, [trajectory per object])]) per prediction group."""
+    if p.HasField("joint_prediction"):
+        modes = []
+        ids = None
+        for j in p.joint_prediction.joint_trajectories:
+            ids = [t.object_id for t in j.trajectories]
+            modes.append((j.confidence, [np.stack([t.trajectory.center_x, t.trajectory.center_y], -1) for t in j.trajectories]))
+        return [(ids, modes)]
+    return [
+        ([o.object_id], [(t.confidence, [np.stack([t.trajectory.center_x, t.trajectory.center_y], -1)]) for t in o.trajectories])
+        for o in p.single_predictions.predictions
+    ]
+
+
+def official(submission, scenarios):
+    config = motion_metrics_pb2.MotionMetricsConfig()
+    text_format.Parse(CONFIG, config)
+    by_id = {s.scenario_id: s for s in scenarios}
+    results = None
+    for p in submission.scenario_predictions:
+        s = by_id[p.scenario_id]
+        g = groups(p)
+        agents = max(len(ids) for ids, _ in g)
+        k = 6
+        num_tracks = len(s.tracks)
+        gt = np.zeros([1, num_tracks, 91, 7], np.float32)
+        valid = np.zeros([1, num_tracks, 91], bool)
+        types = np.zeros([1, num_tracks], np.int64)
+        index = {}
+        for i, t in enumerate(s.tracks):
+            index[t.id] = i
+            types[0, i] = t.object_type
+            for step, st in enumerate(t.states):
+                gt[0, i, step] = [st.center_x, st.center_y, st.length, st.width, st.heading, st.velocity_x, st.velocity_y]
+                valid[0, i, step] = st.valid
+        trajectories = np.zeros([1, len(g), k, agents, 16, 2], np.float32)
+        scores = np.zeros([1, len(g), k], np.float32)
+        gt_indices = np.zeros([1, len(g), agents], np.int64)
+        gt_mask = np.zeros([1, len(g), agents], bool)
+        for gi, (ids, modes) in enumerate(g):
+            for a, object_id in enumerate(ids):
+                gt_indices[0, gi, a] = index[object_id]
+                gt_mask[0, gi, a] = True
+            for mi, (confidence, per_object) in enumerate(modes[:k]):
+                scores[0, gi, mi] = confidence
+                for a, t in enumerate(per_object):
+                    trajectories[0, gi, mi, a] = t
+        out = py_metrics_ops.motion_metrics(
+            config=config.SerializeToString(),
+            prediction_trajectory=tf.constant(trajectories),
+            prediction_score=tf.constant(scores),
+            ground_truth_trajectory=tf.constant(gt),
+            ground_truth_is_valid=tf.constant(valid),
+            prediction_ground_truth_indices=tf.constant(gt_indices),
+            prediction_ground_truth_indices_mask=tf.constant(gt_mask),
+            object_type=tf.constant(types),
+        )
+        # The op accumulates per call; evaluate all scenarios in one batch instead when they
+        # share shapes. Here: one call per scenario is enough for single-scenario checks.
+        results = out
+    names = config_util_py.get_breakdown_names_from_motion_config(config)
+    fields = ["min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision"]
+    if len(results) > 5:
+        fields.append("soft_mean_average_precision")
+    return {name: {f: float(results[j][i]) for j, f in enumerate(fields)} for i, name in enumerate(names)}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--submission", required=True)
+    parser.add_argument("--scenarios", required=True)
+    parser.add_argument("--ours", required=True)
+    parser.add_argument("--tolerance", type=float, default=1e-4)
+    args = parser.parse_args()
+    submission = motion_submission_pb2.MotionChallengeSubmission()
+    submission.ParseFromString(open(args.submission, "rb").read())
+    scenarios = []
+    for record in tf.data.TFRecordDataset(args.scenarios):
+        s = scenario_pb2.Scenario()
+        s.ParseFromString(record.numpy())
+        scenarios.append(s)
+    if len(submission.scenario_predictions) != 1:
+        sys.exit("this check takes one scenario")
+    theirs = official(submission, scenarios)
+    ours = json.load(open(args.ours))
+    worst = 0.0
+    for name, metrics in theirs.items():
+        for field, value in metrics.items():
+            mine = ours[name][field]
+            diff = abs(mine - value)
+            worst = max(worst, diff)
+            flag = "" if diff <= args.tolerance else "  <-- differs"
+            print(f"{name:<22} {field:<28} official {value:10.5f} ours {mine:10.5f}{flag}")
+    print(f"largest difference {worst:.2e}")
+    sys.exit(0 if worst <= args.tolerance else 1)
+
+
+if __name__ == "__main__":
+    main()
