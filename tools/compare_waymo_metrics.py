@@ -51,51 +51,49 @@ def groups(p):
 
 
 def official(submission, scenarios):
+    """The official op on every scenario of the submission in one batch (padded)."""
     config = motion_metrics_pb2.MotionMetricsConfig()
     text_format.Parse(CONFIG, config)
     by_id = {s.scenario_id: s for s in scenarios}
-    results = None
-    for p in submission.scenario_predictions:
-        s = by_id[p.scenario_id]
-        g = groups(p)
-        agents = max(len(ids) for ids, _ in g)
-        k = 6
-        num_tracks = len(s.tracks)
-        gt = np.zeros([1, num_tracks, 91, 7], np.float32)
-        valid = np.zeros([1, num_tracks, 91], bool)
-        types = np.zeros([1, num_tracks], np.int64)
+    entries = [(by_id[p.scenario_id], groups(p)) for p in submission.scenario_predictions]
+    b = len(entries)
+    tracks = max(len(s.tracks) for s, _ in entries)
+    preds = max(len(g) for _, g in entries)
+    agents = max(len(ids) for _, g in entries for ids, _ in g)
+    k = 6
+    gt = np.zeros([b, tracks, 91, 7], np.float32)
+    valid = np.zeros([b, tracks, 91], bool)
+    types = np.zeros([b, tracks], np.int64)
+    trajectories = np.zeros([b, preds, k, agents, 16, 2], np.float32)
+    scores = np.zeros([b, preds, k], np.float32)
+    gt_indices = np.zeros([b, preds, agents], np.int64)
+    gt_mask = np.zeros([b, preds, agents], bool)
+    for bi, (s, g) in enumerate(entries):
         index = {}
         for i, t in enumerate(s.tracks):
             index[t.id] = i
-            types[0, i] = t.object_type
+            types[bi, i] = t.object_type
             for step, st in enumerate(t.states):
-                gt[0, i, step] = [st.center_x, st.center_y, st.length, st.width, st.heading, st.velocity_x, st.velocity_y]
-                valid[0, i, step] = st.valid
-        trajectories = np.zeros([1, len(g), k, agents, 16, 2], np.float32)
-        scores = np.zeros([1, len(g), k], np.float32)
-        gt_indices = np.zeros([1, len(g), agents], np.int64)
-        gt_mask = np.zeros([1, len(g), agents], bool)
+                gt[bi, i, step] = [st.center_x, st.center_y, st.length, st.width, st.heading, st.velocity_x, st.velocity_y]
+                valid[bi, i, step] = st.valid
         for gi, (ids, modes) in enumerate(g):
             for a, object_id in enumerate(ids):
-                gt_indices[0, gi, a] = index[object_id]
-                gt_mask[0, gi, a] = True
+                gt_indices[bi, gi, a] = index[object_id]
+                gt_mask[bi, gi, a] = True
             for mi, (confidence, per_object) in enumerate(modes[:k]):
-                scores[0, gi, mi] = confidence
+                scores[bi, gi, mi] = confidence
                 for a, t in enumerate(per_object):
-                    trajectories[0, gi, mi, a] = t
-        out = py_metrics_ops.motion_metrics(
-            config=config.SerializeToString(),
-            prediction_trajectory=tf.constant(trajectories),
-            prediction_score=tf.constant(scores),
-            ground_truth_trajectory=tf.constant(gt),
-            ground_truth_is_valid=tf.constant(valid),
-            prediction_ground_truth_indices=tf.constant(gt_indices),
-            prediction_ground_truth_indices_mask=tf.constant(gt_mask),
-            object_type=tf.constant(types),
-        )
-        # The op accumulates per call; evaluate all scenarios in one batch instead when they
-        # share shapes. Here: one call per scenario is enough for single-scenario checks.
-        results = out
+                    trajectories[bi, gi, mi, a] = t
+    results = py_metrics_ops.motion_metrics(
+        config=config.SerializeToString(),
+        prediction_trajectory=tf.constant(trajectories),
+        prediction_score=tf.constant(scores),
+        ground_truth_trajectory=tf.constant(gt),
+        ground_truth_is_valid=tf.constant(valid),
+        prediction_ground_truth_indices=tf.constant(gt_indices),
+        prediction_ground_truth_indices_mask=tf.constant(gt_mask),
+        object_type=tf.constant(types),
+    )
     names = config_util_py.get_breakdown_names_from_motion_config(config)
     fields = ["min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision"]
     if len(results) > 5:
@@ -113,12 +111,10 @@ def main():
     submission = motion_submission_pb2.MotionChallengeSubmission()
     submission.ParseFromString(open(args.submission, "rb").read())
     scenarios = []
-    for record in tf.data.TFRecordDataset(args.scenarios):
+    for record in tf.data.TFRecordDataset(tf.io.gfile.glob(args.scenarios)):
         s = scenario_pb2.Scenario()
         s.ParseFromString(record.numpy())
         scenarios.append(s)
-    if len(submission.scenario_predictions) != 1:
-        sys.exit("this check takes one scenario")
     theirs = official(submission, scenarios)
     ours = json.load(open(args.ours))
     worst = 0.0

@@ -130,6 +130,12 @@ impl TrajectoryType {
     }
 }
 
+/// A ground-truth position as the official implementation sees it: rounded to f32 (its
+/// tensors are float32), which matters at the 1e-4 level for coordinates in the thousands.
+fn f32_position(s: &scenemotion_formats::ObjectState) -> (f64, f64) {
+    (f64::from(s.center_x as f32), f64::from(s.center_y as f32))
+}
+
 fn wrap_angle(a: f64) -> f64 {
     let mut a = (a + PI) % (2.0 * PI);
     if a < 0.0 {
@@ -144,7 +150,8 @@ pub fn trajectory_type(track: &Track) -> Option<TrajectoryType> {
     let start = track.states.get(CURRENT_STEP).filter(|s| s.valid)?;
     let last = track.states.iter().skip(CURRENT_STEP + 1).rposition(|s| s.valid)?;
     let end = &track.states[CURRENT_STEP + 1 + last];
-    let (dx_world, dy_world) = (end.center_x - start.center_x, end.center_y - start.center_y);
+    let ((sx, sy), (ex, ey)) = (f32_position(start), f32_position(end));
+    let (dx_world, dy_world) = (ex - sx, ey - sy);
     let h = f64::from(start.heading);
     let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
     let heading_change = wrap_angle(f64::from(end.heading) - h);
@@ -200,7 +207,8 @@ fn displacement(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> (O
         let s = &track.states[track_step(p)];
         s.valid.then(|| {
             let (x, y) = point(t, p);
-            (x - s.center_x).hypot(y - s.center_y)
+            let (gx, gy) = f32_position(s);
+            (x - gx).hypot(y - gy)
         })
     };
     let errors: Vec<f64> = (0..=m).filter_map(error).collect();
@@ -219,7 +227,8 @@ fn within(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> Option<b
     let scale = speed_scale(f64::from(now.velocity_x).hypot(f64::from(now.velocity_y)));
     let (lat_threshold, lon_threshold) = thresholds(m);
     let (x, y) = point(t, m);
-    let (ex, ey) = (x - s.center_x, y - s.center_y);
+    let (gx, gy) = f32_position(s);
+    let (ex, ey) = (x - gx, y - gy);
     let h = f64::from(s.heading);
     let (lon, lat) = (ex * h.cos() + ey * h.sin(), -ex * h.sin() + ey * h.cos());
     Some(lat.abs() <= lat_threshold * scale && lon.abs() <= lon_threshold * scale)
@@ -249,12 +258,12 @@ fn overlaps(scenario: &Scenario, group: &GroupPrediction, mode: &JointMode, m: u
         let track = &scenario.tracks[track_index];
         for (p, &heading) in heading.iter().enumerate().take(m + 1) {
             let step = track_step(p);
+            // The box takes the agent's dimensions at that step, valid or not, as the official
+            // implementation does.
             let own = &track.states[step];
-            if !own.valid {
-                continue;
-            }
             let (x, y) = point(t, p);
-            let predicted = OrientedBox { x, y, heading, length: f64::from(own.length), width: f64::from(own.width) };
+            let predicted =
+                OrientedBox { x, y, heading, length: f64::from(own.length).abs(), width: f64::from(own.width).abs() };
             let hit = scenario.tracks.iter().enumerate().any(|(i, other)| {
                 let s = &other.states[step];
                 i != track_index
@@ -263,11 +272,11 @@ fn overlaps(scenario: &Scenario, group: &GroupPrediction, mode: &JointMode, m: u
                     && intersection_area(
                         &predicted,
                         &OrientedBox {
-                            x: s.center_x,
-                            y: s.center_y,
+                            x: f32_position(s).0,
+                            y: f32_position(s).1,
                             heading: f64::from(s.heading),
-                            length: f64::from(s.length),
-                            width: f64::from(s.width),
+                            length: f64::from(s.length).abs(),
+                            width: f64::from(s.width).abs(),
                         },
                     ) > 0.0
             });
@@ -356,11 +365,13 @@ impl Cell {
         }
     }
 
+    /// The breakdown's metrics: -1 without any group; a metric no group gave a value for is 0,
+    /// as in the official implementation.
     fn metrics(&self) -> Metrics {
         if self.overlaps.is_empty() {
             return Metrics::EMPTY;
         }
-        let mean = |v: &[f64]| if v.is_empty() { -1.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+        let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
         let map = |soft: bool| {
             let aps: Vec<f64> = self
                 .buckets

@@ -82,15 +82,28 @@ fn invalid_ground_truth_steps_are_left_out_and_give_null_results() {
     };
     t.states[track_step(0)].valid = false; // ... where the ground truth is invalid
     t.states[track_step(5)].valid = false; // and the 3 s point is invalid
-    let s = scenario(vec![t]);
-    let report = evaluate(&[s], &[group(vec![0], vec![(1.0, vec![shifted])])]);
+    // A second vehicle far away, predicted 1 m to the side everywhere.
+    let other = straight(2, ObjectType::Vehicle, 0.0, 500.0, 10.0);
+    let off = truth_shifted(&other, 0.0, 1.0);
+    let s = scenario(vec![t, other]);
+    let report = evaluate(&[s], &[group(vec![0], vec![(1.0, vec![shifted])]), group(vec![1], vec![(1.0, vec![off])])]);
     let at3 = report["TYPE_VEHICLE_5"];
-    assert_eq!(at3.min_ade, 0.0, "the invalid first point does not count");
-    assert_eq!(at3.min_fde, -1.0, "no FDE without ground truth at the step");
-    assert_eq!(at3.miss_rate, -1.0, "no miss result either");
-    assert_eq!(at3.mean_average_precision, -1.0, "nor an mAP sample");
+    assert!((at3.min_ade - 0.5).abs() < 1e-6, "the invalid first point does not count: {at3:?}");
+    assert!((at3.min_fde - 1.0).abs() < 1e-6, "no FDE for the first group: {at3:?}");
+    // 1 m lateral at 3 s misses at 10 m/s (threshold 1.0 x 0.948); the first group gives no result.
+    assert_eq!(at3.miss_rate, 1.0);
     assert_eq!(at3.overlap_rate, 0.0, "the overlap is always counted");
+
+    // A breakdown whose groups all lack ground truth at the step reports 0 (as the official
+    // implementation), an empty one -1.
+    let mut lone = straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0);
+    lone.states[track_step(5)].valid = false;
+    let exact = truth_shifted(&lone, 0.0, 0.0);
+    let report = evaluate(&[scenario(vec![lone])], &[group(vec![0], vec![(1.0, vec![exact])])]);
+    let at3 = report["TYPE_VEHICLE_5"];
+    assert_eq!((at3.min_fde, at3.miss_rate, at3.mean_average_precision), (0.0, 0.0, 0.0));
     assert_eq!(report["TYPE_VEHICLE_9"].miss_rate, 0.0);
+    assert_eq!(report["TYPE_CYCLIST_5"].miss_rate, -1.0);
 }
 
 #[test]
