@@ -36,7 +36,7 @@ pub struct MetricsArgs {
 pub struct GroundTruth {
     /// The ground-truth scenarios: a dataset index (`.arrow`) or TFRecord shards.
     #[arg(long, num_args = 1.., required = true)]
-    data: Vec<String>,
+    pub data: Vec<String>,
 }
 
 #[derive(clap::Args)]
@@ -85,7 +85,7 @@ pub struct ModelChoice {
     backend: String,
 }
 
-fn read_scenarios(data: &GroundTruth) -> anyhow::Result<Vec<Scenario>> {
+pub fn read_scenarios(data: &GroundTruth) -> anyhow::Result<Vec<Scenario>> {
     let mut indexed = open_scenarios(&data.data, false)?;
     (0..indexed.len()).map(|i| Ok(indexed.read(i)?)).collect()
 }
@@ -403,4 +403,16 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
     }
     println!("wrote {} pictures to {}", predictions.len(), args.out.display());
     Ok(())
+}
+
+/// Waymo's metrics (marginal) of a checkpoint, or of constant velocity without one, on
+/// `scenarios`.
+pub fn waymo_metrics(checkpoint: Option<&Path>, scenarios: &[Scenario]) -> anyhow::Result<Report> {
+    let choice = ModelChoice {
+        checkpoint: checkpoint.map(Path::to_path_buf),
+        model: checkpoint.is_none().then(|| "constant-velocity".to_string()),
+        batch_scenes: 8,
+        backend: "cpu".into(),
+    };
+    metrics_of(&submission(&choice, scenarios, false)?, scenarios)
 }

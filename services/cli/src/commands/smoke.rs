@@ -83,7 +83,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "  constant-velocity baseline:       ADE {:.2} m, FDE {:.2} m",
         v.constant_velocity_ade, v.constant_velocity_fde
     );
-    if let Some(c) = checkpoint::latest(t.checkpoint_root())? {
+    let latest = checkpoint::latest(t.checkpoint_root())?;
+    if let Some(c) = &latest {
+        // The official metrics of the final checkpoint and of constant velocity on the same scenes.
+        let scenarios =
+            super::evaluate::read_scenarios(&super::evaluate::GroundTruth { data: vec![val_glob.clone()] })?;
+        let model = super::evaluate::waymo_metrics(Some(&c.dir), &scenarios)?["ALL"];
+        let cv = super::evaluate::waymo_metrics(None, &scenarios)?["ALL"];
+        println!(
+            "  Waymo metrics (all types and horizons): mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
+            model.mean_average_precision, model.min_ade, model.min_fde, model.miss_rate, model.overlap_rate
+        );
+        println!(
+            "    constant velocity:                    mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
+            cv.mean_average_precision, cv.min_ade, cv.min_fde, cv.miss_rate, cv.overlap_rate
+        );
         println!("  checkpoint: {}", c.dir.display());
     }
     if let Some(addr) = outcome.metrics_addr {
