@@ -3,8 +3,8 @@
 submission and scenarios.
 
 Needs the waymo-open-dataset package (with TensorFlow), which the project itself does not:
-    python3 -m venv /tmp/wod && /tmp/wod/bin/pip install waymo-open-dataset-tf-2-12-0
-    /tmp/wod/bin/python tools/compare_waymo_metrics.py --submission S --scenarios F.tfrecord \
+    python3 -m venv wod-venv && wod-venv/bin/pip install waymo-open-dataset-tf-2-12-0
+    wod-venv/bin/python tools/compare_waymo_metrics.py --submission S --scenarios F.tfrecord \
         --ours ours.json
 Exits non-zero when any breakdown differs by more than --tolerance (default 1e-4).
 """
