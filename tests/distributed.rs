@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use scenemotion_e2e::{free_port, generated_splits, read_safetensors, run_ok, scenemotion_bin, workspace_root};
+use scenemotion_e2e::{
+    TINY_MODEL, free_port, generated_splits, read_safetensors, run_ok, scenemotion_bin, workspace_root,
+};
 
 /// The tiny model without dropout (dropout masks differ between ranks), batches of
 /// `batch_scenes`, one joint and one marginal epoch.
@@ -17,11 +19,6 @@ fn args(out: &Path, train: &str, batch_scenes: usize, extra: &[&str]) -> Vec<Str
         format!("run.out={:?}", out.display().to_string()),
         format!("data.train=[{train:?}]"),
         format!("data.batch_scenes={batch_scenes}"),
-        "model.hidden=32".into(),
-        "model.feed_forward=64".into(),
-        "model.red_tokens=8".into(),
-        "model.motion_layers=1".into(),
-        "model.head_hidden=64".into(),
         "model.dropout=0.0".into(),
         "schedule.joint_epochs=1".into(),
         "schedule.marginal_epochs=1".into(),
@@ -30,7 +27,7 @@ fn args(out: &Path, train: &str, batch_scenes: usize, extra: &[&str]) -> Vec<Str
         "distributed.hash_every_steps=1".into(),
         "distributed.bucket_mb=0.1".into(),
     ];
-    args.extend(extra.iter().map(|s| s.to_string()));
+    args.extend(TINY_MODEL.iter().chain(extra).map(|s| s.to_string()));
     args
 }
 

@@ -9,7 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use scenemotion_e2e::{free_port, generated_splits, http_get, scenemotion_bin, workspace_root};
+use scenemotion_e2e::{TINY_MODEL, free_port, generated_splits, http_get, scenemotion_bin, workspace_root};
 
 static JOBS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
@@ -41,17 +41,12 @@ fn launch(out: &Path, train: &str, trainers: usize, workers: usize, extra: &[&st
         ),
         format!("data.train=[{train:?}]"),
         "data.batch_scenes=2".into(),
-        "model.hidden=32".into(),
-        "model.feed_forward=64".into(),
-        "model.red_tokens=8".into(),
-        "model.motion_layers=1".into(),
-        "model.head_hidden=64".into(),
         "checkpoint.every_steps=2".into(),
         "checkpoint.keep_last=2".into(),
         "distributed.bind_host=\"127.0.0.1\"".into(),
         "distributed.timeout_s=10".into(),
     ];
-    args.extend(extra.iter().map(|s| s.to_string()));
+    args.extend(TINY_MODEL.iter().chain(extra).map(|s| s.to_string()));
     let mut child = Command::new(scenemotion_bin())
         .args(&args)
         .env("RUST_LOG", "info")

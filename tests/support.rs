@@ -174,3 +174,12 @@ pub fn read_safetensors(path: &Path) -> std::collections::BTreeMap<String, Vec<f
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
 }
+
+/// Overrides of `configs/smoke.toml` that make its model tiny, for quick runs in tests.
+pub const TINY_MODEL: &[&str] = &[
+    "model.hidden=32",
+    "model.feed_forward=64",
+    "model.red_tokens=8",
+    "model.motion_layers=1",
+    "model.head_hidden=64",
+];

@@ -6,7 +6,9 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use scenemotion_e2e::{generated_splits, http_get, parse_exposition, run_ok, scenemotion_bin, workspace_root};
+use scenemotion_e2e::{
+    TINY_MODEL, generated_splits, http_get, parse_exposition, run_ok, scenemotion_bin, workspace_root,
+};
 
 /// A tiny model on 2-scene batches, one joint and one marginal epoch.
 fn train_args(out: &Path, train: &str, val: &str, extra: &[&str]) -> Vec<String> {
@@ -18,16 +20,11 @@ fn train_args(out: &Path, train: &str, val: &str, extra: &[&str]) -> Vec<String>
         format!("data.train=[{train:?}]"),
         format!("data.val=[{val:?}]"),
         "data.batch_scenes=2".into(),
-        "model.hidden=32".into(),
-        "model.feed_forward=64".into(),
-        "model.red_tokens=8".into(),
-        "model.motion_layers=1".into(),
-        "model.head_hidden=64".into(),
         "schedule.joint_epochs=1".into(),
         "schedule.marginal_epochs=1".into(),
         "validation.every_epochs=1".into(),
     ];
-    args.extend(extra.iter().map(|s| s.to_string()));
+    args.extend(TINY_MODEL.iter().chain(extra).map(|s| s.to_string()));
     args
 }
 

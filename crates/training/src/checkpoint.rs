@@ -12,6 +12,7 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use scenemotion_transport::Position;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -43,6 +44,13 @@ pub struct TrainState {
     pub samples_trained: u64,
     /// The last epoch validated, so a resumed run does not validate it again.
     pub validated_epochs: u64,
+}
+
+impl TrainState {
+    /// The next batch to train on; `None` when the run is over.
+    pub fn next_position(&self) -> Option<Position> {
+        self.next.as_deref().and_then(|p| p.parse().ok())
+    }
 }
 
 /// A complete checkpoint on disk.
@@ -113,6 +121,12 @@ pub fn list(root: &Path) -> Result<Vec<Checkpoint>, TrainError> {
 /// The newest complete checkpoint under `root`.
 pub fn latest(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
     Ok(list(root)?.pop())
+}
+
+/// Where a run whose checkpoints are under `root` resumes: the next batch of its newest
+/// checkpoint, the start without one.
+pub fn resume_position(root: &Path) -> Result<Position, TrainError> {
+    Ok(latest(root)?.and_then(|c| c.state.next_position()).unwrap_or_default())
 }
 
 fn sync_file(path: &Path) -> Result<(), TrainError> {

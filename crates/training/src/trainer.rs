@@ -181,7 +181,7 @@ impl Trainer {
 
     /// The next batch the run needs (where a data source must start), `None` when it is over.
     pub fn next_position(&self) -> Option<Position> {
-        self.state.next.as_deref().and_then(|p| p.parse().ok())
+        self.state.next_position()
     }
 
     /// Learning rate of an epoch: the base rate halved every `halve_every_epochs` epochs of

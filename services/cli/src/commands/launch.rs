@@ -183,7 +183,7 @@ impl Job {
     /// Where the run stands on disk: the next batch of the newest checkpoint.
     fn checkpoint_position(&self) -> anyhow::Result<Position> {
         let root = Path::new(&self.config.run.out).join("checkpoints");
-        Ok(checkpoint::latest(&root)?.and_then(|c| c.state.next.and_then(|n| n.parse().ok())).unwrap_or_default())
+        Ok(checkpoint::resume_position(&root)?)
     }
 
     /// The next batch trainer `rank` needs, read from its metrics; the checkpoint's position

@@ -56,9 +56,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let source = super::train::open_train(&config)?;
             let plan = super::train::plan(&config, source.len(), rank, world_size)?;
             let from = match args.from.as_str() {
-                "auto" => checkpoint::latest(&Path::new(&config.run.out).join("checkpoints"))?
-                    .and_then(|c| c.state.next.and_then(|n| n.parse().ok()))
-                    .unwrap_or_default(),
+                "auto" => checkpoint::resume_position(&Path::new(&config.run.out).join("checkpoints"))?,
                 p => p.parse().map_err(anyhow::Error::msg)?,
             };
             (source, plan, config.run.job, from)
