@@ -26,63 +26,63 @@ pub struct FlatGradients {
 
 struct Collect<'a, 'c> {
     grads: &'a GradientsParams,
-    out: &'a mut FlatGradients,
-    /// Buckets handed to the collective while the rest is still being copied out.
+    slots: Vec<Slot>,
+    device: Option<Device>,
+    /// The bucket being filled, and how many elements the buckets before it hold.
+    bucket: Vec<f32>,
+    before: usize,
+    /// Full buckets go to the collective while the rest is still being copied out.
     reduce: Option<Reduce<'c>>,
 }
 
 struct Reduce<'a> {
     collective: &'a Collective,
     bucket_elements: usize,
-    bucket_start: usize,
-    pending: Vec<(usize, Pending<Vec<f32>>)>,
-}
-
-impl Reduce<'_> {
-    fn submit(&mut self, values: &[f32], upto: usize) {
-        if upto > self.bucket_start {
-            let bucket = values[self.bucket_start..upto].to_vec();
-            self.pending.push((self.bucket_start, self.collective.all_reduce_sum(bucket)));
-            self.bucket_start = upto;
-        }
-    }
+    pending: Vec<Pending<Vec<f32>>>,
 }
 
 impl ModuleVisitor for Collect<'_, '_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let shape = param.shape().dims::<D>().to_vec();
         let len: usize = shape.iter().product();
-        let offset = self.out.values.len();
+        let offset = self.before + self.bucket.len();
         let grad = self.grads.get::<D>(param.id);
         let present = grad.is_some();
         match grad {
             Some(grad) => {
-                self.out.device.get_or_insert_with(|| grad.device());
+                self.device.get_or_insert_with(|| grad.device());
                 let data = grad.into_data();
                 match data.as_slice::<f32>() {
-                    Ok(values) => self.out.values.extend_from_slice(values),
-                    Err(_) => self.out.values.extend(data.iter::<f32>()),
+                    Ok(values) => self.bucket.extend_from_slice(values),
+                    Err(_) => self.bucket.extend(data.iter::<f32>()),
                 }
             }
-            None => self.out.values.resize(offset + len, 0.0),
+            None => self.bucket.resize(self.bucket.len() + len, 0.0),
         }
-        self.out.slots.push(Slot { id: param.id, shape, offset, present });
-        if let Some(r) = &mut self.reduce {
-            let filled = self.out.values.len();
-            if filled - r.bucket_start >= r.bucket_elements {
-                r.submit(&self.out.values, filled);
-            }
+        self.slots.push(Slot { id: param.id, shape, offset, present });
+        if let Some(r) = &mut self.reduce
+            && self.bucket.len() >= r.bucket_elements
+        {
+            // Hand the bucket over as it is (no copy) and start the next one.
+            let full = std::mem::replace(&mut self.bucket, Vec::with_capacity(r.bucket_elements));
+            self.before += full.len();
+            r.pending.push(r.collective.all_reduce_sum(full));
         }
+    }
+}
+
+impl<'a, 'c> Collect<'a, 'c> {
+    fn new(grads: &'a GradientsParams, capacity: usize, reduce: Option<Reduce<'c>>) -> Self {
+        Collect { grads, slots: Vec::new(), device: None, bucket: Vec::with_capacity(capacity), before: 0, reduce }
     }
 }
 
 impl FlatGradients {
     /// Copies the gradients of `module`'s parameters out of `grads`.
     pub fn collect<M: Module>(module: &M, grads: &GradientsParams) -> Self {
-        let mut out =
-            FlatGradients { values: Vec::with_capacity(module.num_params()), slots: Vec::new(), device: None };
-        module.visit(&mut Collect { grads, out: &mut out, reduce: None });
-        out
+        let mut visitor = Collect::new(grads, module.num_params(), None);
+        module.visit(&mut visitor);
+        FlatGradients { values: visitor.bucket, slots: visitor.slots, device: visitor.device }
     }
 
     /// Copies the gradients out and sums them over all ranks of `collective`, bucket by
@@ -93,19 +93,20 @@ impl FlatGradients {
         collective: &Collective,
         bucket_elements: usize,
     ) -> Result<Self, CollectiveError> {
-        let mut out =
-            FlatGradients { values: Vec::with_capacity(module.num_params()), slots: Vec::new(), device: None };
-        let reduce =
-            Reduce { collective, bucket_elements: bucket_elements.max(1), bucket_start: 0, pending: Vec::new() };
-        let mut visitor = Collect { grads, out: &mut out, reduce: Some(reduce) };
+        let bucket_elements = bucket_elements.max(1);
+        let reduce = Reduce { collective, bucket_elements, pending: Vec::new() };
+        let mut visitor = Collect::new(grads, bucket_elements.min(module.num_params()), Some(reduce));
         module.visit(&mut visitor);
-        let mut reduce = visitor.reduce.take().expect("set above");
-        reduce.submit(&out.values, out.values.len());
-        for (start, pending) in reduce.pending {
-            let summed = pending.wait()?;
-            out.values[start..start + summed.len()].copy_from_slice(&summed);
+        let Collect { slots, device, bucket, reduce, .. } = visitor;
+        let mut pending = reduce.expect("set above").pending;
+        if !bucket.is_empty() {
+            pending.push(collective.all_reduce_sum(bucket));
         }
-        Ok(out)
+        let mut values = Vec::with_capacity(module.num_params());
+        for p in pending {
+            values.extend_from_slice(&p.wait()?);
+        }
+        Ok(FlatGradients { values, slots, device })
     }
 
     /// The global L2 norm, in f64 so that millions of squares do not lose precision; not finite
