@@ -39,16 +39,13 @@ pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
 pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
         Model::Export { checkpoint, out } => {
-            let checkpoint = scenemotion_training::Checkpoint::open(&checkpoint)?;
-            let config = scenemotion_training::TrainConfig::parse(&checkpoint.config_text()?, &[])?;
-            let mut model = SceneMotion::new(&config.model, &Device::flex());
-            scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
+            let (model, _, _) = super::evaluate::load_model(&checkpoint, "cpu")?;
             scenemotion_model::weights::export_safetensors(&model, &out)?;
             println!(
-                "wrote {} ({} parameters, step {})",
+                "wrote {} ({} parameters, from {})",
                 out.display(),
                 burn::module::Module::num_params(&model),
-                checkpoint.state.step
+                checkpoint.display()
             );
             Ok(())
         }
