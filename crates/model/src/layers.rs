@@ -1,9 +1,12 @@
 //! Transformer blocks: masked multi-head attention, the cross-attention layer and the decoder
 //! layer (pre-LayerNorm, ReLU feed-forward, dropout, biases on).
 
+use burn::backend::Dispatch;
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::relu;
+
+use crate::attention::AttentionBackend;
 
 use crate::ModelConfig;
 
@@ -33,14 +36,17 @@ impl Attention {
         let q = split(self.query.forward(q), lq);
         let k = split(self.key.forward(kv.clone()), lk);
         let v = split(self.value.forward(kv), lk);
-        let mut scores = q.matmul(k.transpose()).div_scalar((d as f32).sqrt());
-        if let Some(valid) = key_valid {
-            let hidden_keys = valid.clone().bool_not().reshape([b, 1, 1, lk]);
-            // A large finite value, so a row with every key masked stays finite (and is zeroed below).
-            scores = scores.mask_fill(hidden_keys, -1.0e9);
-        }
-        let weights = softmax(scores, 3);
-        let context = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, hidden]);
+        // 1/sqrt(d) is a power of two for the model's head sizes, so scaling q first is exact.
+        let q = q.div_scalar((d as f32).sqrt());
+        let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
+        let context = Tensor::<4>::from_dispatch(match key_valid {
+            Some(valid) => {
+                let hidden_keys = valid.clone().bool_not().reshape([b, 1, 1, lk]).into_dispatch();
+                <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden_keys)
+            }
+            None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
+        });
+        let context = context.swap_dims(1, 2).reshape([b, lq, hidden]);
         let out = self.output.forward(context);
         match key_valid {
             // Zero the output of a query whose keys are all masked.

@@ -1,10 +1,12 @@
-//! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`), inputs
+//! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`,
+//! `attention`: the fused attention operation and its backward pass), inputs
 //! read from batches (`input`), the loss (`loss`), inference post-processing (`predict`),
 //! weights (`weights`) and the parameter summary (`summary`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
 
+pub mod attention;
 pub mod config;
 pub mod encoder;
 pub mod input;

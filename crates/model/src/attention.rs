@@ -1,0 +1,152 @@
+//! Scaled dot-product attention as one backend operation, so that the CPU backend runs it fused
+//! (scores are never written out whole) and training keeps no score tensors between the forward
+//! and the backward pass.
+//!
+//! burn's autodiff decomposes attention into matmul, mask, softmax and matmul and keeps each of
+//! their [views, heads, queries, keys] outputs until the backward pass: for the reduction decoder
+//! that is 55 MB per tensor and layer for one scene. Here the forward pass keeps only its inputs
+//! and output, and the backward pass recomputes the attention weights once.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::ops::{AttentionModuleOptions, ModuleOps};
+use burn::backend::tensor::{BoolTensor, FloatTensor};
+use burn::backend::{Autodiff, Backend, Flex, backend_extension};
+
+/// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
+/// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
+/// query whose keys are all masked outputs 0 and passes no gradient back.
+#[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
+pub trait AttentionBackend: Backend {
+    fn masked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        hidden: BoolTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let out = Self::float_matmul(attention_weights::<Self>(q, k, Some(hidden.clone())), v);
+        Self::float_mul(out, seen_queries::<Self>(hidden))
+    }
+
+    /// The same with every key visible.
+    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::float_matmul(attention_weights::<Self>(q, k, None), v)
+    }
+}
+
+/// `softmax(q k^T)` with masked keys at a large negative value (a row with every key masked
+/// stays finite; its output and gradient are zeroed by the callers).
+fn attention_weights<B: Backend>(
+    q: FloatTensor<B>,
+    k: FloatTensor<B>,
+    hidden: Option<BoolTensor<B>>,
+) -> FloatTensor<B> {
+    let scores = B::float_matmul(q, B::float_transpose(k));
+    let scores = match hidden {
+        Some(hidden) => B::float_mask_fill(scores, hidden, (-1.0e30f32).into()),
+        None => scores,
+    };
+    B::softmax(scores, 3)
+}
+
+/// 1 for a query that sees at least one key, 0 otherwise: [B, 1 or h, Lq or 1, 1].
+fn seen_queries<B: Backend>(hidden: BoolTensor<B>) -> FloatTensor<B> {
+    let seen = B::bool_any_dim(B::bool_not(hidden), 3);
+    let dtype = burn::tensor::FloatDType::F32;
+    B::bool_into_float(seen, dtype)
+}
+
+/// flex's own kernel: tiled over the keys with an online softmax; fully masked rows give 0.
+impl AttentionBackend for Flex {
+    fn masked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        hidden: BoolTensor<Self>,
+    ) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::attention(q, k, v, Some(hidden), None, UNSCALED)
+    }
+
+    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::attention(q, k, v, None, None, UNSCALED)
+    }
+}
+
+/// The callers scale q.
+const UNSCALED: AttentionModuleOptions = AttentionModuleOptions { scale: Some(1.0), softcap: None, is_causal: false };
+
+#[cfg(feature = "wgpu")]
+impl AttentionBackend for burn::backend::Cube {}
+
+#[derive(Debug)]
+struct AttentionGradient;
+
+impl<B: Backend> Backward<B, 3> for AttentionGradient {
+    /// q, k, v, the output and the mask.
+    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, Option<BoolTensor<B>>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [q_node, k_node, v_node] = ops.parents;
+        let (q, k, v, out, hidden) = ops.state;
+        let mut grad_out = grads.consume::<B>(&ops.node);
+        if let Some(hidden) = &hidden {
+            grad_out = B::float_mul(grad_out, seen_queries::<B>(hidden.clone()));
+        }
+        let weights = attention_weights::<B>(q.clone(), k.clone(), hidden);
+        if let Some(node) = v_node {
+            grads.register::<B>(node.id, B::float_matmul(B::float_transpose(weights.clone()), grad_out.clone()));
+        }
+        if q_node.is_none() && k_node.is_none() {
+            return;
+        }
+        // d scores = P * (dP - rowsum(dO * O)), with dP = dO v^T.
+        let grad_weights = B::float_matmul(grad_out.clone(), B::float_transpose(v));
+        let row_dot = B::float_sum_dim(B::float_mul(grad_out, out), 3);
+        let grad_scores = B::float_mul(weights, B::float_sub(grad_weights, row_dot));
+        if let Some(node) = q_node {
+            grads.register::<B>(node.id, B::float_matmul(grad_scores.clone(), k));
+        }
+        if let Some(node) = k_node {
+            grads.register::<B>(node.id, B::float_matmul(B::float_transpose(grad_scores), q));
+        }
+    }
+}
+
+impl<B: Backend + AttentionBackend, C: CheckpointStrategy> AttentionBackend for Autodiff<B, C> {
+    fn masked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        hidden: BoolTensor<Self>,
+    ) -> FloatTensor<Self> {
+        tracked_attention::<B, C>(q, k, v, Some(hidden))
+    }
+
+    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+        tracked_attention::<B, C>(q, k, v, None)
+    }
+}
+
+fn tracked_attention<B: Backend + AttentionBackend, C: CheckpointStrategy>(
+    q: FloatTensor<Autodiff<B, C>>,
+    k: FloatTensor<Autodiff<B, C>>,
+    v: FloatTensor<Autodiff<B, C>>,
+    hidden: Option<BoolTensor<B>>,
+) -> FloatTensor<Autodiff<B, C>> {
+    let forward = |q, k, v, hidden: Option<BoolTensor<B>>| match hidden {
+        Some(hidden) => B::masked_attention(q, k, v, hidden),
+        None => B::unmasked_attention(q, k, v),
+    };
+    match AttentionGradient.prepare::<C>([q.node(), k.node(), v.node()]).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let (q, k, v) = (q.into_primitive(), k.into_primitive(), v.into_primitive());
+            let out = forward(q.clone(), k.clone(), v.clone(), hidden.clone());
+            prep.finish((q, k, v, out.clone(), hidden), out)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(forward(q.into_primitive(), k.into_primitive(), v.into_primitive(), hidden))
+        }
+    }
+}

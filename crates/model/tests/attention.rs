@@ -1,0 +1,85 @@
+//! The fused attention operation against attention written out of burn's tensor operations:
+//! outputs and the gradients of q, k and v, masked and unmasked, on both of flex's kernels
+//! (one materialises a head's scores, the other tiles over the keys past 256K scores a head).
+
+use burn::backend::Dispatch;
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use burn::tensor::activation::softmax;
+use scenemotion_model::attention::AttentionBackend;
+
+fn reference(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, Bool>>) -> Tensor<4> {
+    let scores = q.matmul(k.transpose());
+    match hidden {
+        Some(hidden) => {
+            let seen = hidden.clone().bool_not().any_dim(3).float();
+            softmax(scores.mask_fill(hidden, -1.0e9), 3).matmul(v) * seen
+        }
+        None => softmax(scores, 3).matmul(v),
+    }
+}
+
+fn fused(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, Bool>>) -> Tensor<4> {
+    let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
+    Tensor::from_dispatch(match hidden {
+        Some(hidden) => <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden.into_dispatch()),
+        None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
+    })
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn assert_close(what: &str, got: Vec<f32>, want: Vec<f32>) {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 2e-5 * scale, "{what}: worst difference {worst} against scale {scale}");
+    assert!(got.iter().all(|v| v.is_finite()), "{what}: non-finite values");
+}
+
+/// Random q, k, v of [batch, heads, lq or lk, 16]; the first batch entry sees no key at all
+/// when masked, the others a random two thirds of them.
+fn case(lq: usize, lk: usize, masked: bool) {
+    let device = Device::flex().autodiff();
+    device.seed(7);
+    let (batch, heads, d) = (3, 2, 16);
+    let q = Tensor::<4>::random([batch, heads, lq, d], Distribution::Normal(0.0, 0.5), &device);
+    let k = Tensor::<4>::random([batch, heads, lk, d], Distribution::Normal(0.0, 0.5), &device);
+    let v = Tensor::<4>::random([batch, heads, lk, d], Distribution::Normal(0.0, 1.0), &device);
+    let hidden = masked.then(|| {
+        let keep = Tensor::<4>::random([batch, 1, 1, lk], Distribution::Uniform(0.0, 1.0), &device).lower_elem(0.67);
+        let first = Tensor::<1, Int>::arange(0..batch as i64, &device).equal_elem(0).reshape([batch, 1, 1, 1]);
+        keep.bool_not().bool_or(first.expand([batch, 1, 1, lk]))
+    });
+    let weights = Tensor::<4>::random([batch, heads, lq, d], Distribution::Normal(0.0, 1.0), &device);
+
+    let run = |attend: fn(Tensor<4>, Tensor<4>, Tensor<4>, Option<Tensor<4, Bool>>) -> Tensor<4>| {
+        let (q, k, v) = (q.clone().require_grad(), k.clone().require_grad(), v.clone().require_grad());
+        let out = attend(q.clone(), k.clone(), v.clone(), hidden.clone());
+        let grads = (out.clone() * weights.clone()).sum().backward();
+        let grad = |t: &Tensor<4>| values(t.grad(&grads).expect("a gradient"));
+        (values(out), grad(&q), grad(&k), grad(&v))
+    };
+    let (out, dq, dk, dv) = run(fused);
+    let (want_out, want_dq, want_dk, want_dv) = run(reference);
+    let label = format!("lq {lq}, lk {lk}, masked {masked}");
+    if masked {
+        let first = heads * lq * d;
+        assert!(out[..first].iter().all(|&v| v == 0.0), "{label}: a query without keys outputs 0");
+        assert!(dq[..first].iter().all(|&v| v == 0.0), "{label}: and passes no gradient back");
+    }
+    assert_close(&format!("{label}: output"), out, want_out);
+    assert_close(&format!("{label}: dq"), dq, want_dq);
+    assert_close(&format!("{label}: dk"), dk, want_dk);
+    assert_close(&format!("{label}: dv"), dv, want_dv);
+}
+
+#[test]
+fn fused_attention_matches_attention_from_tensor_operations() {
+    for masked in [false, true] {
+        case(6, 130, masked);
+        case(130, 2_100, masked);
+    }
+}
