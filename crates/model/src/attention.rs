@@ -14,6 +14,9 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::ops::{AttentionModuleOptions, ModuleOps};
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
+use burn_flex::FlexTensor;
+
+use crate::cpu_attention;
 
 /// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
 /// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
@@ -58,7 +61,7 @@ fn seen_queries<B: Backend>(hidden: BoolTensor<B>) -> FloatTensor<B> {
     B::bool_into_float(seen, dtype)
 }
 
-/// flex's own kernel: tiled over the keys with an online softmax; fully masked rows give 0.
+/// Our kernel (`cpu_attention`) where the mask is per key, flex's own otherwise.
 impl AttentionBackend for Flex {
     fn masked_attention(
         q: FloatTensor<Self>,
@@ -66,12 +69,31 @@ impl AttentionBackend for Flex {
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
-        <Self as ModuleOps<Self>>::attention(q, k, v, Some(hidden), None, UNSCALED)
+        let keys = hidden_keys(&hidden);
+        match keys.as_deref().and_then(|keys| cpu_attention::attention(&q, &k, &v, Some(keys))) {
+            Some(out) => out,
+            None => <Self as ModuleOps<Self>>::attention(q, k, v, Some(hidden), None, UNSCALED),
+        }
     }
 
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        <Self as ModuleOps<Self>>::attention(q, k, v, None, None, UNSCALED)
+        match cpu_attention::attention(&q, &k, &v, None) {
+            Some(out) => out,
+            None => <Self as ModuleOps<Self>>::attention(q, k, v, None, None, UNSCALED),
+        }
     }
+}
+
+/// A [B, 1, 1, Lk] mask as B x Lk bytes; None for other shapes.
+fn hidden_keys(hidden: &FlexTensor) -> Option<Vec<u8>> {
+    let layout = hidden.layout();
+    let shape = layout.shape();
+    if shape.num_dims() != 4 || shape[1] != 1 || shape[2] != 1 {
+        return None;
+    }
+    let bytes = hidden.bytes();
+    let (batch, keys) = (shape[0], shape[3]);
+    Some((0..batch * keys).map(|i| bytes[layout.index(&[i / keys, 0, 0, i % keys])]).collect())
 }
 
 /// The callers scale q.

@@ -8,6 +8,7 @@
 
 pub mod attention;
 pub mod config;
+mod cpu_attention;
 pub mod encoder;
 pub mod input;
 pub mod layers;

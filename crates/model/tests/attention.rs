@@ -1,6 +1,6 @@
 //! The fused attention operation against attention written out of burn's tensor operations:
-//! outputs and the gradients of q, k and v, masked and unmasked, on both of flex's kernels
-//! (one materialises a head's scores, the other tiles over the keys past 256K scores a head).
+//! outputs and the gradients of q, k and v, masked and unmasked, on inputs in the model's
+//! strided layout and contiguous, with query blocks that divide the queries and that do not.
 
 use burn::backend::Dispatch;
 use burn::prelude::*;
@@ -39,15 +39,19 @@ fn assert_close(what: &str, got: Vec<f32>, want: Vec<f32>) {
     assert!(got.iter().all(|v| v.is_finite()), "{what}: non-finite values");
 }
 
-/// Random q, k, v of [batch, heads, lq or lk, 16]; the first batch entry sees no key at all
-/// when masked, the others a random two thirds of them.
-fn case(lq: usize, lk: usize, masked: bool) {
+/// Random q, k, v of [batch, heads, lq or lk, 16] (or [batch, lq or lk, heads, 16] seen with
+/// heads second, as the model hands them over); the first batch entry sees no key at all when
+/// masked, the others a random two thirds of them.
+fn case(lq: usize, lk: usize, masked: bool, heads_second: bool) {
     let device = Device::flex().autodiff();
     device.seed(7);
     let (batch, heads, d) = (3, 2, 16);
-    let q = Tensor::<4>::random([batch, heads, lq, d], Distribution::Normal(0.0, 0.5), &device);
-    let k = Tensor::<4>::random([batch, heads, lk, d], Distribution::Normal(0.0, 0.5), &device);
-    let v = Tensor::<4>::random([batch, heads, lk, d], Distribution::Normal(0.0, 1.0), &device);
+    let random = |l: usize, std: f64| {
+        let shape = if heads_second { [batch, heads, l, d] } else { [batch, l, heads, d] };
+        let t = Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device);
+        if heads_second { t } else { t.swap_dims(1, 2) }
+    };
+    let (q, k, v) = (random(lq, 0.5), random(lk, 0.5), random(lk, 1.0));
     let hidden = masked.then(|| {
         let keep = Tensor::<4>::random([batch, 1, 1, lk], Distribution::Uniform(0.0, 1.0), &device).lower_elem(0.67);
         let first = Tensor::<1, Int>::arange(0..batch as i64, &device).equal_elem(0).reshape([batch, 1, 1, 1]);
@@ -64,7 +68,7 @@ fn case(lq: usize, lk: usize, masked: bool) {
     };
     let (out, dq, dk, dv) = run(fused);
     let (want_out, want_dq, want_dk, want_dv) = run(reference);
-    let label = format!("lq {lq}, lk {lk}, masked {masked}");
+    let label = format!("lq {lq}, lk {lk}, masked {masked}, heads second {heads_second}");
     if masked {
         let first = heads * lq * d;
         assert!(out[..first].iter().all(|&v| v == 0.0), "{label}: a query without keys outputs 0");
@@ -79,7 +83,10 @@ fn case(lq: usize, lk: usize, masked: bool) {
 #[test]
 fn fused_attention_matches_attention_from_tensor_operations() {
     for masked in [false, true] {
-        case(6, 130, masked);
-        case(130, 2_100, masked);
+        for heads_second in [false, true] {
+            case(6, 130, masked, heads_second);
+            case(130, 2_100, masked, heads_second);
+            case(300, 1_040, masked, heads_second);
+        }
     }
 }
