@@ -102,41 +102,90 @@ const UNSCALED: AttentionModuleOptions = AttentionModuleOptions { scale: Some(1.
 #[cfg(feature = "wgpu")]
 impl AttentionBackend for burn::backend::Cube {}
 
-#[derive(Debug)]
-struct AttentionGradient;
+/// The gradients of q, k and v of an attention given its inputs, output and the output's
+/// gradient; by default out of tensor operations.
+pub trait AttentionGradients: Backend {
+    fn attention_gradients(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        out: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        hidden: Option<BoolTensor<Self>>,
+    ) -> [FloatTensor<Self>; 3] {
+        composed_gradients::<Self>(q, k, v, out, grad_out, hidden)
+    }
+}
 
-impl<B: Backend> Backward<B, 3> for AttentionGradient {
-    /// q, k, v, the output and the mask.
-    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, Option<BoolTensor<B>>);
+/// The weights recomputed once; d scores = P * (dP - rowsum(dO * O)), with dP = dO v^T.
+fn composed_gradients<B: Backend>(
+    q: FloatTensor<B>,
+    k: FloatTensor<B>,
+    v: FloatTensor<B>,
+    out: FloatTensor<B>,
+    grad_out: FloatTensor<B>,
+    hidden: Option<BoolTensor<B>>,
+) -> [FloatTensor<B>; 3] {
+    let grad_out = match &hidden {
+        Some(hidden) => B::float_mul(grad_out, seen_queries::<B>(hidden.clone())),
+        None => grad_out,
+    };
+    let weights = attention_weights::<B>(q.clone(), k.clone(), hidden);
+    let grad_v = B::float_matmul(B::float_transpose(weights.clone()), grad_out.clone());
+    let grad_weights = B::float_matmul(grad_out.clone(), B::float_transpose(v));
+    let row_dot = B::float_sum_dim(B::float_mul(grad_out, out), 3);
+    let grad_scores = B::float_mul(weights, B::float_sub(grad_weights, row_dot));
+    let grad_q = B::float_matmul(grad_scores.clone(), k);
+    let grad_k = B::float_matmul(B::float_transpose(grad_scores), q);
+    [grad_q, grad_k, grad_v]
+}
 
-    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [q_node, k_node, v_node] = ops.parents;
-        let (q, k, v, out, hidden) = ops.state;
-        let mut grad_out = grads.consume::<B>(&ops.node);
-        if let Some(hidden) = &hidden {
-            grad_out = B::float_mul(grad_out, seen_queries::<B>(hidden.clone()));
-        }
-        let weights = attention_weights::<B>(q.clone(), k.clone(), hidden);
-        if let Some(node) = v_node {
-            grads.register::<B>(node.id, B::float_matmul(B::float_transpose(weights.clone()), grad_out.clone()));
-        }
-        if q_node.is_none() && k_node.is_none() {
-            return;
-        }
-        // d scores = P * (dP - rowsum(dO * O)), with dP = dO v^T.
-        let grad_weights = B::float_matmul(grad_out.clone(), B::float_transpose(v));
-        let row_dot = B::float_sum_dim(B::float_mul(grad_out, out), 3);
-        let grad_scores = B::float_mul(weights, B::float_sub(grad_weights, row_dot));
-        if let Some(node) = q_node {
-            grads.register::<B>(node.id, B::float_matmul(grad_scores.clone(), k));
-        }
-        if let Some(node) = k_node {
-            grads.register::<B>(node.id, B::float_matmul(B::float_transpose(grad_scores), q));
+/// Our kernel: block by block in cache, never a whole [heads, queries, keys] tensor.
+impl AttentionGradients for Flex {
+    fn attention_gradients(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        out: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        hidden: Option<BoolTensor<Self>>,
+    ) -> [FloatTensor<Self>; 3] {
+        let keys = match &hidden {
+            Some(hidden) => hidden_keys(hidden).map(Some),
+            None => Some(None),
+        };
+        let fused =
+            keys.and_then(|keys| cpu_attention::attention_gradients(&q, &k, &v, &out, &grad_out, keys.as_deref()));
+        match fused {
+            Some(grads) => grads,
+            None => composed_gradients::<Self>(q, k, v, out, grad_out, hidden),
         }
     }
 }
 
-impl<B: Backend + AttentionBackend, C: CheckpointStrategy> AttentionBackend for Autodiff<B, C> {
+#[cfg(feature = "wgpu")]
+impl AttentionGradients for burn::backend::Cube {}
+
+#[derive(Debug)]
+struct AttentionGradient;
+
+impl<B: Backend + AttentionGradients> Backward<B, 3> for AttentionGradient {
+    /// q, k, v, the output and the mask.
+    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, Option<BoolTensor<B>>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let (q, k, v, out, hidden) = ops.state;
+        let grad_out = grads.consume::<B>(&ops.node);
+        let gradients = B::attention_gradients(q, k, v, out, grad_out, hidden);
+        for (node, grad) in ops.parents.into_iter().zip(gradients) {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, grad);
+            }
+        }
+    }
+}
+
+impl<B: Backend + AttentionBackend + AttentionGradients, C: CheckpointStrategy> AttentionBackend for Autodiff<B, C> {
     fn masked_attention(
         q: FloatTensor<Self>,
         k: FloatTensor<Self>,
@@ -151,7 +200,7 @@ impl<B: Backend + AttentionBackend, C: CheckpointStrategy> AttentionBackend for 
     }
 }
 
-fn tracked_attention<B: Backend + AttentionBackend, C: CheckpointStrategy>(
+fn tracked_attention<B: Backend + AttentionBackend + AttentionGradients, C: CheckpointStrategy>(
     q: FloatTensor<Autodiff<B, C>>,
     k: FloatTensor<Autodiff<B, C>>,
     v: FloatTensor<Autodiff<B, C>>,

@@ -36,93 +36,140 @@ impl<'a> Strided<'a> {
         })
     }
 
-    fn start(&self, b: usize, h: usize, row: usize) -> *const f32 {
-        self.data[self.offset + b * self.batch + h * self.head + row * self.row..].as_ptr()
+    fn index(&self, b: usize, h: usize, row: usize) -> usize {
+        self.offset + b * self.batch + h * self.head + row * self.row
     }
+
+    fn start(&self, b: usize, h: usize, row: usize) -> *const f32 {
+        self.data[self.index(b, h, row)..].as_ptr()
+    }
+}
+
+/// The shapes of one attention: q [B, h, Lq, d], k [B, h, Lk, d], v [B, h, Lk, dv], read in place.
+struct Problem<'a> {
+    q: Strided<'a>,
+    k: Strided<'a>,
+    v: Strided<'a>,
+    batch: usize,
+    heads: usize,
+    lq: usize,
+    lk: usize,
+    d: usize,
+    dv: usize,
+    /// Masked keys as an additive term, 0 or -inf: [B, Lk].
+    key_bias: Option<Vec<f32>>,
+    /// Queries per block.
+    block: usize,
+}
+
+impl<'a> Problem<'a> {
+    fn new(q: &'a FlexTensor, k: &'a FlexTensor, v: &'a FlexTensor, hidden_keys: Option<&[u8]>) -> Option<Self> {
+        let [batch, heads, lq, d] = dims(q)?;
+        let [_, _, lk, _] = dims(k)?;
+        let [_, _, _, dv] = dims(v)?;
+        if dims(k)? != [batch, heads, lk, d] || dims(v)? != [batch, heads, lk, dv] || lk == 0 {
+            return None;
+        }
+        let key_bias = match hidden_keys {
+            Some(hidden) if hidden.len() == batch * lk => {
+                Some(hidden.iter().map(|&h| if h != 0 { f32::NEG_INFINITY } else { 0.0 }).collect())
+            }
+            Some(_) => return None,
+            None => None,
+        };
+        let block = (BLOCK_SCORES / lk / 16 * 16).max(64).min(lq).max(1);
+        let (q, k, v) = (Strided::of(q)?, Strided::of(k)?, Strided::of(v)?);
+        Some(Problem { q, k, v, batch, heads, lq, lk, d, dv, key_bias, block })
+    }
+
+    /// exp(q k^T - max) of queries `first..first + rows` of pair (b, h) into `scores`
+    /// [rows, Lk], and each row's sum into `sums`.
+    fn exponentiated_scores(&self, b: usize, h: usize, first: usize, scores: &mut [f32], sums: &mut [f32]) {
+        let rows = sums.len();
+        // SAFETY: q holds rows x d elements from `first` and k holds lk x d, with these strides;
+        // scores holds rows x lk.
+        unsafe {
+            product(
+                [rows, self.lk, self.d],
+                (scores.as_mut_ptr(), self.lk as isize, false),
+                (self.q.start(b, h, first), self.q.row as isize, 1),
+                (self.k.start(b, h, 0), 1, self.k.row as isize),
+            );
+        }
+        let bias = self.key_bias.as_ref().map(|bias| &bias[b * self.lk..(b + 1) * self.lk]);
+        for (row, sum) in scores.chunks_exact_mut(self.lk).zip(sums.iter_mut()) {
+            *sum = exponentiate_row(row, bias);
+        }
+    }
+
+    fn blocks(&self) -> impl Iterator<Item = (usize, usize)> + use<> {
+        let (lq, block) = (self.lq, self.block);
+        (0..lq).step_by(block).map(move |first| (first, block.min(lq - first)))
+    }
+}
+
+/// `dst = [accumulate] dst + lhs rhs` for [m, k] x [k, n] matrices given by pointer, row stride
+/// and column stride (dst's column stride is 1).
+///
+/// # Safety
+/// Every pointer must address its whole matrix with the strides given.
+unsafe fn product(
+    [m, n, k]: [usize; 3],
+    (dst, dst_row, accumulate): (*mut f32, isize, bool),
+    (lhs, lhs_row, lhs_col): (*const f32, isize, isize),
+    (rhs, rhs_row, rhs_col): (*const f32, isize, isize),
+) {
+    // SAFETY: forwarded to the caller.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_row,
+            accumulate,
+            lhs,
+            lhs_col,
+            lhs_row,
+            rhs,
+            rhs_col,
+            rhs_row,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, Shape::new(shape)))
 }
 
 /// `softmax(q k^T) v` for f32 tensors whose last dimension is contiguous; `hidden_keys` is
 /// [B, Lk], 1 where a key is masked. None where the tensors are not of that form.
 pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Option<&[u8]>) -> Option<FlexTensor> {
-    let (qs, ks, vs) = (Strided::of(q)?, Strided::of(k)?, Strided::of(v)?);
-    let [batch, heads, lq, d] = dims(q)?;
-    let [_, _, lk, _] = dims(k)?;
-    let [_, _, _, dv] = dims(v)?;
-    if dims(k)? != [batch, heads, lk, d] || dims(v)? != [batch, heads, lk, dv] {
-        return None;
-    }
-    // Masked keys as an additive term: 0 or -inf.
-    let key_bias: Option<Vec<f32>> = match hidden_keys {
-        Some(hidden) if hidden.len() == batch * lk => {
-            Some(hidden.iter().map(|&h| if h != 0 { f32::NEG_INFINITY } else { 0.0 }).collect())
-        }
-        Some(_) => return None,
-        None => None,
-    };
-    let block = (BLOCK_SCORES / lk.max(1) / 16 * 16).max(64).min(lq).max(1);
-    let mut out = vec![0.0f32; batch * heads * lq * dv];
-    if out.is_empty() || lk == 0 {
-        return Some(FlexTensor::from_data(TensorData::new(out, Shape::new([batch, heads, lq, dv]))));
-    }
+    let p = Problem::new(q, k, v, hidden_keys)?;
+    let (lq, lk, dv) = (p.lq, p.lk, p.dv);
+    let mut out = vec![0.0f32; p.batch * p.heads * lq * dv];
     out.par_chunks_mut(lq * dv).enumerate().for_each_init(
-        || (vec![0.0f32; block * lk], vec![0.0f32; block]),
+        || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
         |(scores, sums), (pair, out)| {
-            let (b, h) = (pair / heads, pair % heads);
-            let bias = key_bias.as_ref().map(|bias| &bias[b * lk..(b + 1) * lk]);
-            for first in (0..lq).step_by(block) {
-                let rows = block.min(lq - first);
-                let scores = &mut scores[..rows * lk];
-                // SAFETY: the pointers address rows x d (q), lk x d (k), lk x dv (v) and
-                // rows x lk (scores) elements inside their buffers, with the strides given.
-                unsafe {
-                    gemm::gemm(
-                        rows,
-                        lk,
-                        d,
-                        scores.as_mut_ptr(),
-                        1,
-                        lk as isize,
-                        false,
-                        qs.start(b, h, first),
-                        1,
-                        qs.row as isize,
-                        ks.start(b, h, 0),
-                        ks.row as isize,
-                        1,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
-                }
-                for (row, sum) in scores.chunks_exact_mut(lk).zip(sums.iter_mut()) {
-                    *sum = exponentiate_row(row, bias);
-                }
+            let (b, h) = (pair / p.heads, pair % p.heads);
+            for (first, rows) in p.blocks() {
+                let (scores, sums) = (&mut scores[..rows * lk], &mut sums[..rows]);
+                p.exponentiated_scores(b, h, first, scores, sums);
                 let out = &mut out[first * dv..(first + rows) * dv];
-                // SAFETY: as above, and out holds rows x dv elements.
+                // SAFETY: out holds rows x dv, scores rows x lk, v lk x dv elements.
                 unsafe {
-                    gemm::gemm(
-                        rows,
-                        dv,
-                        lk,
-                        out.as_mut_ptr(),
-                        1,
-                        dv as isize,
-                        false,
-                        scores.as_ptr(),
-                        1,
-                        lk as isize,
-                        vs.start(b, h, 0),
-                        1,
-                        vs.row as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                    product(
+                        [rows, dv, lk],
+                        (out.as_mut_ptr(), dv as isize, false),
+                        (scores.as_ptr(), lk as isize, 1),
+                        (p.v.start(b, h, 0), p.v.row as isize, 1),
                     );
                 }
                 for (row, &sum) in out.chunks_exact_mut(dv).zip(sums.iter()) {
@@ -132,7 +179,100 @@ pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Op
             }
         },
     );
-    Some(FlexTensor::from_data(TensorData::new(out, Shape::new([batch, heads, lq, dv]))))
+    Some(tensor(out, [p.batch, p.heads, lq, dv]))
+}
+
+/// The gradients of q, k and v of `attention` given its output and the output's gradient,
+/// block by block: per block of queries the weights P, then dV += P^T dO, dS = P * (dO v^T -
+/// rowsum(dO * O)), dQ = dS k, dK += dS^T q. A query with no visible key gets no gradient.
+pub fn attention_gradients(
+    q: &FlexTensor,
+    k: &FlexTensor,
+    v: &FlexTensor,
+    out: &FlexTensor,
+    grad_out: &FlexTensor,
+    hidden_keys: Option<&[u8]>,
+) -> Option<[FlexTensor; 3]> {
+    let p = Problem::new(q, k, v, hidden_keys)?;
+    let (lq, lk, d, dv) = (p.lq, p.lk, p.d, p.dv);
+    let (o, g) = (Strided::of(out)?, Strided::of(grad_out)?);
+    if dims(out)? != [p.batch, p.heads, lq, dv] || dims(grad_out)? != [p.batch, p.heads, lq, dv] {
+        return None;
+    }
+    let pairs = p.batch * p.heads;
+    let (mut grad_q, mut grad_k, mut grad_v) =
+        (vec![0.0f32; pairs * lq * d], vec![0.0f32; pairs * lk * d], vec![0.0f32; pairs * lk * dv]);
+    grad_q
+        .par_chunks_mut(lq * d)
+        .zip(grad_k.par_chunks_mut(lk * d))
+        .zip(grad_v.par_chunks_mut(lk * dv))
+        .enumerate()
+        .for_each_init(
+            || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
+            |(weights, grad_scores, sums), (pair, ((grad_q, grad_k), grad_v))| {
+                let (b, h) = (pair / p.heads, pair % p.heads);
+                for (first, rows) in p.blocks() {
+                    let (weights, grad_scores) = (&mut weights[..rows * lk], &mut grad_scores[..rows * lk]);
+                    let sums = &mut sums[..rows];
+                    p.exponentiated_scores(b, h, first, weights, sums);
+                    for (row, &sum) in weights.chunks_exact_mut(lk).zip(sums.iter()) {
+                        let scale = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+                        row.iter_mut().for_each(|x| *x *= scale);
+                    }
+                    let grad_out_rows = (g.start(b, h, first), g.row as isize);
+                    // SAFETY (every product below): each pointer addresses its matrix whole
+                    // — blocks of rows x lk (weights, grad_scores), rows x dv of dO, lk x dv
+                    // of v and dV, lk x d of k and dK, rows x d of q and dQ.
+                    unsafe {
+                        // dV += P^T dO
+                        product(
+                            [lk, dv, rows],
+                            (grad_v.as_mut_ptr(), dv as isize, true),
+                            (weights.as_ptr(), 1, lk as isize),
+                            (grad_out_rows.0, grad_out_rows.1, 1),
+                        );
+                        // dP = dO v^T
+                        product(
+                            [rows, lk, dv],
+                            (grad_scores.as_mut_ptr(), lk as isize, false),
+                            (grad_out_rows.0, grad_out_rows.1, 1),
+                            (p.v.start(b, h, 0), 1, p.v.row as isize),
+                        );
+                    }
+                    for (i, (grad_row, weight_row)) in
+                        grad_scores.chunks_exact_mut(lk).zip(weights.chunks_exact(lk)).enumerate()
+                    {
+                        let row = first + i;
+                        let o_row = &o.data[o.index(b, h, row)..][..dv];
+                        let g_row = &g.data[g.index(b, h, row)..][..dv];
+                        let row_dot: f32 = o_row.iter().zip(g_row).map(|(o, g)| o * g).sum();
+                        grad_row.iter_mut().zip(weight_row).for_each(|(ds, &w)| *ds = w * (*ds - row_dot));
+                    }
+                    // SAFETY: as above.
+                    unsafe {
+                        // dQ = dS k
+                        product(
+                            [rows, d, lk],
+                            (grad_q[first * d..].as_mut_ptr(), d as isize, false),
+                            (grad_scores.as_ptr(), lk as isize, 1),
+                            (p.k.start(b, h, 0), p.k.row as isize, 1),
+                        );
+                        // dK += dS^T q
+                        product(
+                            [lk, d, rows],
+                            (grad_k.as_mut_ptr(), d as isize, true),
+                            (grad_scores.as_ptr(), 1, lk as isize),
+                            (p.q.start(b, h, first), p.q.row as isize, 1),
+                        );
+                    }
+                }
+            },
+        );
+    Some([
+        tensor(grad_q, [p.batch, p.heads, lq, d]),
+        tensor(grad_k, [p.batch, p.heads, lk, d]),
+        tensor(grad_v, [p.batch, p.heads, lk, dv]),
+    ])
 }
 
 fn dims(t: &FlexTensor) -> Option<[usize; 4]> {
@@ -215,7 +355,8 @@ fn exp(x: f32) -> f32 {
     // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer with plain arithmetic.
     const ROUND: f32 = 12_582_912.0;
     let clamped = x.max(-87.0);
-    let n = (clamped * LOG2_E + ROUND) - ROUND;
+    let shifted = clamped * LOG2_E + ROUND;
+    let n = shifted - ROUND;
     let r = clamped - n * LN2_HIGH - n * LN2_LOW;
     let mut p = 1.987_569_1e-4_f32;
     p = p * r + 1.398_199_9e-3;
@@ -224,7 +365,10 @@ fn exp(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let e = p * (r * r) + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // n sits in the low mantissa bits of `shifted`: 2^n without a float-to-integer conversion
+    // (whose saturating semantics keep the compiler from vectorising it).
+    let exponent = (shifted.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32) + 127;
+    let scale = f32::from_bits((exponent as u32) << 23);
     if x < -87.0 { 0.0 } else { e * scale }
 }
 
