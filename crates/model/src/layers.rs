@@ -1,5 +1,6 @@
 //! Transformer blocks: masked multi-head attention, the cross-attention layer and the decoder
-//! layer (pre-LayerNorm, ReLU feed-forward, dropout, biases on).
+//! layer (pre-LayerNorm, ReLU feed-forward, dropout, biases on), and the context a stack of
+//! them reads.
 
 use burn::backend::Dispatch;
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -29,13 +30,17 @@ impl Attention {
 
     /// `q`: [B, Lq, H], `kv`: [B, Lk, H], `key_valid`: [B, Lk] (true where a key may be seen).
     pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
+        self.attend(q, self.key.forward(kv.clone()), self.value.forward(kv), key_valid)
+    }
+
+    /// The same with keys and values already projected ([B, Lk, H] each).
+    pub fn attend(&self, q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
         let [b, lq, hidden] = q.dims();
-        let [_, lk, _] = kv.dims();
+        let [_, lk, _] = k.dims();
         let d = hidden / self.heads;
         let split = |x: Tensor<3>, l: usize| x.reshape([b, l, self.heads, d]).swap_dims(1, 2);
         let q = split(self.query.forward(q), lq);
-        let k = split(self.key.forward(kv.clone()), lk);
-        let v = split(self.value.forward(kv), lk);
+        let (k, v) = (split(k, lk), split(v, lk));
         // 1/sqrt(d) is a power of two for the model's head sizes, so scaling q first is exact.
         let q = q.div_scalar((d as f32).sqrt());
         let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
@@ -75,6 +80,48 @@ impl FeedForward {
     }
 }
 
+/// LayerNorm's epsilon everywhere in the model (PyTorch's default).
+pub const LAYER_NORM_EPSILON: f64 = 1e-5;
+
+fn layer_norm(c: &ModelConfig, device: &Device) -> LayerNorm {
+    LayerNormConfig::new(c.hidden).with_epsilon(LAYER_NORM_EPSILON).init(device)
+}
+
+/// What every layer of a stack cross-attends to: its tokens layer-normalised once, without gain
+/// and bias, and their validity. Each layer's `LN_kv` gain and bias fold into its key and value
+/// projections (`LN(x) W + b = norm(x) (gamma W) + (beta W + b)`), so a stack of L layers
+/// normalises its context once instead of L times, in the forward and the backward pass.
+pub struct Context {
+    normalised: Tensor<3>,
+    key_valid: Option<Tensor<2, Bool>>,
+}
+
+impl Context {
+    /// `tokens`: [B, Lk, H]; `key_valid`: [B, Lk], None when every key may be seen.
+    pub fn new(tokens: Tensor<3>, key_valid: Option<Tensor<2, Bool>>) -> Self {
+        let [_, _, hidden] = tokens.dims();
+        let ones = Tensor::ones([hidden], &tokens.device());
+        let normalised = burn::tensor::module::layer_norm(tokens, ones, None, LAYER_NORM_EPSILON);
+        Context { normalised, key_valid }
+    }
+
+    /// `norm.forward(tokens)` then `linear`, as one projection of the normalised tokens.
+    fn project(&self, norm: &LayerNorm, linear: &Linear) -> Tensor<3> {
+        let weight = linear.weight.val();
+        let [inputs, outputs] = weight.dims();
+        let gamma = norm.gamma.val();
+        let mut bias = match &norm.beta {
+            Some(beta) => beta.val().reshape([1, inputs]).matmul(weight.clone()).reshape([outputs]),
+            None => Tensor::zeros([outputs], &weight.device()),
+        };
+        if let Some(linear_bias) = &linear.bias {
+            bias = bias + linear_bias.val();
+        }
+        let folded = weight * gamma.reshape([inputs, 1]);
+        burn::tensor::module::linear(self.normalised.clone(), folded, Some(bias))
+    }
+}
+
 /// `s += Drop(Attn(LN1(s), LN_kv(ctx)))`; `s += Drop(FFN(LN2(s)))`.
 #[derive(Module, Debug)]
 pub struct CrossLayer {
@@ -88,19 +135,20 @@ pub struct CrossLayer {
 
 impl CrossLayer {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
-        let norm = || LayerNormConfig::new(c.hidden).init(device);
         CrossLayer {
-            norm1: norm(),
-            norm_kv: norm(),
+            norm1: layer_norm(c, device),
+            norm_kv: layer_norm(c, device),
             attention: Attention::new(c, device),
-            norm2: norm(),
+            norm2: layer_norm(c, device),
             feed_forward: FeedForward::new(c, device),
             dropout: DropoutConfig::new(c.dropout).init(),
         }
     }
 
-    pub fn forward(&self, s: Tensor<3>, ctx: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
-        let attended = self.attention.forward(self.norm1.forward(s.clone()), self.norm_kv.forward(ctx), key_valid);
+    pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
+        let keys = ctx.project(&self.norm_kv, &self.attention.key);
+        let values = ctx.project(&self.norm_kv, &self.attention.value);
+        let attended = self.attention.attend(self.norm1.forward(s.clone()), keys, values, ctx.key_valid.as_ref());
         let s = s + self.dropout.forward(attended);
         let fed = self.feed_forward.forward(self.norm2.forward(s.clone()));
         s + self.dropout.forward(fed)
@@ -119,16 +167,16 @@ pub struct DecoderLayer {
 impl DecoderLayer {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
         DecoderLayer {
-            norm_self: LayerNormConfig::new(c.hidden).init(device),
+            norm_self: layer_norm(c, device),
             self_attention: Attention::new(c, device),
             cross: CrossLayer::new(c, device),
             dropout: DropoutConfig::new(c.dropout).init(),
         }
     }
 
-    pub fn forward(&self, s: Tensor<3>, ctx: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
+    pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
         let normed = self.norm_self.forward(s.clone());
         let s = s + self.dropout.forward(self.self_attention.forward(normed.clone(), normed, None));
-        self.cross.forward(s, ctx, key_valid)
+        self.cross.forward(s, ctx)
     }
 }

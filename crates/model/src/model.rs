@@ -9,7 +9,7 @@ use burn::tensor::activation::relu;
 use crate::ModelConfig;
 use crate::encoder::LocalEncoder;
 use crate::input::Inputs;
-use crate::layers::{CrossLayer, DecoderLayer};
+use crate::layers::{Context, CrossLayer, DecoderLayer};
 
 /// An MLP head: hidden -> head_hidden -> head_hidden -> out, ReLU between layers.
 #[derive(Module, Debug)]
@@ -102,8 +102,9 @@ impl SceneMotion {
         // Reduction decoder: RED tokens (zero for invalid views) read the view's tokens.
         let mut red = self.red_tokens.val().reshape([1, c.red_tokens, hidden]).repeat_dim(0, n)
             * view_valid.clone().reshape([n, 1, 1]);
+        let view_context = Context::new(tokens, Some(valid));
         for layer in &self.reduction {
-            red = layer.forward(red, tokens.clone(), Some(&valid));
+            red = layer.forward(red, &view_context);
         }
 
         // Two global reference tokens give each view its pose in the scene.
@@ -115,16 +116,18 @@ impl SceneMotion {
         // Views to scenes: agent-major, A * 130 tokens a scene, no mask.
         let scene_input = view_tokens.reshape([scenes, a * per_view, hidden]);
         let mut scene = scene_input.clone();
+        let scene_context = Context::new(scene_input, None);
         for layer in &self.context {
-            scene = layer.forward(scene, scene_input.clone(), None);
+            scene = layer.forward(scene, &scene_context);
         }
         let context = scene.reshape([n, per_view, hidden]);
 
         // Motion decoder: anchors (zero for invalid views) read the 130 tokens.
         let mut modes =
             self.anchors.val().reshape([1, c.modes, hidden]).repeat_dim(0, n) * view_valid.clone().reshape([n, 1, 1]);
+        let motion_context = Context::new(context, None);
         for layer in &self.motion {
-            modes = layer.forward(modes, context.clone(), None);
+            modes = layer.forward(modes, &motion_context);
         }
 
         let raw = self.pred.forward(modes.clone()).reshape([n, c.modes, c.future, 5]);

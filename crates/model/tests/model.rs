@@ -1,8 +1,10 @@
 //! The model's shape rules, masking, rearrangement and loss on cases with known answers.
 
+use burn::module::Param;
 use burn::prelude::*;
+use burn::tensor::Distribution;
 use scenemotion_model::input::Targets;
-use scenemotion_model::layers::Attention;
+use scenemotion_model::layers::{Attention, Context, CrossLayer};
 use scenemotion_model::loss::{Winner, loss, winners};
 use scenemotion_model::summary::Summary;
 use scenemotion_model::{ModelConfig, Output, SceneMotion};
@@ -61,6 +63,29 @@ fn padded_keys_do_not_change_the_output_of_valid_queries() {
     let b = values(attention.forward(q, kv, Some(&all)));
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() < 1e-5, "{x} != {y}");
+    }
+}
+
+#[test]
+fn a_layer_reading_a_shared_context_equals_layer_norm_then_projection() {
+    let c = ModelConfig::tiny();
+    let d = device();
+    let random = |shape: [usize; 1]| Param::from_tensor(Tensor::<1>::random(shape, Distribution::Normal(0.0, 1.0), &d));
+    let mut layer = CrossLayer::new(&c, &d);
+    layer.norm_kv.gamma = random([c.hidden]);
+    layer.norm_kv.beta = Some(random([c.hidden]));
+    let s = Tensor::<3>::random([2, 3, c.hidden], Distribution::Normal(0.0, 1.0), &d);
+    let ctx = Tensor::<3>::random([2, 7, c.hidden], Distribution::Normal(3.0, 2.0), &d);
+    let valid = Tensor::<3>::random([2, 7, 1], Distribution::Uniform(0.0, 1.0), &d).lower_elem(0.7).reshape([2, 7]);
+
+    let got = values(layer.forward(s.clone(), &Context::new(ctx.clone(), Some(valid.clone()))));
+    // The layer as MODEL.md writes it (dropout is inactive without autodiff).
+    let attended = layer.attention.forward(layer.norm1.forward(s.clone()), layer.norm_kv.forward(ctx), Some(&valid));
+    let s = s + attended;
+    let want = values(s.clone() + layer.feed_forward.forward(layer.norm2.forward(s)));
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() <= 1e-5 * scale, "{g} != {w}");
     }
 }
 
