@@ -10,14 +10,14 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 /// The model allocates and frees tensors of megabytes in every layer. By default glibc maps
-/// each such block fresh and returns it on free, so every layer page-faults its memory in
-/// again (a quarter of a CPU forward pass); keeping blocks up to glibc's 32 MB limit on the
-/// heap, and the heap untrimmed, reuses them.
+/// each block over its threshold fresh and unmaps it on free, so every layer page-faults its
+/// memory in again (a quarter of a CPU forward pass); serving every block from the heap, and
+/// never trimming it, reuses them.
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it runs before any thread starts.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
