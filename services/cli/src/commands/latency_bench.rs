@@ -18,7 +18,7 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "2,8,64")]
     focal: Vec<usize>,
     /// Timed iterations after two warm-up ones.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     iterations: usize,
     /// A checkpoint's weights and config; otherwise fresh weights of --config.
     #[arg(long, conflicts_with = "config")]

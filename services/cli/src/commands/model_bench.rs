@@ -27,7 +27,7 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "1,4")]
     train_scenes: Vec<usize>,
     /// Timed iterations after one warm-up.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     iterations: usize,
     /// `cpu` (flex) or `wgpu` (needs a build with the `wgpu` feature).
     #[arg(long, default_value = "cpu")]
