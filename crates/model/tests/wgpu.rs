@@ -33,3 +33,42 @@ fn wgpu_and_cpu_give_the_same_outputs() {
     let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
     assert!(worst < 1e-3, "largest relative difference {worst}");
 }
+
+/// Attention's own backward pass on wgpu (tensor operations) gives flex's kernel's gradients.
+#[test]
+fn attention_gradients_on_wgpu_match_the_cpu() {
+    use burn::backend::Dispatch;
+    use burn::tensor::Distribution;
+    use scenemotion_model::attention::AttentionBackend;
+
+    let (batch, heads, lq, lk, d) = (2, 2, 5, 40, 8);
+    let cpu = Device::flex().autodiff();
+    cpu.seed(3);
+    let random = |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &cpu);
+    let (q, k, v) = (random([batch, heads, lq, d]), random([batch, heads, lk, d]), random([batch, heads, lk, d]));
+    let weights = random([batch, heads, lq, d]);
+    // Batch entry 0 sees no key; entry 1 every third key.
+    let hidden: Vec<bool> = (0..batch * lk).map(|i| i < lk || (i - lk) % 3 != 0).collect();
+    let hidden = Tensor::<4, Bool>::from_data(TensorData::new(hidden, [batch, 1, 1, lk]), &cpu);
+
+    let gradients = |device: &Device| {
+        let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).require_grad();
+        let (q, k, v) = (on(&q), on(&k), on(&v));
+        let hidden = Tensor::<4, Bool>::from_data(hidden.to_data(), device);
+        let out = Tensor::<4>::from_dispatch(<Dispatch as AttentionBackend>::masked_attention(
+            q.clone().into_dispatch(),
+            k.clone().into_dispatch(),
+            v.clone().into_dispatch(),
+            hidden.into_dispatch(),
+        ));
+        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+        let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        [values(out), values(q.grad(&grads).unwrap()), values(k.grad(&grads).unwrap()), values(v.grad(&grads).unwrap())]
+    };
+    let on_cpu = gradients(&cpu);
+    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
+    for (name, (a, b)) in ["output", "dq", "dk", "dv"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
+    }
+}
