@@ -172,10 +172,7 @@ pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Op
                         (p.v.start(b, h, 0), p.v.row as isize, 1),
                     );
                 }
-                for (row, &sum) in out.chunks_exact_mut(dv).zip(sums.iter()) {
-                    let scale = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-                    row.iter_mut().for_each(|x| *x *= scale);
-                }
+                divide_rows(out, dv, sums);
             }
         },
     );
@@ -215,10 +212,7 @@ pub fn attention_gradients(
                     let (weights, grad_scores) = (&mut weights[..rows * lk], &mut grad_scores[..rows * lk]);
                     let sums = &mut sums[..rows];
                     p.exponentiated_scores(b, h, first, weights, sums);
-                    for (row, &sum) in weights.chunks_exact_mut(lk).zip(sums.iter()) {
-                        let scale = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-                        row.iter_mut().for_each(|x| *x *= scale);
-                    }
+                    divide_rows(weights, lk, sums);
                     let grad_out_rows = (g.start(b, h, first), g.row as isize);
                     // SAFETY (every product below): each pointer addresses its matrix whole
                     // — blocks of rows x lk (weights, grad_scores), rows x dv of dO, lk x dv
@@ -273,6 +267,14 @@ pub fn attention_gradients(
         tensor(grad_k, [p.batch, p.heads, lk, d]),
         tensor(grad_v, [p.batch, p.heads, lk, dv]),
     ])
+}
+
+/// Divides each row of `width` values by its sum; a row whose sum is 0 (no visible key) becomes 0.
+fn divide_rows(rows: &mut [f32], width: usize, sums: &[f32]) {
+    for (row, &sum) in rows.chunks_exact_mut(width).zip(sums) {
+        let scale = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        row.iter_mut().for_each(|x| *x *= scale);
+    }
 }
 
 fn dims(t: &FlexTensor) -> Option<[usize; 4]> {

@@ -30,34 +30,50 @@ impl Attention {
 
     /// `q`: [B, Lq, H], `kv`: [B, Lk, H], `key_valid`: [B, Lk] (true where a key may be seen).
     pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
-        self.attend(q, self.key.forward(kv.clone()), self.value.forward(kv), key_valid)
+        let mask = key_valid.map(|valid| KeyMask::new(valid.clone()));
+        self.attend(q, self.key.forward(kv.clone()), self.value.forward(kv), mask.as_ref())
     }
 
     /// The same with keys and values already projected ([B, Lk, H] each).
-    pub fn attend(&self, q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
+    pub fn attend(&self, q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, mask: Option<&KeyMask>) -> Tensor<3> {
         let [b, lq, hidden] = q.dims();
         let [_, lk, _] = k.dims();
         let d = hidden / self.heads;
         let split = |x: Tensor<3>, l: usize| x.reshape([b, l, self.heads, d]).swap_dims(1, 2);
         let q = split(self.query.forward(q), lq);
         let (k, v) = (split(k, lk), split(v, lk));
-        // 1/sqrt(d) is a power of two for the model's head sizes, so scaling q first is exact.
+        // Scaling q first is exact where sqrt(d) is a power of two (the paper's 64-wide heads).
         let q = q.div_scalar((d as f32).sqrt());
         let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
-        let context = Tensor::<4>::from_dispatch(match key_valid {
-            Some(valid) => {
-                let hidden_keys = valid.clone().bool_not().reshape([b, 1, 1, lk]).into_dispatch();
-                <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden_keys)
+        let context = Tensor::<4>::from_dispatch(match mask {
+            Some(mask) => {
+                <Dispatch as AttentionBackend>::masked_attention(q, k, v, mask.hidden.clone().into_dispatch())
             }
             None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
         });
         let context = context.swap_dims(1, 2).reshape([b, lq, hidden]);
         let out = self.output.forward(context);
-        match key_valid {
+        match mask {
             // Zero the output of a query whose keys are all masked.
-            Some(valid) => out * valid.clone().any_dim(1).float().reshape([b, 1, 1]),
+            Some(mask) => out * mask.seen.clone(),
             None => out,
         }
+    }
+}
+
+/// Which keys a batch entry may see, in the forms attention uses: hidden keys [B, 1, 1, Lk] and
+/// 1 or 0 per entry for "sees at least one key" [B, 1, 1]. Built once per context, not per layer.
+pub struct KeyMask {
+    hidden: Tensor<4, Bool>,
+    seen: Tensor<3>,
+}
+
+impl KeyMask {
+    /// `valid`: [B, Lk], true where a key may be seen.
+    pub fn new(valid: Tensor<2, Bool>) -> Self {
+        let [b, lk] = valid.dims();
+        let seen = valid.clone().any_dim(1).float().reshape([b, 1, 1]);
+        KeyMask { hidden: valid.bool_not().reshape([b, 1, 1, lk]), seen }
     }
 }
 
@@ -81,7 +97,7 @@ impl FeedForward {
 }
 
 /// LayerNorm's epsilon everywhere in the model (PyTorch's default).
-pub const LAYER_NORM_EPSILON: f64 = 1e-5;
+const LAYER_NORM_EPSILON: f64 = 1e-5;
 
 fn layer_norm(c: &ModelConfig, device: &Device) -> LayerNorm {
     LayerNormConfig::new(c.hidden).with_epsilon(LAYER_NORM_EPSILON).init(device)
@@ -93,7 +109,7 @@ fn layer_norm(c: &ModelConfig, device: &Device) -> LayerNorm {
 /// normalises its context once instead of L times, in the forward and the backward pass.
 pub struct Context {
     normalised: Tensor<3>,
-    key_valid: Option<Tensor<2, Bool>>,
+    mask: Option<KeyMask>,
 }
 
 impl Context {
@@ -102,7 +118,7 @@ impl Context {
         let [_, _, hidden] = tokens.dims();
         let ones = Tensor::ones([hidden], &tokens.device());
         let normalised = burn::tensor::module::layer_norm(tokens, ones, None, LAYER_NORM_EPSILON);
-        Context { normalised, key_valid }
+        Context { normalised, mask: key_valid.map(KeyMask::new) }
     }
 
     /// `norm.forward(tokens)` then `linear`, as one projection of the normalised tokens.
@@ -148,7 +164,7 @@ impl CrossLayer {
     pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
         let keys = ctx.project(&self.norm_kv, &self.attention.key);
         let values = ctx.project(&self.norm_kv, &self.attention.value);
-        let attended = self.attention.attend(self.norm1.forward(s.clone()), keys, values, ctx.key_valid.as_ref());
+        let attended = self.attention.attend(self.norm1.forward(s.clone()), keys, values, ctx.mask.as_ref());
         let s = s + self.dropout.forward(attended);
         let fed = self.feed_forward.forward(self.norm2.forward(s.clone()));
         s + self.dropout.forward(fed)
