@@ -7,6 +7,8 @@ use burn::tensor::{DType, Shape, TensorData};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
+use crate::cpu_gemm::product;
+
 /// Scores of a block of queries, in floats: 1 MB keeps a block in the core's L2 cache.
 const BLOCK_SCORES: usize = 256 * 1024;
 
@@ -105,43 +107,6 @@ impl<'a> Problem<'a> {
     fn blocks(&self) -> impl Iterator<Item = (usize, usize)> + use<> {
         let (lq, block) = (self.lq, self.block);
         (0..lq).step_by(block).map(move |first| (first, block.min(lq - first)))
-    }
-}
-
-/// `dst = [accumulate] dst + lhs rhs` for [m, k] x [k, n] matrices given by pointer, row stride
-/// and column stride (dst's column stride is 1).
-///
-/// # Safety
-/// Every pointer must address its whole matrix with the strides given.
-unsafe fn product(
-    [m, n, k]: [usize; 3],
-    (dst, dst_row, accumulate): (*mut f32, isize, bool),
-    (lhs, lhs_row, lhs_col): (*const f32, isize, isize),
-    (rhs, rhs_row, rhs_col): (*const f32, isize, isize),
-) {
-    // SAFETY: forwarded to the caller.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst,
-            1,
-            dst_row,
-            accumulate,
-            lhs,
-            lhs_col,
-            lhs_row,
-            rhs,
-            rhs_col,
-            rhs_row,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
     }
 }
 

@@ -8,6 +8,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use crate::ModelConfig;
+use crate::dense::dense;
 use crate::input::Inputs;
 
 /// input -> hidden -> hidden -> hidden with ReLU after every layer. The first layer is a
@@ -50,9 +51,8 @@ impl TokenMlp {
         let known = class.clone().lower_elem(self.classes as i64);
         let class = class.clamp_max(self.classes as i64 - 1);
         let class_rows = self.class.forward(class) * known.float().reshape([n, t, 1]);
-        let h = relu(self.input.forward(x) + class_rows + self.position.forward(position));
-        let h = relu(self.hidden1.forward(h));
-        let h = relu(self.hidden2.forward(h));
+        let h = relu(dense(&self.input, x, false) + class_rows + self.position.forward(position));
+        let h = dense(&self.hidden2, dense(&self.hidden1, h, true), true);
         h * valid.clone().float().reshape([n, t, 1])
     }
 }

@@ -5,9 +5,9 @@
 use burn::backend::Dispatch;
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use crate::attention::AttentionBackend;
+use crate::dense::{dense, with_weights};
 
 use crate::ModelConfig;
 
@@ -31,7 +31,7 @@ impl Attention {
     /// `q`: [B, Lq, H], `kv`: [B, Lk, H], `key_valid`: [B, Lk] (true where a key may be seen).
     pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
         let mask = key_valid.map(|valid| KeyMask::new(valid.clone()));
-        self.attend(q, self.key.forward(kv.clone()), self.value.forward(kv), mask.as_ref())
+        self.attend(q, dense(&self.key, kv.clone(), false), dense(&self.value, kv, false), mask.as_ref())
     }
 
     /// The same with keys and values already projected ([B, Lk, H] each).
@@ -40,7 +40,7 @@ impl Attention {
         let [_, lk, _] = k.dims();
         let d = hidden / self.heads;
         let split = |x: Tensor<3>, l: usize| x.reshape([b, l, self.heads, d]).swap_dims(1, 2);
-        let q = split(self.query.forward(q), lq);
+        let q = split(dense(&self.query, q, false), lq);
         let (k, v) = (split(k, lk), split(v, lk));
         // Scaling q first is exact where sqrt(d) is a power of two (the paper's 64-wide heads).
         let q = q.div_scalar((d as f32).sqrt());
@@ -52,7 +52,7 @@ impl Attention {
             None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
         });
         let context = context.swap_dims(1, 2).reshape([b, lq, hidden]);
-        let out = self.output.forward(context);
+        let out = dense(&self.output, context, false);
         match mask {
             // Zero the output of a query whose keys are all masked.
             Some(mask) => out * mask.seen.clone(),
@@ -92,7 +92,7 @@ impl FeedForward {
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.fc2.forward(relu(self.fc1.forward(x)))
+        dense(&self.fc2, dense(&self.fc1, x, true), false)
     }
 }
 
@@ -134,7 +134,7 @@ impl Context {
             bias = bias + linear_bias.val();
         }
         let folded = weight * gamma.reshape([inputs, 1]);
-        burn::tensor::module::linear(self.normalised.clone(), folded, Some(bias))
+        with_weights(self.normalised.clone(), folded, bias, false)
     }
 }
 

@@ -9,6 +9,9 @@
 pub mod attention;
 pub mod config;
 mod cpu_attention;
+mod cpu_dense;
+mod cpu_gemm;
+pub mod dense;
 pub mod encoder;
 pub mod input;
 pub mod layers;

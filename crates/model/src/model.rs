@@ -4,9 +4,9 @@
 use burn::module::Param;
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use crate::ModelConfig;
+use crate::dense::dense;
 use crate::encoder::LocalEncoder;
 use crate::input::Inputs;
 use crate::layers::{Context, CrossLayer, DecoderLayer};
@@ -29,7 +29,7 @@ impl Head {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.fc3.forward(relu(self.fc2.forward(relu(self.fc1.forward(x)))))
+        dense(&self.fc3, dense(&self.fc2, dense(&self.fc1, x, true), true), false)
     }
 }
 
@@ -108,8 +108,8 @@ impl SceneMotion {
         }
 
         // Two global reference tokens give each view its pose in the scene.
-        let pos = self.ref_pos.forward(x.ref_pos.clone()).reshape([n, 1, hidden]);
-        let rot = self.ref_rot.forward(x.ref_rot.clone()).reshape([n, 1, hidden]);
+        let pos = dense(&self.ref_pos, x.ref_pos.clone(), false).reshape([n, 1, hidden]);
+        let rot = dense(&self.ref_rot, x.ref_rot.clone(), false).reshape([n, 1, hidden]);
         let per_view = c.red_tokens + 2;
         let view_tokens = Tensor::cat(vec![red, pos, rot], 1);
 

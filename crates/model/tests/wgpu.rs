@@ -72,3 +72,41 @@ fn attention_gradients_on_wgpu_match_the_cpu() {
         assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
     }
 }
+
+/// The dense operation's output and gradients on wgpu (burn's linear and ReLU with their own
+/// backward passes) equal those of the CPU kernel.
+#[test]
+fn dense_gradients_on_wgpu_match_the_cpu() {
+    use burn::tensor::Distribution;
+    use scenemotion_model::dense::with_weights;
+
+    let cpu = Device::flex().autodiff();
+    cpu.seed(5);
+    let x = Tensor::<3>::random([2, 30, 12], Distribution::Normal(0.0, 1.0), &cpu);
+    let w = Tensor::<2>::random([12, 20], Distribution::Normal(0.0, 0.3), &cpu);
+    let b = Tensor::<1>::random([20], Distribution::Normal(0.0, 0.5), &cpu);
+    let weights = Tensor::<3>::random([2, 30, 20], Distribution::Normal(0.0, 1.0), &cpu);
+
+    let gradients = |device: &Device| {
+        let (x, w, b) = (
+            Tensor::<3>::from_data(x.to_data(), device).require_grad(),
+            Tensor::<2>::from_data(w.to_data(), device).require_grad(),
+            Tensor::<1>::from_data(b.to_data(), device).require_grad(),
+        );
+        let out = with_weights(x.clone(), w.clone(), b.clone(), true);
+        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+        let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
+        [
+            values(out.into_data()),
+            values(x.grad(&grads).unwrap().into_data()),
+            values(w.grad(&grads).unwrap().into_data()),
+            values(b.grad(&grads).unwrap().into_data()),
+        ]
+    };
+    let on_cpu = gradients(&cpu);
+    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
+    for (name, (a, b)) in ["output", "dx", "dW", "db"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
+    }
+}

@@ -1,0 +1,240 @@
+//! Dense layers on flex tensors: `x W + b`, with an optional ReLU, in blocks of rows spread over
+//! the threads. Each block's bias is written, its product accumulated onto it and its ReLU
+//! applied while the block is in cache. flex's own linear runs the product, then a one-threaded
+//! pass for the bias (and one more for a ReLU), and zero-fills and copies each output it
+//! allocates; here an output is written once.
+
+use std::mem::MaybeUninit;
+
+use burn::tensor::{DType, Shape, TensorData};
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+use crate::cpu_gemm::{product, product_on_all_threads};
+
+/// Rows per block, about: enough for gemm to run at full speed on one thread.
+const BLOCK_ROWS: usize = 256;
+
+/// An f32 tensor stored contiguously, read as rows of its last dimension.
+struct Rows<'a> {
+    values: &'a [f32],
+    rows: usize,
+    cols: usize,
+}
+
+impl<'a> Rows<'a> {
+    fn of(t: &'a FlexTensor) -> Option<Self> {
+        let layout = t.layout();
+        let shape = layout.shape();
+        if t.dtype() != DType::F32 || !layout.is_contiguous() || shape.num_dims() == 0 {
+            return None;
+        }
+        let (len, cols) = (shape.num_elements(), shape[shape.num_dims() - 1]);
+        if len == 0 {
+            return None;
+        }
+        let start = layout.start_offset();
+        Some(Rows { values: t.storage::<f32>().get(start..start + len)?, rows: len / cols, cols })
+    }
+
+    fn block(&self, first: usize, rows: usize) -> *const f32 {
+        self.values[first * self.cols..][..rows * self.cols].as_ptr()
+    }
+}
+
+/// A 2-D f32 tensor read in place through its strides (a weight, or a view of one).
+struct Matrix<'a> {
+    values: &'a [f32],
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    row: isize,
+    col: isize,
+}
+
+impl<'a> Matrix<'a> {
+    fn of(t: &'a FlexTensor) -> Option<Self> {
+        let layout = t.layout();
+        let (shape, strides) = (layout.shape(), layout.strides());
+        if t.dtype() != DType::F32 || shape.num_dims() != 2 || strides.iter().any(|&s| s < 0) {
+            return None;
+        }
+        let (rows, cols, row, col) = (shape[0], shape[1], strides[0], strides[1]);
+        let values = t.storage::<f32>();
+        let offset = layout.start_offset();
+        let last = offset + (rows.checked_sub(1)? * row as usize) + (cols.checked_sub(1)? * col as usize);
+        (last < values.len()).then_some(Matrix { values, offset, rows, cols, row, col })
+    }
+
+    /// The matrix as a gemm operand, or its transpose.
+    fn operand(&self, transposed: bool) -> (*const f32, isize, isize) {
+        let start = self.values[self.offset..].as_ptr();
+        if transposed { (start, self.col, self.row) } else { (start, self.row, self.col) }
+    }
+}
+
+/// A 1-D f32 tensor's values.
+fn vector(t: &FlexTensor) -> Option<Vec<f32>> {
+    let layout = t.layout();
+    let shape = layout.shape();
+    if t.dtype() != DType::F32 || shape.num_dims() != 1 || layout.strides()[0] < 0 {
+        return None;
+    }
+    let (values, start, stride) = (t.storage::<f32>(), layout.start_offset(), layout.strides()[0] as usize);
+    (0..shape[0]).map(|i| values.get(start + i * stride).copied()).collect()
+}
+
+/// Rows per block: near BLOCK_ROWS, in a number of blocks that the threads share evenly.
+fn block_rows(rows: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    let blocks = rows.div_ceil(BLOCK_ROWS).next_multiple_of(threads);
+    rows.div_ceil(blocks).max(1)
+}
+
+/// A buffer of `len` floats that `fill` initialises whole, block by block on rayon's threads:
+/// `fill(first row, block)` gets each block of `block` rows of `width` values.
+fn filled_in_blocks(
+    rows: usize,
+    width: usize,
+    block: usize,
+    fill: impl Fn(usize, &mut [MaybeUninit<f32>]) + Sync,
+) -> Vec<f32> {
+    let len = rows * width;
+    let mut buffer = Vec::<f32>::with_capacity(len);
+    buffer.spare_capacity_mut()[..len]
+        .par_chunks_mut(block * width)
+        .enumerate()
+        .for_each(|(i, chunk)| fill(i * block, chunk));
+    // SAFETY: `fill` wrote every element of the first `len` (its contract above).
+    unsafe { buffer.set_len(len) };
+    buffer
+}
+
+/// Writes `values` into `chunk` and returns it as initialised floats.
+fn init(chunk: &mut [MaybeUninit<f32>], values: impl Iterator<Item = f32>) -> &mut [f32] {
+    let mut written = 0;
+    for (slot, value) in chunk.iter_mut().zip(values) {
+        slot.write(value);
+        written += 1;
+    }
+    assert_eq!(written, chunk.len(), "a block was not filled whole");
+    // SAFETY: every element was written just above.
+    unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) }
+}
+
+fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// `x W + b`, then ReLU if `relu`: x [..., in] (stored contiguously), W [in, out], b [out].
+/// None where the tensors are not of that form.
+pub fn dense(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, relu: bool) -> Option<FlexTensor> {
+    let (x_rows, w, b) = (Rows::of(x)?, Matrix::of(weight)?, vector(bias)?);
+    let (rows, inputs, outputs) = (x_rows.rows, w.rows, w.cols);
+    if x_rows.cols != inputs || b.len() != outputs {
+        return None;
+    }
+    let block = block_rows(rows);
+    let out = filled_in_blocks(rows, outputs, block, |first, chunk| {
+        let chunk = init(chunk, b.iter().copied().cycle());
+        let n = chunk.len() / outputs;
+        // SAFETY: the chunk holds n x out floats, x's block n x in, W in x out with its strides.
+        unsafe {
+            product(
+                [n, outputs, inputs],
+                (chunk.as_mut_ptr(), outputs as isize, true),
+                (x_rows.block(first, n), inputs as isize, 1),
+                w.operand(false),
+            );
+        }
+        if relu {
+            // `< 0` keeps a NaN a NaN, as a ReLU must not hide one.
+            chunk.iter_mut().for_each(|v| *v = if *v < 0.0 { 0.0 } else { *v });
+        }
+    });
+    let mut shape = x.layout().shape().clone();
+    let last = shape.num_dims() - 1;
+    shape[last] = outputs;
+    Some(tensor(out, shape))
+}
+
+/// The gradients of `dense` for x (when `want_x`), W and b, given x, W, the output when a ReLU
+/// followed (its zeros mask the gradient) and the output's gradient (stored contiguously).
+pub fn dense_gradients(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    relu_out: Option<&FlexTensor>,
+    grad_out: &FlexTensor,
+    want_x: bool,
+) -> Option<(Option<FlexTensor>, FlexTensor, FlexTensor)> {
+    let (x_rows, w, given) = (Rows::of(x)?, Matrix::of(weight)?, Rows::of(grad_out)?);
+    let (rows, inputs, outputs) = (x_rows.rows, w.rows, w.cols);
+    if x_rows.cols != inputs || given.cols != outputs || given.rows != rows {
+        return None;
+    }
+    let block = block_rows(rows);
+    // The gradient before the ReLU: zero where the ReLU's output is not positive.
+    let masked: Option<Vec<f32>> = match relu_out {
+        Some(out) => {
+            let out = Rows::of(out)?;
+            if out.rows != rows || out.cols != outputs {
+                return None;
+            }
+            Some(filled_in_blocks(rows, outputs, block, |first, chunk| {
+                let span = first * outputs..first * outputs + chunk.len();
+                let pairs = given.values[span.clone()].iter().zip(&out.values[span]);
+                init(chunk, pairs.map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }));
+            }))
+        }
+        None => None,
+    };
+    let grad = Rows { values: masked.as_deref().unwrap_or(given.values), rows, cols: outputs };
+
+    // Bias: column sums, per block and then in block order, the same sums on every run.
+    let partials: Vec<Vec<f32>> = grad
+        .values
+        .par_chunks(block * outputs)
+        .map(|chunk| {
+            let mut sums = vec![0.0f32; outputs];
+            for row in chunk.chunks_exact(outputs) {
+                sums.iter_mut().zip(row).for_each(|(s, g)| *s += g);
+            }
+            sums
+        })
+        .collect();
+    let mut grad_bias = vec![0.0f32; outputs];
+    for partial in &partials {
+        grad_bias.iter_mut().zip(partial).for_each(|(s, p)| *s += p);
+    }
+
+    // W: x^T g, one product summing over every row.
+    let mut grad_weight = vec![0.0f32; inputs * outputs];
+    // SAFETY: grad_weight holds in x out floats; x^T is in x rows (x read column-wise), g rows x out.
+    unsafe {
+        product_on_all_threads(
+            [inputs, outputs, rows],
+            (grad_weight.as_mut_ptr(), outputs as isize, false),
+            (x_rows.block(0, rows), 1, inputs as isize),
+            (grad.block(0, rows), outputs as isize, 1),
+        );
+    }
+
+    // x: g W^T, by blocks of rows.
+    let grad_x = want_x.then(|| {
+        let values = filled_in_blocks(rows, inputs, block, |first, chunk| {
+            let n = chunk.len() / inputs;
+            // SAFETY: the chunk holds n x in floats, g's block n x out, W^T out x in. Without
+            // accumulation gemm only writes the destination, every element of it (out >= 1).
+            unsafe {
+                product(
+                    [n, inputs, outputs],
+                    (chunk.as_mut_ptr().cast::<f32>(), inputs as isize, false),
+                    (grad.block(first, n), outputs as isize, 1),
+                    w.operand(true),
+                );
+            }
+        });
+        tensor(values, x.layout().shape().clone())
+    });
+    Some((grad_x, tensor(grad_weight, Shape::new([inputs, outputs])), tensor(grad_bias, Shape::new([outputs]))))
+}

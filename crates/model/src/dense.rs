@@ -1,0 +1,171 @@
+//! A dense layer, `x W + b` with an optional ReLU, as one backend operation with its own
+//! backward pass, so that the CPU backend writes each output once (`cpu_dense`) instead of a
+//! product, a bias pass and a ReLU pass, and sums the bias gradient on every thread.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::nn::Linear;
+use burn::prelude::*;
+use burn::tensor::activation;
+
+use crate::cpu_dense;
+
+/// `x W + b`, then ReLU when `relu`: x [..., in], W [in, out], b [out].
+#[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
+pub trait DenseBackend: Backend {
+    fn dense(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        composed_dense::<Self>(x, weight, bias, relu)
+    }
+}
+
+/// burn's linear, then its ReLU.
+fn composed_dense<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    bias: FloatTensor<B>,
+    relu: bool,
+) -> FloatTensor<B> {
+    let out = B::linear(x, weight, Some(bias));
+    if relu { B::relu(out) } else { out }
+}
+
+impl DenseBackend for Flex {
+    fn dense(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        let x = if x.is_contiguous() { x } else { x.to_contiguous() };
+        match cpu_dense::dense(&x, &weight, &bias, relu) {
+            Some(out) => out,
+            None => composed_dense::<Self>(x, weight, bias, relu),
+        }
+    }
+}
+
+#[cfg(feature = "wgpu")]
+impl DenseBackend for burn::backend::Cube {}
+
+/// The gradients of x (when `want_x`), W and b of a dense layer given x, W, the output when a
+/// ReLU followed, and the output's gradient; by default out of burn's linear backward passes.
+pub trait DenseGradients: Backend {
+    fn dense_gradients(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        relu_out: Option<FloatTensor<Self>>,
+        grad_out: FloatTensor<Self>,
+        want_x: bool,
+    ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
+        composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x)
+    }
+}
+
+fn composed_gradients<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    relu_out: Option<FloatTensor<B>>,
+    grad_out: FloatTensor<B>,
+    want_x: bool,
+) -> (Option<FloatTensor<B>>, FloatTensor<B>, FloatTensor<B>) {
+    let grad = match relu_out {
+        Some(out) => B::relu_backward(out, grad_out),
+        None => grad_out,
+    };
+    let grad_x = want_x.then(|| B::linear_x_backward(weight, grad.clone()));
+    let grad_weight = B::linear_weight_backward(x, grad.clone());
+    (grad_x, grad_weight, B::linear_bias_backward(grad))
+}
+
+impl DenseGradients for Flex {
+    fn dense_gradients(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        relu_out: Option<FloatTensor<Self>>,
+        grad_out: FloatTensor<Self>,
+        want_x: bool,
+    ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
+        let grad_out = if grad_out.is_contiguous() { grad_out } else { grad_out.to_contiguous() };
+        match cpu_dense::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x) {
+            Some(grads) => grads,
+            None => composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x),
+        }
+    }
+}
+
+#[cfg(feature = "wgpu")]
+impl DenseGradients for burn::backend::Cube {}
+
+#[derive(Debug)]
+struct DenseGradient;
+
+impl<B: Backend + DenseGradients> Backward<B, 3> for DenseGradient {
+    /// x, W and the output when a ReLU followed.
+    type State = (FloatTensor<B>, FloatTensor<B>, Option<FloatTensor<B>>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let (x, weight, relu_out) = ops.state;
+        let grad_out = grads.consume::<B>(&ops.node);
+        let [x_node, weight_node, bias_node] = ops.parents;
+        let (grad_x, grad_weight, grad_bias) = B::dense_gradients(x, weight, relu_out, grad_out, x_node.is_some());
+        if let (Some(node), Some(grad)) = (x_node, grad_x) {
+            grads.register::<B>(node.id, grad);
+        }
+        if let Some(node) = weight_node {
+            grads.register::<B>(node.id, grad_weight);
+        }
+        if let Some(node) = bias_node {
+            grads.register::<B>(node.id, grad_bias);
+        }
+    }
+}
+
+impl<B: Backend + DenseBackend + DenseGradients, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
+    fn dense(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        match DenseGradient.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (x, weight) = (x.into_primitive(), weight.into_primitive());
+                let out = B::dense(x.clone(), weight.clone(), bias.into_primitive(), relu);
+                prep.finish((x, weight, relu.then(|| out.clone())), out)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::dense(x.into_primitive(), weight.into_primitive(), bias.into_primitive(), relu))
+            }
+        }
+    }
+}
+
+/// `linear.forward(x)`, then ReLU when `relu`, as one operation.
+pub fn dense<const D: usize>(linear: &Linear, x: Tensor<D>, relu: bool) -> Tensor<D> {
+    match &linear.bias {
+        Some(bias) => with_weights(x, linear.weight.val(), bias.val(), relu),
+        None => {
+            let out = linear.forward(x);
+            if relu { activation::relu(out) } else { out }
+        }
+    }
+}
+
+/// `x W + b`, then ReLU when `relu`, as one operation: W [in, out], b [out].
+pub fn with_weights<const D: usize>(x: Tensor<D>, weight: Tensor<2>, bias: Tensor<1>, relu: bool) -> Tensor<D> {
+    Tensor::from_dispatch(<Dispatch as DenseBackend>::dense(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        bias.into_dispatch(),
+        relu,
+    ))
+}
