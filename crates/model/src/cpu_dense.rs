@@ -110,15 +110,12 @@ fn filled_in_blocks(
     buffer
 }
 
-/// Writes `values` into `chunk` and returns it as initialised floats.
-fn init(chunk: &mut [MaybeUninit<f32>], values: impl Iterator<Item = f32>) -> &mut [f32] {
-    let mut written = 0;
-    for (slot, value) in chunk.iter_mut().zip(values) {
-        slot.write(value);
-        written += 1;
-    }
-    assert_eq!(written, chunk.len(), "a block was not filled whole");
-    // SAFETY: every element was written just above.
+/// `chunk` as floats, once every element of it has been written.
+///
+/// # Safety
+/// Every element of `chunk` must have been initialised.
+unsafe fn assume_init(chunk: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    // SAFETY: MaybeUninit<f32> has f32's layout; the caller vouches for initialisation.
     unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) }
 }
 
@@ -136,7 +133,11 @@ pub fn dense(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, relu: bool)
     }
     let block = block_rows(rows);
     let out = filled_in_blocks(rows, outputs, block, |first, chunk| {
-        let chunk = init(chunk, b.iter().copied().cycle());
+        for row in chunk.chunks_exact_mut(outputs) {
+            row.write_copy_of_slice(&b);
+        }
+        // SAFETY: the rows just written cover the chunk, a whole number of rows.
+        let chunk = unsafe { assume_init(chunk) };
         let n = chunk.len() / outputs;
         // SAFETY: the chunk holds n x out floats, x's block n x in, W in x out with its strides.
         unsafe {
@@ -183,7 +184,9 @@ pub fn dense_gradients(
             Some(filled_in_blocks(rows, outputs, block, |first, chunk| {
                 let span = first * outputs..first * outputs + chunk.len();
                 let pairs = given.values[span.clone()].iter().zip(&out.values[span]);
-                init(chunk, pairs.map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }));
+                for (slot, (&g, &o)) in chunk.iter_mut().zip(pairs) {
+                    slot.write(if o > 0.0 { g } else { 0.0 });
+                }
             }))
         }
         None => None,
