@@ -5,10 +5,9 @@
 use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use crate::ModelConfig;
-use crate::dense::dense;
+use crate::dense::{dense, with_weights};
 use crate::input::Inputs;
 
 /// input -> hidden -> hidden -> hidden with ReLU after every layer. The first layer is a
@@ -40,7 +39,11 @@ impl TokenMlp {
 
     /// `x`: [N, T, features]; `class`, `position`: [N, T] indices (a class index of
     /// `classes` or more stands for "none" and adds nothing); `valid`: [N, T].
-    fn forward(
+    ///
+    /// The first layer runs as one product: the features with the indices' one-hot columns
+    /// appended, against the input weights stacked over both embedding tables. A few dozen
+    /// columns more in the product replace two gathers and three passes over [N, T, H].
+    pub fn forward(
         &self,
         x: Tensor<3>,
         class: Tensor<2, Int>,
@@ -48,13 +51,25 @@ impl TokenMlp {
         valid: &Tensor<2, Bool>,
     ) -> Tensor<3> {
         let [n, t, _] = x.dims();
-        let known = class.clone().lower_elem(self.classes as i64);
-        let class = class.clamp_max(self.classes as i64 - 1);
-        let class_rows = self.class.forward(class) * known.float().reshape([n, t, 1]);
-        let h = relu(dense(&self.input, x, false) + class_rows + self.position.forward(position));
+        let [positions, _] = self.position.weight.dims();
+        let features = Tensor::cat(vec![x, one_hot(class, self.classes), one_hot(position, positions)], 2);
+        let weight = Tensor::cat(vec![self.input.weight.val(), self.class.weight.val(), self.position.weight.val()], 0);
+        let bias = match &self.input.bias {
+            Some(bias) => bias.val(),
+            None => Tensor::zeros([weight.dims()[1]], &weight.device()),
+        };
+        let h = with_weights(features, weight, bias, true);
         let h = dense(&self.hidden2, dense(&self.hidden1, h, true), true);
         h * valid.clone().float().reshape([n, t, 1])
     }
+}
+
+/// [N, T] indices as [N, T, classes] one-hot rows; an index of `classes` or more gives a zero row.
+fn one_hot(index: Tensor<2, Int>, classes: usize) -> Tensor<3> {
+    let [n, t] = index.dims();
+    let all =
+        Tensor::<1, Int>::arange(0..classes as i64, &index.device()).reshape([1, 1, classes]).expand([n, t, classes]);
+    index.reshape([n, t, 1]).expand([n, t, classes]).equal(all).float()
 }
 
 #[derive(Module, Debug)]

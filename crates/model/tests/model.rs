@@ -90,6 +90,34 @@ fn a_layer_reading_a_shared_context_equals_layer_norm_then_projection() {
 }
 
 #[test]
+fn a_token_mlps_first_layer_adds_the_embedding_rows_of_its_indices() {
+    let c = ModelConfig::tiny();
+    let d = device();
+    let encoder = scenemotion_model::encoder::LocalEncoder::new(&c, &d);
+    let mlp = &encoder.map;
+    let (n, t, classes) = (2, 5, 11);
+    let x = Tensor::<3>::random([n, t, 7], Distribution::Normal(0.0, 1.0), &d);
+    // Index 11 is "no class": it adds nothing.
+    let class = Tensor::<2, Int>::from_ints([[0, 3, 10, 11, 5], [11, 1, 2, 7, 9]], &d);
+    let position = Tensor::<2, Int>::from_ints([[0, 1, 2, 3, 4], [4, 3, 2, 1, 0]], &d);
+    let valid = Tensor::<2, Bool>::from_bool(TensorData::from([[true, true, false, true, true], [true; 5]]), &d);
+
+    let got = values(mlp.forward(x.clone(), class.clone(), position.clone(), &valid));
+    // MODEL.md's form: a linear layer of the continuous features plus one embedding row per index.
+    let known = class.clone().lower_elem(classes as i64).float().reshape([n, t, 1]);
+    let class_rows = mlp.class.forward(class.clamp_max(classes as i64 - 1)) * known;
+    let h = burn::tensor::activation::relu(mlp.input.forward(x) + class_rows + mlp.position.forward(position));
+    let h = burn::tensor::activation::relu(mlp.hidden1.forward(h));
+    let h = burn::tensor::activation::relu(mlp.hidden2.forward(h));
+    let want = values(h * valid.float().reshape([n, t, 1]));
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(scale > 0.0);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() <= 1e-5 * scale, "{g} != {w}");
+    }
+}
+
+#[test]
 fn views_rearrange_to_scenes_agent_major_and_back() {
     let (scenes, agents, tokens, hidden) = (2, 3, 4, 2);
     let data: Vec<f32> = (0..scenes * agents * tokens * hidden).map(|v| v as f32).collect();
