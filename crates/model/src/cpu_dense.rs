@@ -133,24 +133,27 @@ pub fn dense(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, relu: bool)
     }
     let block = block_rows(rows);
     let out = filled_in_blocks(rows, outputs, block, |first, chunk| {
-        for row in chunk.chunks_exact_mut(outputs) {
-            row.write_copy_of_slice(&b);
-        }
-        // SAFETY: the rows just written cover the chunk, a whole number of rows.
-        let chunk = unsafe { assume_init(chunk) };
         let n = chunk.len() / outputs;
         // SAFETY: the chunk holds n x out floats, x's block n x in, W in x out with its strides.
+        // Without accumulation gemm only writes the destination, every element of it (in >= 1).
         unsafe {
             product(
                 [n, outputs, inputs],
-                (chunk.as_mut_ptr(), outputs as isize, true),
+                (chunk.as_mut_ptr().cast::<f32>(), outputs as isize, false),
                 (x_rows.block(first, n), inputs as isize, 1),
                 w.operand(false),
             );
         }
-        if relu {
-            // `< 0` keeps a NaN a NaN, as a ReLU must not hide one.
-            chunk.iter_mut().for_each(|v| *v = if *v < 0.0 { 0.0 } else { *v });
+        // SAFETY: gemm wrote the whole chunk.
+        let chunk = unsafe { assume_init(chunk) };
+        // The bias (and ReLU) while the block is still in cache.
+        for row in chunk.chunks_exact_mut(outputs) {
+            if relu {
+                // `< 0` keeps a NaN a NaN, as a ReLU must not hide one.
+                row.iter_mut().zip(&b).for_each(|(v, b)| *v = if *v + b < 0.0 { 0.0 } else { *v + b });
+            } else {
+                row.iter_mut().zip(&b).for_each(|(v, b)| *v += b);
+            }
         }
     });
     let mut shape = x.layout().shape().clone();
