@@ -10,7 +10,7 @@ use burn::tensor::{DType, Shape, TensorData};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use crate::cpu_gemm::{product, product_on_all_threads};
+use crate::cpu_gemm::product;
 
 /// Rows per block, about: enough for gemm to run at full speed on one thread.
 const BLOCK_ROWS: usize = 256;
@@ -196,33 +196,37 @@ pub fn dense_gradients(
     };
     let grad = Rows { values: masked.as_deref().unwrap_or(given.values), rows, cols: outputs };
 
-    // Bias: column sums, per block and then in block order, the same sums on every run.
-    let partials: Vec<Vec<f32>> = grad
-        .values
-        .par_chunks(block * outputs)
-        .map(|chunk| {
-            let mut sums = vec![0.0f32; outputs];
-            for row in chunk.chunks_exact(outputs) {
-                sums.iter_mut().zip(row).for_each(|(s, g)| *s += g);
+    // W and b: x^T g and g's column sums over every row. Each thread takes one span of rows
+    // (gemm does not spread a product this shape over threads); the partial sums then add up
+    // in span order, the same sums on every run with the same thread count.
+    let span = rows.div_ceil(rayon::current_num_threads().max(1)).max(BLOCK_ROWS);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..rows.div_ceil(span))
+        .into_par_iter()
+        .map(|i| {
+            let (first, n) = (i * span, span.min(rows - i * span));
+            let mut weight = vec![0.0f32; inputs * outputs];
+            // SAFETY: weight holds in x out floats; x^T of the span is in x n (x read column-wise),
+            // g's span n x out.
+            unsafe {
+                product(
+                    [inputs, outputs, n],
+                    (weight.as_mut_ptr(), outputs as isize, false),
+                    (x_rows.block(first, n), 1, inputs as isize),
+                    (grad.block(first, n), outputs as isize, 1),
+                );
             }
-            sums
+            let mut bias = vec![0.0f32; outputs];
+            for row in grad.values[first * outputs..(first + n) * outputs].chunks_exact(outputs) {
+                bias.iter_mut().zip(row).for_each(|(s, g)| *s += g);
+            }
+            (weight, bias)
         })
         .collect();
-    let mut grad_bias = vec![0.0f32; outputs];
-    for partial in &partials {
-        grad_bias.iter_mut().zip(partial).for_each(|(s, p)| *s += p);
-    }
-
-    // W: x^T g, one product summing over every row.
-    let mut grad_weight = vec![0.0f32; inputs * outputs];
-    // SAFETY: grad_weight holds in x out floats; x^T is in x rows (x read column-wise), g rows x out.
-    unsafe {
-        product_on_all_threads(
-            [inputs, outputs, rows],
-            (grad_weight.as_mut_ptr(), outputs as isize, false),
-            (x_rows.block(0, rows), 1, inputs as isize),
-            (grad.block(0, rows), outputs as isize, 1),
-        );
+    let mut partials = partials.into_iter();
+    let (mut grad_weight, mut grad_bias) = partials.next()?;
+    for (weight, bias) in partials {
+        grad_weight.iter_mut().zip(&weight).for_each(|(s, p)| *s += p);
+        grad_bias.iter_mut().zip(&bias).for_each(|(s, p)| *s += p);
     }
 
     // x: g W^T, by blocks of rows.

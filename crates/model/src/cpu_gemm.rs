@@ -4,33 +4,18 @@
 pub type Operand = (*const f32, isize, isize);
 
 /// `dst = [accumulate] dst + lhs rhs` for [m, k] x [k, n] matrices given by pointer, row stride
-/// and column stride (dst's column stride is 1), on the calling thread.
+/// and column stride (dst's column stride is 1), on the calling thread: the kernels spread
+/// their work over threads themselves.
 ///
 /// # Safety
 /// Every pointer must address its whole matrix with the strides given.
-pub unsafe fn product(mnk: [usize; 3], dst: (*mut f32, isize, bool), lhs: Operand, rhs: Operand) {
-    // SAFETY: forwarded to the caller.
-    unsafe { gemm_with(mnk, dst, lhs, rhs, gemm::Parallelism::None) }
-}
-
-/// The same, spread by gemm over rayon's threads (for one product too large to split by rows,
-/// such as a weight gradient, which sums over every row).
-///
-/// # Safety
-/// As for [`product`].
-pub unsafe fn product_on_all_threads(mnk: [usize; 3], dst: (*mut f32, isize, bool), lhs: Operand, rhs: Operand) {
-    // SAFETY: forwarded to the caller.
-    unsafe { gemm_with(mnk, dst, lhs, rhs, gemm::Parallelism::Rayon(0)) }
-}
-
-unsafe fn gemm_with(
+pub unsafe fn product(
     [m, n, k]: [usize; 3],
     (dst, dst_row, accumulate): (*mut f32, isize, bool),
     (lhs, lhs_row, lhs_col): Operand,
     (rhs, rhs_row, rhs_col): Operand,
-    parallelism: gemm::Parallelism,
 ) {
-    // SAFETY: forwarded to the callers.
+    // SAFETY: forwarded to the caller.
     unsafe {
         gemm::gemm(
             m,
@@ -51,7 +36,7 @@ unsafe fn gemm_with(
             false,
             false,
             false,
-            parallelism,
+            gemm::Parallelism::None,
         );
     }
 }
