@@ -16,14 +16,14 @@ use crate::cpu_gemm::product;
 const BLOCK_ROWS: usize = 256;
 
 /// An f32 tensor stored contiguously, read as rows of its last dimension.
-struct Rows<'a> {
-    values: &'a [f32],
-    rows: usize,
-    cols: usize,
+pub(crate) struct Rows<'a> {
+    pub values: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
 }
 
 impl<'a> Rows<'a> {
-    fn of(t: &'a FlexTensor) -> Option<Self> {
+    pub fn of(t: &'a FlexTensor) -> Option<Self> {
         let layout = t.layout();
         let shape = layout.shape();
         if t.dtype() != DType::F32 || !layout.is_contiguous() || shape.num_dims() == 0 {
@@ -74,7 +74,7 @@ impl<'a> Matrix<'a> {
 }
 
 /// A 1-D f32 tensor's values.
-fn vector(t: &FlexTensor) -> Option<Vec<f32>> {
+pub(crate) fn vector(t: &FlexTensor) -> Option<Vec<f32>> {
     let layout = t.layout();
     let shape = layout.shape();
     if t.dtype() != DType::F32 || shape.num_dims() != 1 || layout.strides()[0] < 0 {
@@ -119,7 +119,7 @@ unsafe fn assume_init(chunk: &mut [MaybeUninit<f32>]) -> &mut [f32] {
     unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) }
 }
 
-fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
+pub(crate) fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
 

@@ -8,6 +8,7 @@ use burn::prelude::*;
 
 use crate::attention::AttentionBackend;
 use crate::dense::{dense, with_weights};
+use crate::norm::normalise;
 
 use crate::ModelConfig;
 
@@ -99,6 +100,16 @@ impl FeedForward {
 /// LayerNorm's epsilon everywhere in the model (PyTorch's default).
 const LAYER_NORM_EPSILON: f64 = 1e-5;
 
+/// `norm.forward(x)` as one operation (its backward pass keeps only x).
+fn normalised(norm: &LayerNorm, x: Tensor<3>) -> Tensor<3> {
+    let gamma = norm.gamma.val();
+    let beta = match &norm.beta {
+        Some(beta) => beta.val(),
+        None => gamma.zeros_like(),
+    };
+    normalise(x, gamma, beta, LAYER_NORM_EPSILON)
+}
+
 fn layer_norm(c: &ModelConfig, device: &Device) -> LayerNorm {
     LayerNormConfig::new(c.hidden).with_epsilon(LAYER_NORM_EPSILON).init(device)
 }
@@ -116,8 +127,9 @@ impl Context {
     /// `tokens`: [B, Lk, H]; `key_valid`: [B, Lk], None when every key may be seen.
     pub fn new(tokens: Tensor<3>, key_valid: Option<Tensor<2, Bool>>) -> Self {
         let [_, _, hidden] = tokens.dims();
-        let ones = Tensor::ones([hidden], &tokens.device());
-        let normalised = burn::tensor::module::layer_norm(tokens, ones, None, LAYER_NORM_EPSILON);
+        let device = tokens.device();
+        let normalised =
+            normalise(tokens, Tensor::ones([hidden], &device), Tensor::zeros([hidden], &device), LAYER_NORM_EPSILON);
         Context { normalised, mask: key_valid.map(KeyMask::new) }
     }
 
@@ -164,9 +176,9 @@ impl CrossLayer {
     pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
         let keys = ctx.project(&self.norm_kv, &self.attention.key);
         let values = ctx.project(&self.norm_kv, &self.attention.value);
-        let attended = self.attention.attend(self.norm1.forward(s.clone()), keys, values, ctx.mask.as_ref());
+        let attended = self.attention.attend(normalised(&self.norm1, s.clone()), keys, values, ctx.mask.as_ref());
         let s = s + self.dropout.forward(attended);
-        let fed = self.feed_forward.forward(self.norm2.forward(s.clone()));
+        let fed = self.feed_forward.forward(normalised(&self.norm2, s.clone()));
         s + self.dropout.forward(fed)
     }
 }
@@ -191,7 +203,7 @@ impl DecoderLayer {
     }
 
     pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
-        let normed = self.norm_self.forward(s.clone());
+        let normed = normalised(&self.norm_self, s.clone());
         let s = s + self.dropout.forward(self.self_attention.forward(normed.clone(), normed, None));
         self.cross.forward(s, ctx)
     }

@@ -110,3 +110,41 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
         assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
     }
 }
+
+/// Layer normalisation's output and gradients on wgpu (its tensor-operation backward) equal
+/// those of the CPU kernel.
+#[test]
+fn layer_norm_gradients_on_wgpu_match_the_cpu() {
+    use burn::tensor::Distribution;
+    use scenemotion_model::norm::normalise;
+
+    let cpu = Device::flex().autodiff();
+    cpu.seed(9);
+    let x = Tensor::<3>::random([2, 30, 16], Distribution::Normal(1.0, 2.0), &cpu);
+    let gamma = Tensor::<1>::random([16], Distribution::Normal(1.0, 0.5), &cpu);
+    let beta = Tensor::<1>::random([16], Distribution::Normal(0.0, 0.5), &cpu);
+    let weights = Tensor::<3>::random([2, 30, 16], Distribution::Normal(0.0, 1.0), &cpu);
+
+    let gradients = |device: &Device| {
+        let (x, gamma, beta) = (
+            Tensor::<3>::from_data(x.to_data(), device).require_grad(),
+            Tensor::<1>::from_data(gamma.to_data(), device).require_grad(),
+            Tensor::<1>::from_data(beta.to_data(), device).require_grad(),
+        );
+        let out = normalise(x.clone(), gamma.clone(), beta.clone(), 1e-5);
+        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+        let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
+        [
+            values(out.into_data()),
+            values(x.grad(&grads).unwrap().into_data()),
+            values(gamma.grad(&grads).unwrap().into_data()),
+            values(beta.grad(&grads).unwrap().into_data()),
+        ]
+    };
+    let on_cpu = gradients(&cpu);
+    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
+    for (name, (a, b)) in ["output", "dx", "dgamma", "dbeta"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
+    }
+}
