@@ -1,5 +1,5 @@
 //! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`,
-//! `attention` and `dense`: fused operations with their own backward passes), inputs
+//! `attention`, `dense` and `norm`: fused operations with their own backward passes), inputs
 //! read from batches (`input`), the loss (`loss`), inference post-processing (`predict`),
 //! weights (`weights`) and the parameter summary (`summary`).
 //!
