@@ -119,6 +119,21 @@ unsafe fn assume_init(chunk: &mut [MaybeUninit<f32>]) -> &mut [f32] {
     unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) }
 }
 
+/// Column sums of rows of `width` values: by blocks of BLOCK_ROWS rows, then over the blocks.
+/// A running f32 sum down thousands of rows would round the nearly cancelling sums of bias
+/// gradients into visible noise; blocking keeps the error near that of a pairwise sum.
+fn column_sums(values: &[f32], width: usize) -> Vec<f32> {
+    let (mut total, mut block_sums) = (vec![0.0f32; width], vec![0.0f32; width]);
+    for block in values.chunks(BLOCK_ROWS * width) {
+        block_sums.fill(0.0);
+        for row in block.chunks_exact(width) {
+            block_sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+        }
+        total.iter_mut().zip(&block_sums).for_each(|(t, s)| *t += s);
+    }
+    total
+}
+
 pub(crate) fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
@@ -215,11 +230,7 @@ pub fn dense_gradients(
                     (grad.block(first, n), outputs as isize, 1),
                 );
             }
-            let mut bias = vec![0.0f32; outputs];
-            for row in grad.values[first * outputs..(first + n) * outputs].chunks_exact(outputs) {
-                bias.iter_mut().zip(row).for_each(|(s, g)| *s += g);
-            }
-            (weight, bias)
+            (weight, column_sums(&grad.values[first * outputs..(first + n) * outputs], outputs))
         })
         .collect();
     let mut partials = partials.into_iter();

@@ -9,6 +9,9 @@ use burn_flex::FlexTensor;
 
 use crate::cpu_dense::{Rows, tensor, vector};
 
+/// Rows per block.
+const BLOCK_ROWS: usize = 256;
+
 /// The gradients of x, gamma and beta of `gamma (x - mean) / sqrt(var + epsilon) + beta` over
 /// the last dimension, given x, gamma and the output's gradient (both stored contiguously).
 /// With x^ the normalised row and r = 1 / sqrt(var + epsilon):
@@ -25,8 +28,9 @@ pub fn layer_norm_gradients(
         return None;
     }
     let epsilon = epsilon as f32;
-    // One span of rows per thread; the partial sums of dgamma and dbeta add up in span order.
-    let span = rows.div_ceil(rayon::current_num_threads().max(1)).max(64);
+    // Blocks of rows over the threads; the blocks' partial sums of dgamma and dbeta add up in
+    // block order (the same sums on every run, and no running f32 sum down thousands of rows).
+    let span = BLOCK_ROWS;
     let mut grad_x = vec![0.0f32; rows * width];
     let partials: Vec<(Vec<f32>, Vec<f32>)> = grad_x
         .par_chunks_mut(span * width)
