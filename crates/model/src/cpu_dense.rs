@@ -134,6 +134,17 @@ fn column_sums(values: &[f32], width: usize) -> Vec<f32> {
     total
 }
 
+/// Pairs of partial sums added up in their order (the same sums on every run); None for none.
+pub(crate) fn sum_in_order(partials: Vec<(Vec<f32>, Vec<f32>)>) -> Option<(Vec<f32>, Vec<f32>)> {
+    let mut partials = partials.into_iter();
+    let (mut first, mut second) = partials.next()?;
+    for (a, b) in partials {
+        first.iter_mut().zip(&a).for_each(|(s, p)| *s += p);
+        second.iter_mut().zip(&b).for_each(|(s, p)| *s += p);
+    }
+    Some((first, second))
+}
+
 pub(crate) fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
@@ -233,12 +244,7 @@ pub fn dense_gradients(
             (weight, column_sums(&grad.values[first * outputs..(first + n) * outputs], outputs))
         })
         .collect();
-    let mut partials = partials.into_iter();
-    let (mut grad_weight, mut grad_bias) = partials.next()?;
-    for (weight, bias) in partials {
-        grad_weight.iter_mut().zip(&weight).for_each(|(s, p)| *s += p);
-        grad_bias.iter_mut().zip(&bias).for_each(|(s, p)| *s += p);
-    }
+    let (grad_weight, grad_bias) = sum_in_order(partials)?;
 
     // x: g W^T, by blocks of rows.
     let grad_x = want_x.then(|| {

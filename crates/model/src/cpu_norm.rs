@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use burn::tensor::Shape;
 use burn_flex::FlexTensor;
 
-use crate::cpu_dense::{Rows, tensor, vector};
+use crate::cpu_dense::{Rows, sum_in_order, tensor, vector};
 
 /// Rows per block.
 const BLOCK_ROWS: usize = 256;
@@ -62,12 +62,7 @@ pub fn layer_norm_gradients(
             (grad_gamma, grad_beta)
         })
         .collect();
-    let mut partials = partials.into_iter();
-    let (mut grad_gamma, mut grad_beta) = partials.next()?;
-    for (gg, gb) in partials {
-        grad_gamma.iter_mut().zip(&gg).for_each(|(s, p)| *s += p);
-        grad_beta.iter_mut().zip(&gb).for_each(|(s, p)| *s += p);
-    }
+    let (grad_gamma, grad_beta) = sum_in_order(partials)?;
     Some([
         tensor(grad_x, x.layout().shape().clone()),
         tensor(grad_gamma, Shape::new([width])),

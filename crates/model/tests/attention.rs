@@ -8,6 +8,12 @@ use burn::tensor::Distribution;
 use burn::tensor::activation::softmax;
 use scenemotion_model::attention::AttentionBackend;
 
+mod common;
+use common::{assert_close, values};
+
+/// Of the largest magnitude: the two forms differ by summation order only.
+const TOLERANCE: f32 = 2e-5;
+
 fn reference(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, Bool>>) -> Tensor<4> {
     let scores = q.matmul(k.transpose());
     match hidden {
@@ -25,18 +31,6 @@ fn fused(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, Bool
         Some(hidden) => <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden.into_dispatch()),
         None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
     })
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap()
-}
-
-fn assert_close(what: &str, got: Vec<f32>, want: Vec<f32>) {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 2e-5 * scale, "{what}: worst difference {worst} against scale {scale}");
-    assert!(got.iter().all(|v| v.is_finite()), "{what}: non-finite values");
 }
 
 /// Random q, k, v of [batch, heads, lq or lk, 16] (or [batch, lq or lk, heads, 16] seen with
@@ -74,10 +68,10 @@ fn case(lq: usize, lk: usize, masked: bool, heads_second: bool) {
         assert!(out[..first].iter().all(|&v| v == 0.0), "{label}: a query without keys outputs 0");
         assert!(dq[..first].iter().all(|&v| v == 0.0), "{label}: and passes no gradient back");
     }
-    assert_close(&format!("{label}: output"), out, want_out);
-    assert_close(&format!("{label}: dq"), dq, want_dq);
-    assert_close(&format!("{label}: dk"), dk, want_dk);
-    assert_close(&format!("{label}: dv"), dv, want_dv);
+    assert_close(&format!("{label}: output"), out, want_out, TOLERANCE);
+    assert_close(&format!("{label}: dq"), dq, want_dq, TOLERANCE);
+    assert_close(&format!("{label}: dk"), dk, want_dk, TOLERANCE);
+    assert_close(&format!("{label}: dv"), dv, want_dv, TOLERANCE);
 }
 
 #[test]

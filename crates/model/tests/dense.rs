@@ -7,17 +7,11 @@ use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
 use scenemotion_model::dense::with_weights;
 
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap()
-}
+mod common;
+use common::{assert_close, values};
 
-fn assert_close(what: &str, got: Vec<f32>, want: Vec<f32>) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst} against scale {scale}");
-    assert!(got.iter().all(|v| v.is_finite()), "{what}: non-finite values");
-}
+/// Of the largest magnitude: the two forms differ by summation order only.
+const TOLERANCE: f32 = 1e-5;
 
 type Gradients = (Vec<f32>, Option<Vec<f32>>, Vec<f32>, Vec<f32>);
 
@@ -71,14 +65,14 @@ fn case(
     if with_relu {
         assert!(out.contains(&0.0) && out.iter().all(|&v| v >= 0.0), "{label}: ReLU applied");
     }
-    assert_close(&format!("{label}: output"), out, want_out);
+    assert_close(&format!("{label}: output"), out, want_out, TOLERANCE);
     match (dx, want_dx) {
-        (Some(dx), Some(want_dx)) => assert_close(&format!("{label}: dx"), dx, want_dx),
+        (Some(dx), Some(want_dx)) => assert_close(&format!("{label}: dx"), dx, want_dx, TOLERANCE),
         (None, None) => {}
         _ => panic!("{label}: x's gradient present in one run only"),
     }
-    assert_close(&format!("{label}: dW"), dw, want_dw);
-    assert_close(&format!("{label}: db"), db, want_db);
+    assert_close(&format!("{label}: dW"), dw, want_dw, TOLERANCE);
+    assert_close(&format!("{label}: db"), db, want_db, TOLERANCE);
 }
 
 #[test]

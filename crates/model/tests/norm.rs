@@ -5,16 +5,11 @@ use burn::prelude::*;
 use burn::tensor::Distribution;
 use scenemotion_model::norm::normalise;
 
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap()
-}
+mod common;
+use common::{assert_close, values};
 
-fn assert_close(what: &str, got: Vec<f32>, want: Vec<f32>) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 2e-5 * scale, "{what}: worst difference {worst} against scale {scale}");
-}
+/// Of the largest magnitude: the two forms differ by summation order only.
+const TOLERANCE: f32 = 2e-5;
 
 fn case(rows: usize, width: usize, strided: bool) {
     let device = Device::flex().autodiff();
@@ -41,10 +36,10 @@ fn case(rows: usize, width: usize, strided: bool) {
     let (out, dx, dgamma, dbeta) = run(true);
     let (want_out, want_dx, want_dgamma, want_dbeta) = run(false);
     let label = format!("rows {rows}, width {width}, strided {strided}");
-    assert_close(&format!("{label}: output"), out, want_out);
-    assert_close(&format!("{label}: dx"), dx, want_dx);
-    assert_close(&format!("{label}: dgamma"), dgamma, want_dgamma);
-    assert_close(&format!("{label}: dbeta"), dbeta, want_dbeta);
+    assert_close(&format!("{label}: output"), out, want_out, TOLERANCE);
+    assert_close(&format!("{label}: dx"), dx, want_dx, TOLERANCE);
+    assert_close(&format!("{label}: dgamma"), dgamma, want_dgamma, TOLERANCE);
+    assert_close(&format!("{label}: dbeta"), dbeta, want_dbeta, TOLERANCE);
 }
 
 #[test]
