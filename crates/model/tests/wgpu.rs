@@ -67,10 +67,7 @@ fn attention_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    for (name, (a, b)) in ["output", "dq", "dk", "dv"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
-        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
-    }
+    assert_same(["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
 }
 
 /// The dense operation's output and gradients on wgpu (burn's linear and ReLU with their own
@@ -105,10 +102,7 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    for (name, (a, b)) in ["output", "dx", "dW", "db"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
-        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
-    }
+    assert_same(["output", "dx", "dW", "db"], &on_cpu, &on_gpu);
 }
 
 /// Layer normalisation's output and gradients on wgpu (its tensor-operation backward) equal
@@ -143,7 +137,12 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    for (name, (a, b)) in ["output", "dx", "dgamma", "dbeta"].iter().zip(on_cpu.iter().zip(&on_gpu)) {
+    assert_same(["output", "dx", "dgamma", "dbeta"], &on_cpu, &on_gpu);
+}
+
+/// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
+fn assert_same(names: [&str; 4], on_cpu: &[Vec<f32>; 4], on_gpu: &[Vec<f32>; 4]) {
+    for (name, (a, b)) in names.iter().zip(on_cpu.iter().zip(on_gpu)) {
         let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
     }
