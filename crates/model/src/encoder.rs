@@ -88,12 +88,6 @@ fn zeros_param(rows: usize, c: &ModelConfig, device: &Device) -> Param<Tensor<2>
     Param::from_tensor(Tensor::zeros([rows, c.hidden], device))
 }
 
-/// Index tensor [n, t] whose value at (i, j) is `f(j)`.
-fn positions(n: usize, t: usize, f: impl Fn(usize) -> usize, device: &Device) -> Tensor<2, Int> {
-    let row: Vec<i64> = (0..t).map(|j| f(j) as i64).collect();
-    Tensor::<1, Int>::from_data(TensorData::new(row, [t]), device).reshape([1, t]).repeat_dim(0, n)
-}
-
 impl LocalEncoder {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
         LocalEncoder {
@@ -108,52 +102,25 @@ impl LocalEncoder {
         }
     }
 
-    /// The view's tokens [N, 3363, H] (focal | others | lights | map) and their validity.
-    pub fn forward(&self, x: &Inputs, c: &ModelConfig) -> (Tensor<3>, Tensor<2, Bool>) {
-        let n = x.views;
-        let device = x.focal_cont.device();
-        let (h, o, l, p, k) = (c.history, c.others, c.lights, c.polylines, c.nodes);
-        // Class indices per token: agent types repeat over steps, polyline classes over nodes.
-        let focal_class = x.focal_type.clone().reshape([n, 1]).repeat_dim(1, h);
-        let other_class = x.other_type.clone().reshape([n, o, 1]).repeat_dim(2, h).reshape([n, o * h]);
-        let map_class = x.map_class.clone().reshape([n, p, 1]).repeat_dim(2, k).reshape([n, p * k]);
-        let focal =
-            self.focal.forward(x.focal_cont.clone(), focal_class, positions(n, h, |j| j, &device), &x.focal_valid);
-        let other = self.other.forward(
-            x.other_cont.clone(),
-            other_class,
-            positions(n, o * h, |j| j % h, &device),
-            &x.other_valid,
-        );
-        let light = self.light.forward(
-            x.light_cont.clone(),
-            x.light_state.clone(),
-            positions(n, h * l, |j| j / l, &device),
-            &x.light_valid,
-        );
-        let map =
-            self.map.forward(x.map_cont.clone(), map_class, positions(n, p * k, |j| j % k, &device), &x.map_valid);
-        let hidden = c.hidden;
-        let add_position =
-            |tokens: Tensor<3>, table: &Param<Tensor<2>>, groups: usize, per_group: usize, step_major: bool| {
-                let table = table.val();
-                let pos = if step_major {
-                    // lights: [step, light] order, one embedding per step
-                    table.reshape([per_group, 1, hidden]).repeat_dim(1, groups).reshape([1, per_group * groups, hidden])
-                } else {
-                    table.reshape([1, per_group, hidden]).repeat_dim(0, groups).reshape([1, groups * per_group, hidden])
-                };
-                tokens + pos
-            };
-        let focal = add_position(focal, &self.focal_position, 1, h, false);
-        let other = add_position(other, &self.other_position, o, h, false);
-        let light = add_position(light, &self.light_position, l, h, true);
-        let map = add_position(map, &self.map_position, p, k, false);
-        let tokens = Tensor::cat(vec![focal, other, light, map], 1);
-        let valid = Tensor::cat(
-            vec![x.focal_valid.clone(), x.other_valid.clone(), x.light_valid.clone(), x.map_valid.clone()],
-            1,
-        );
-        (tokens, valid)
+    /// The view's tokens [N, T, H] (focal | others | lights | map, each set without its invalid
+    /// tokens, see [`crate::TokenSet`]) and their validity [N, T].
+    pub fn forward(&self, x: &Inputs) -> (Tensor<3>, Tensor<2, Bool>) {
+        let sets = [
+            (&self.focal, &self.focal_position, &x.focal),
+            (&self.other, &self.other_position, &x.other),
+            (&self.light, &self.light_position, &x.light),
+            (&self.map, &self.map_position, &x.map),
+        ];
+        let tokens = sets
+            .iter()
+            .map(|(mlp, table, set)| {
+                let [n, t] = set.position.dims();
+                let encoded = mlp.forward(set.features.clone(), set.class.clone(), set.position.clone(), &set.valid);
+                let [_, hidden] = table.dims();
+                encoded + table.val().select(0, set.position.clone().reshape([n * t])).reshape([n, t, hidden])
+            })
+            .collect();
+        let valid = sets.iter().map(|(_, _, set)| set.valid.clone()).collect();
+        (Tensor::cat(tokens, 1), Tensor::cat(valid, 1))
     }
 }

@@ -24,7 +24,7 @@ pub mod summary;
 pub mod weights;
 
 pub use config::ModelConfig;
-pub use input::Inputs;
+pub use input::{Inputs, TokenSet};
 pub use model::{Output, SceneMotion};
 
 #[derive(Debug, thiserror::Error)]

@@ -97,7 +97,7 @@ impl SceneMotion {
         let hidden = c.hidden;
         let view_valid = x.view_valid.clone().float();
 
-        let (tokens, valid) = self.encoder.forward(x, c);
+        let (tokens, valid) = self.encoder.forward(x);
 
         // Reduction decoder: RED tokens (zero for invalid views) read the view's tokens.
         let mut red = self.red_tokens.val().reshape([1, c.red_tokens, hidden]).repeat_dim(0, n)

@@ -1,4 +1,5 @@
-//! Gradients against finite differences, and a tiny model overfitting one real batch.
+//! The model's inputs from a real batch, gradients against finite differences, and a tiny
+//! model overfitting one real batch.
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
@@ -32,6 +33,63 @@ fn batch_bytes(s: &Scenario) -> AlignedBytes {
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
+/// A token set's rows against the batch array it came from: every valid token once, in batch
+/// order, with its features and position; padding after them, masked, with zero features.
+fn assert_compacted(
+    name: &str,
+    set: &scenemotion_model::TokenSet,
+    features: &[f32],
+    mask: &[u8],
+    position: impl Fn(usize) -> usize,
+) -> usize {
+    let [n, rows, f] = set.features.dims();
+    let got = set.features.clone().into_data().try_to_vec::<f32>().unwrap();
+    let valid = set.valid.clone().into_data().try_to_vec::<bool>().unwrap();
+    let positions = set.position.clone().into_data().iter::<i64>().collect::<Vec<_>>();
+    let per_view = mask.len() / n;
+    for v in 0..n {
+        let kept: Vec<usize> = (0..per_view).filter(|&j| mask[v * per_view + j] == 1).collect();
+        assert!(kept.len() <= rows, "{name} view {v}: {} valid tokens in {rows} rows", kept.len());
+        for r in 0..rows {
+            let row = v * rows + r;
+            let at = &got[row * f..(row + 1) * f];
+            match kept.get(r) {
+                Some(&j) => {
+                    assert!(valid[row], "{name} view {v} row {r}: valid");
+                    assert_eq!(at, &features[(v * per_view + j) * f..(v * per_view + j + 1) * f], "{name} {v} {r}");
+                    assert_eq!(positions[row], position(j) as i64, "{name} view {v} row {r}: position");
+                }
+                None => assert!(!valid[row] && at.iter().all(|&x| x == 0.0), "{name} view {v} row {r}: padding"),
+            }
+        }
+    }
+    rows
+}
+
+#[test]
+fn inputs_keep_each_valid_token_once_and_leave_the_invalid_ones_out() {
+    use scenemotion_samples::Array;
+    let bytes = batch_bytes(&scenario());
+    let batch = BatchRef::parse(bytes.as_slice()).unwrap();
+    let x = Inputs::from_batch(&batch, &Device::flex()).unwrap();
+    let d = batch.dims;
+    let (h, l, k) = (d.history, d.lights, d.nodes);
+    let sets = [
+        (&x.focal, Array::FocalCont, Array::FocalMask, &(|j| j) as &dyn Fn(usize) -> usize),
+        (&x.other, Array::OtherCont, Array::OtherMask, &|j| j % h),
+        (&x.light, Array::LightCont, Array::LightMask, &|j| j / l),
+        (&x.map, Array::MapCont, Array::MapMask, &|j| j % k),
+    ];
+    let (mut rows, mut tokens) = (0, 0);
+    for (set, features, mask, position) in sets {
+        let mask_values = batch.u8s(mask);
+        rows += assert_compacted(features.name(), set, batch.f32s(features).unwrap(), mask_values, position);
+        tokens += mask_values.len() / x.views;
+    }
+    eprintln!("{rows} token rows a view of {tokens}");
+    assert!(rows < tokens, "the real scene has invalid tokens to leave out");
 }
 
 /// Central differences of `f` at `values[i]`, against the backward gradient `analytic[i]`.
@@ -70,17 +128,20 @@ fn model_gradients_match_finite_differences_on_a_tiny_model() {
     // With respect to the focal agent's current-step features of the first view: the gradient
     // runs through heads, motion decoder, latent context, reduction decoder and encoder.
     let mut x = base.clone();
-    x.focal_cont = x.focal_cont.detach().require_grad();
+    x.focal.features = x.focal.features.detach().require_grad();
     let grads = readout(&x).backward();
-    let analytic = x.focal_cont.grad(&grads).expect("a gradient").into_data().try_to_vec::<f32>().unwrap();
-    let values = base.focal_cont.clone().detach().into_data().try_to_vec::<f32>().unwrap();
-    let shape = base.focal_cont.dims();
+    let analytic = x.focal.features.grad(&grads).expect("a gradient").into_data().try_to_vec::<f32>().unwrap();
+    let values = base.focal.features.clone().detach().into_data().try_to_vec::<f32>().unwrap();
+    let shape = base.focal.features.dims();
     let at = |v: Vec<f32>| {
         let mut x = base.clone();
-        x.focal_cont = Tensor::from_data(TensorData::new(v, shape), &device);
+        x.focal.features = Tensor::from_data(TensorData::new(v, shape), &device);
         scalar(readout(&x))
     };
-    let current_step = 10 * 12;
+    // Invalid steps are left out of the inputs: find the first view's row of step 10.
+    let positions = base.focal.position.clone().into_data().iter::<i64>().collect::<Vec<_>>();
+    let row = positions.iter().position(|&p| p == 10).expect("the first view sees its current step");
+    let current_step = row * shape[2];
     check_gradient(
         &at,
         &values,
