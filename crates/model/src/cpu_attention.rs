@@ -1,7 +1,9 @@
 //! Attention on flex tensors: blocks of queries against every key, one matrix product for the
 //! scores, a vectorised softmax, one matrix product for the output. q, k and v are read
 //! through their strides, so the [B, L, heads, d] -> [B, heads, L, d] views the model makes
-//! cost no copies; masked keys enter as -inf, a query with no visible key outputs 0.
+//! cost no copies, and the output and gradients are written in [B, L, heads, d] order and
+//! returned as [B, heads, L, d] views, so the model's way back to [B, L, hidden] costs none
+//! either. Masked keys enter as -inf; a query with no visible key outputs 0.
 
 use burn::tensor::{DType, Shape, TensorData};
 use burn_flex::FlexTensor;
@@ -110,8 +112,52 @@ impl<'a> Problem<'a> {
     }
 }
 
-fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, Shape::new(shape)))
+/// A [B, L, h, w] buffer that the threads fill by (batch, head) pair: a pair owns the w-wide
+/// slice of each of its rows, so no two pairs write the same element.
+#[derive(Clone, Copy)]
+struct PairRows {
+    start: *mut f32,
+    rows: usize,
+    heads: usize,
+    width: usize,
+}
+
+// SAFETY: the threads write through the pointer only at their own pairs' elements.
+unsafe impl Send for PairRows {}
+// SAFETY: as above.
+unsafe impl Sync for PairRows {}
+
+impl PairRows {
+    fn of(values: &mut [f32], [_, rows, heads, width]: [usize; 4]) -> Self {
+        PairRows { start: values.as_mut_ptr(), rows, heads, width }
+    }
+
+    /// Row `row` of pair (b, h).
+    fn at(self, b: usize, h: usize, row: usize) -> *mut f32 {
+        // SAFETY: within the buffer for every b, h and row of its shape.
+        unsafe { self.start.add(((b * self.rows + row) * self.heads + h) * self.width) }
+    }
+
+    fn stride(self) -> usize {
+        self.heads * self.width
+    }
+
+    /// Divides row `first + i` of pair (b, h) by `sums[i]` (0 where the sum is 0).
+    ///
+    /// # Safety
+    /// The calling thread owns pair (b, h).
+    unsafe fn divide_rows(self, b: usize, h: usize, first: usize, sums: &[f32]) {
+        for (i, &sum) in sums.iter().enumerate() {
+            // SAFETY: one row of the caller's pair.
+            let row = unsafe { std::slice::from_raw_parts_mut(self.at(b, h, first + i), self.width) };
+            divide_rows(row, self.width, &[sum]);
+        }
+    }
+}
+
+/// A [B, L, h, w] buffer as the [B, h, L, w] tensor it holds.
+fn heads_view(values: Vec<f32>, [batch, rows, heads, width]: [usize; 4]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, Shape::new([batch, rows, heads, width]))).transpose(1, 2)
 }
 
 /// `softmax(q k^T) v` for f32 tensors whose last dimension is contiguous; `hidden_keys` is
@@ -119,29 +165,31 @@ fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
 pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Option<&[u8]>) -> Option<FlexTensor> {
     let p = Problem::new(q, k, v, hidden_keys)?;
     let (lq, lk, dv) = (p.lq, p.lk, p.dv);
-    let mut out = vec![0.0f32; p.batch * p.heads * lq * dv];
-    out.par_chunks_mut(lq * dv).enumerate().for_each_init(
+    let shape = [p.batch, lq, p.heads, dv];
+    let mut out = vec![0.0f32; shape.iter().product()];
+    let rows_out = PairRows::of(&mut out, shape);
+    (0..p.batch * p.heads).into_par_iter().for_each_init(
         || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
-        |(scores, sums), (pair, out)| {
+        |(scores, sums), pair| {
             let (b, h) = (pair / p.heads, pair % p.heads);
             for (first, rows) in p.blocks() {
                 let (scores, sums) = (&mut scores[..rows * lk], &mut sums[..rows]);
                 p.exponentiated_scores(b, h, first, scores, sums);
-                let out = &mut out[first * dv..(first + rows) * dv];
-                // SAFETY: out holds rows x dv, scores rows x lk, v lk x dv elements.
+                // SAFETY: this thread owns pair (b, h) of the output; scores holds rows x lk
+                // and v lk x dv elements.
                 unsafe {
                     product(
                         [rows, dv, lk],
-                        (out.as_mut_ptr(), dv as isize, false),
+                        (rows_out.at(b, h, first), rows_out.stride() as isize, false),
                         (scores.as_ptr(), lk as isize, 1),
                         (p.v.start(b, h, 0), p.v.row as isize, 1),
                     );
+                    rows_out.divide_rows(b, h, first, sums);
                 }
-                divide_rows(out, dv, sums);
             }
         },
     );
-    Some(tensor(out, [p.batch, p.heads, lq, dv]))
+    Some(heads_view(out, shape))
 }
 
 /// The gradients of q, k and v of `attention` given its output and the output's gradient,
@@ -161,77 +209,73 @@ pub fn attention_gradients(
     if dims(out)? != [p.batch, p.heads, lq, dv] || dims(grad_out)? != [p.batch, p.heads, lq, dv] {
         return None;
     }
-    let pairs = p.batch * p.heads;
-    let (mut grad_q, mut grad_k, mut grad_v) =
-        (vec![0.0f32; pairs * lq * d], vec![0.0f32; pairs * lk * d], vec![0.0f32; pairs * lk * dv]);
-    grad_q
-        .par_chunks_mut(lq * d)
-        .zip(grad_k.par_chunks_mut(lk * d))
-        .zip(grad_v.par_chunks_mut(lk * dv))
-        .enumerate()
-        .for_each_init(
-            || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
-            |(weights, grad_scores, sums), (pair, ((grad_q, grad_k), grad_v))| {
-                let (b, h) = (pair / p.heads, pair % p.heads);
-                for (first, rows) in p.blocks() {
-                    let (weights, grad_scores) = (&mut weights[..rows * lk], &mut grad_scores[..rows * lk]);
-                    let sums = &mut sums[..rows];
-                    p.exponentiated_scores(b, h, first, weights, sums);
-                    divide_rows(weights, lk, sums);
-                    let grad_out_rows = (g.start(b, h, first), g.row as isize);
-                    // SAFETY (every product below): each pointer addresses its matrix whole
-                    // — blocks of rows x lk (weights, grad_scores), rows x dv of dO, lk x dv
-                    // of v and dV, lk x d of k and dK, rows x d of q and dQ.
-                    unsafe {
-                        // dV += P^T dO
-                        product(
-                            [lk, dv, rows],
-                            (grad_v.as_mut_ptr(), dv as isize, true),
-                            (weights.as_ptr(), 1, lk as isize),
-                            (grad_out_rows.0, grad_out_rows.1, 1),
-                        );
-                        // dP = dO v^T
-                        product(
-                            [rows, lk, dv],
-                            (grad_scores.as_mut_ptr(), lk as isize, false),
-                            (grad_out_rows.0, grad_out_rows.1, 1),
-                            (p.v.start(b, h, 0), 1, p.v.row as isize),
-                        );
-                    }
-                    for (i, (grad_row, weight_row)) in
-                        grad_scores.chunks_exact_mut(lk).zip(weights.chunks_exact(lk)).enumerate()
-                    {
-                        let row = first + i;
-                        let o_row = &o.data[o.index(b, h, row)..][..dv];
-                        let g_row = &g.data[g.index(b, h, row)..][..dv];
-                        let row_dot: f32 = o_row.iter().zip(g_row).map(|(o, g)| o * g).sum();
-                        grad_row.iter_mut().zip(weight_row).for_each(|(ds, &w)| *ds = w * (*ds - row_dot));
-                    }
-                    // SAFETY: as above.
-                    unsafe {
-                        // dQ = dS k
-                        product(
-                            [rows, d, lk],
-                            (grad_q[first * d..].as_mut_ptr(), d as isize, false),
-                            (grad_scores.as_ptr(), lk as isize, 1),
-                            (p.k.start(b, h, 0), p.k.row as isize, 1),
-                        );
-                        // dK += dS^T q
-                        product(
-                            [lk, d, rows],
-                            (grad_k.as_mut_ptr(), d as isize, true),
-                            (grad_scores.as_ptr(), 1, lk as isize),
-                            (p.q.start(b, h, first), p.q.row as isize, 1),
-                        );
-                    }
+    let shapes = [[p.batch, lq, p.heads, d], [p.batch, lk, p.heads, d], [p.batch, lk, p.heads, dv]];
+    let [mut grad_q, mut grad_k, mut grad_v] = shapes.map(|shape| vec![0.0f32; shape.iter().product()]);
+    let (rows_q, rows_k, rows_v) = (
+        PairRows::of(&mut grad_q, shapes[0]),
+        PairRows::of(&mut grad_k, shapes[1]),
+        PairRows::of(&mut grad_v, shapes[2]),
+    );
+    (0..p.batch * p.heads).into_par_iter().for_each_init(
+        || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
+        |(weights, grad_scores, sums), pair| {
+            let (b, h) = (pair / p.heads, pair % p.heads);
+            for (first, rows) in p.blocks() {
+                let (weights, grad_scores) = (&mut weights[..rows * lk], &mut grad_scores[..rows * lk]);
+                let sums = &mut sums[..rows];
+                p.exponentiated_scores(b, h, first, weights, sums);
+                divide_rows(weights, lk, sums);
+                let grad_out_rows = (g.start(b, h, first), g.row as isize);
+                // SAFETY (every product below): each pointer addresses its matrix whole
+                // — blocks of rows x lk (weights, grad_scores), rows x dv of dO, lk x dv
+                // of v and dV, lk x d of k and dK, rows x d of q and dQ — and this thread
+                // owns pair (b, h) of dQ, dK and dV.
+                unsafe {
+                    // dV += P^T dO
+                    product(
+                        [lk, dv, rows],
+                        (rows_v.at(b, h, 0), rows_v.stride() as isize, true),
+                        (weights.as_ptr(), 1, lk as isize),
+                        (grad_out_rows.0, grad_out_rows.1, 1),
+                    );
+                    // dP = dO v^T
+                    product(
+                        [rows, lk, dv],
+                        (grad_scores.as_mut_ptr(), lk as isize, false),
+                        (grad_out_rows.0, grad_out_rows.1, 1),
+                        (p.v.start(b, h, 0), 1, p.v.row as isize),
+                    );
                 }
-            },
-        );
-    Some([
-        tensor(grad_q, [p.batch, p.heads, lq, d]),
-        tensor(grad_k, [p.batch, p.heads, lk, d]),
-        tensor(grad_v, [p.batch, p.heads, lk, dv]),
-    ])
+                for (i, (grad_row, weight_row)) in
+                    grad_scores.chunks_exact_mut(lk).zip(weights.chunks_exact(lk)).enumerate()
+                {
+                    let row = first + i;
+                    let o_row = &o.data[o.index(b, h, row)..][..dv];
+                    let g_row = &g.data[g.index(b, h, row)..][..dv];
+                    let row_dot: f32 = o_row.iter().zip(g_row).map(|(o, g)| o * g).sum();
+                    grad_row.iter_mut().zip(weight_row).for_each(|(ds, &w)| *ds = w * (*ds - row_dot));
+                }
+                // SAFETY: as above.
+                unsafe {
+                    // dQ = dS k
+                    product(
+                        [rows, d, lk],
+                        (rows_q.at(b, h, first), rows_q.stride() as isize, false),
+                        (grad_scores.as_ptr(), lk as isize, 1),
+                        (p.k.start(b, h, 0), p.k.row as isize, 1),
+                    );
+                    // dK += dS^T q
+                    product(
+                        [lk, d, rows],
+                        (rows_k.at(b, h, 0), rows_k.stride() as isize, true),
+                        (grad_scores.as_ptr(), 1, lk as isize),
+                        (p.q.start(b, h, first), p.q.row as isize, 1),
+                    );
+                }
+            }
+        },
+    );
+    Some([heads_view(grad_q, shapes[0]), heads_view(grad_k, shapes[1]), heads_view(grad_v, shapes[2])])
 }
 
 /// Divides each row of `width` values by its sum; a row whose sum is 0 (no visible key) becomes 0.

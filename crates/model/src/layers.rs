@@ -41,10 +41,15 @@ impl Attention {
         let [_, lk, _] = k.dims();
         let d = hidden / self.heads;
         let split = |x: Tensor<3>, l: usize| x.reshape([b, l, self.heads, d]).swap_dims(1, 2);
-        let q = split(dense(&self.query, q, false), lq);
+        // The scores' 1/sqrt(d) scales the query projection's weights, not every query; exactly
+        // so where sqrt(d) is a power of two (the paper's 64-wide heads).
+        let scale = 1.0 / (d as f32).sqrt();
+        let bias = match &self.query.bias {
+            Some(bias) => bias.val().mul_scalar(scale),
+            None => Tensor::zeros([hidden], &q.device()),
+        };
+        let q = split(with_weights(q, self.query.weight.val().mul_scalar(scale), bias, false), lq);
         let (k, v) = (split(k, lk), split(v, lk));
-        // Scaling q first is exact where sqrt(d) is a power of two (the paper's 64-wide heads).
-        let q = q.div_scalar((d as f32).sqrt());
         let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
         let context = Tensor::<4>::from_dispatch(match mask {
             Some(mask) => {
