@@ -8,6 +8,7 @@ use burn::prelude::*;
 
 use crate::attention::AttentionBackend;
 use crate::dense::{dense, with_weights};
+use crate::dropout::dropout;
 use crate::norm::normalise;
 
 use crate::ModelConfig;
@@ -182,9 +183,9 @@ impl CrossLayer {
         let keys = ctx.project(&self.norm_kv, &self.attention.key);
         let values = ctx.project(&self.norm_kv, &self.attention.value);
         let attended = self.attention.attend(normalised(&self.norm1, s.clone()), keys, values, ctx.mask.as_ref());
-        let s = s + self.dropout.forward(attended);
+        let s = s + dropout(&self.dropout, attended);
         let fed = self.feed_forward.forward(normalised(&self.norm2, s.clone()));
-        s + self.dropout.forward(fed)
+        s + dropout(&self.dropout, fed)
     }
 }
 
@@ -209,7 +210,7 @@ impl DecoderLayer {
 
     pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
         let normed = normalised(&self.norm_self, s.clone());
-        let s = s + self.dropout.forward(self.self_attention.forward(normed.clone(), normed, None));
+        let s = s + dropout(&self.dropout, self.self_attention.forward(normed.clone(), normed, None));
         self.cross.forward(s, ctx)
     }
 }

@@ -1,5 +1,5 @@
 //! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`,
-//! `attention`, `dense` and `norm`: fused operations with their own backward passes), inputs
+//! `attention`, `dense`, `dropout` and `norm`: fused operations with their own backward passes), inputs
 //! read from batches (`input`), the loss (`loss`), inference post-processing (`predict`),
 //! weights (`weights`) and the parameter summary (`summary`).
 //!
@@ -13,6 +13,7 @@ mod cpu_dense;
 mod cpu_gemm;
 mod cpu_norm;
 pub mod dense;
+pub mod dropout;
 pub mod encoder;
 pub mod input;
 pub mod layers;

@@ -1,0 +1,93 @@
+//! Dropout whose mask is one backend operation. burn's dropout draws a Bernoulli tensor from
+//! the backend's generator one element at a time on one thread, then multiplies and scales in
+//! two more passes; on the CPU that was about a tenth of a training step. Here the CPU backend
+//! draws one seed from its generator (so `device.seed` still fixes every mask) and fills the
+//! mask, already scaled, on every thread from a hash of (seed, element index).
+
+use burn::backend::TensorMetadata;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::ops::FloatTensorOps;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, AutodiffBackend, Backend, Dispatch, Flex, backend_extension};
+use burn::nn::Dropout;
+use burn::prelude::*;
+use burn::tensor::{Distribution, FloatDType};
+use rayon::prelude::*;
+
+/// A tensor of x's shape holding `1 / (1 - probability)` where an element is kept (with
+/// probability `1 - probability`) and 0 where it is dropped; x's values are not read.
+#[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
+pub trait DropoutBackend: Backend {
+    fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
+        let keep = 1.0 - probability;
+        let drawn = Self::float_random(x.shape(), Distribution::Bernoulli(keep), &x.device(), x.dtype().into());
+        Self::float_mul_scalar(drawn, (1.0 / keep).into())
+    }
+}
+
+#[cfg(feature = "wgpu")]
+impl DropoutBackend for burn::backend::Cube {}
+
+/// Elements per task of the mask fill.
+const CHUNK: usize = 1 << 16;
+
+impl DropoutBackend for Flex {
+    fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
+        let shape = x.shape();
+        let seed = mask_seed(&x);
+        let keep = 1.0 - probability;
+        let scale = (1.0 / keep) as f32;
+        // An element is kept when its 32-bit hash falls below keep * 2^32.
+        let threshold = (keep * 4_294_967_296.0).min(4_294_967_295.0) as u32;
+        let mut mask = vec![0.0f32; shape.num_elements()];
+        mask.par_chunks_mut(CHUNK).enumerate().for_each(|(chunk, values)| {
+            let first = (chunk * CHUNK) as u32;
+            for (i, value) in (first..).zip(values.iter_mut()) {
+                *value = if element_hash(seed, i) < threshold { scale } else { 0.0 };
+            }
+        });
+        burn_flex::FlexTensor::from_data(TensorData::new(mask, shape))
+    }
+}
+
+/// 64 bits for one mask, drawn from flex's generator on x's device.
+fn mask_seed(x: &burn_flex::FlexTensor) -> [u32; 2] {
+    let drawn = Flex::float_random([4].into(), Distribution::Default, &x.device(), FloatDType::F32);
+    let bits: Vec<u32> = drawn.storage::<f32>().iter().map(|v| v.to_bits()).collect();
+    [mix(bits[0] ^ mix(bits[1])), mix(bits[2] ^ mix(bits[3]))]
+}
+
+/// The mask's random bits for element `index`: two rounds of a 32-bit integer hash.
+#[inline(always)]
+fn element_hash([low, high]: [u32; 2], index: u32) -> u32 {
+    mix(mix(index ^ low) ^ high)
+}
+
+/// A bijective 32-bit finaliser with low bias (the "lowbias32" constants of Wellons' hash
+/// prospector).
+#[inline(always)]
+fn mix(mut x: u32) -> u32 {
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^ (x >> 16)
+}
+
+/// The mask is a constant of the graph: x * mask's backward pass is g * mask.
+impl<B: Backend + DropoutBackend, C: CheckpointStrategy> DropoutBackend for Autodiff<B, C> {
+    fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
+        Self::from_inner(B::dropout_mask(x.into_primitive(), probability))
+    }
+}
+
+/// `layer.forward(x)`: in training (an autodiff device and the layer's training flag) x times
+/// a fresh mask, otherwise x.
+pub fn dropout<const D: usize>(layer: &Dropout, x: Tensor<D>) -> Tensor<D> {
+    if !layer.training.is_enabled() || !x.device().is_autodiff() || layer.prob == 0.0 {
+        return x;
+    }
+    let mask =
+        Tensor::<D>::from_dispatch(<Dispatch as DropoutBackend>::dropout_mask(x.clone().into_dispatch(), layer.prob));
+    x * mask
+}
