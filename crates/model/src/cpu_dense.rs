@@ -93,7 +93,7 @@ fn block_rows(rows: usize) -> usize {
 
 /// A buffer of `len` floats that `fill` initialises whole, block by block on rayon's threads:
 /// `fill(first row, block)` gets each block of `block` rows of `width` values.
-fn filled_in_blocks(
+pub(crate) fn filled_in_blocks(
     rows: usize,
     width: usize,
     block: usize,

@@ -12,7 +12,8 @@ use burn::backend::{Autodiff, AutodiffBackend, Backend, Dispatch, Flex, backend_
 use burn::nn::Dropout;
 use burn::prelude::*;
 use burn::tensor::{Distribution, FloatDType};
-use rayon::prelude::*;
+
+use crate::cpu_dense::filled_in_blocks;
 
 /// A tensor of x's shape holding `1 / (1 - probability)` where an element is kept (with
 /// probability `1 - probability`) and 0 where it is dropped; x's values are not read.
@@ -39,11 +40,9 @@ impl DropoutBackend for Flex {
         let scale = (1.0 / keep) as f32;
         // An element is kept when its 32-bit hash falls below keep * 2^32.
         let threshold = (keep * 4_294_967_296.0).min(4_294_967_295.0) as u32;
-        let mut mask = vec![0.0f32; shape.num_elements()];
-        mask.par_chunks_mut(CHUNK).enumerate().for_each(|(chunk, values)| {
-            let first = (chunk * CHUNK) as u32;
-            for (i, value) in (first..).zip(values.iter_mut()) {
-                *value = if element_hash(seed, i) < threshold { scale } else { 0.0 };
+        let mask = filled_in_blocks(shape.num_elements(), 1, CHUNK, |first, values| {
+            for (i, value) in (first as u32..).zip(values.iter_mut()) {
+                value.write(if element_hash(seed, i) < threshold { scale } else { 0.0 });
             }
         });
         burn_flex::FlexTensor::from_data(TensorData::new(mask, shape))
