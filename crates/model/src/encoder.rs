@@ -38,19 +38,16 @@ impl TokenMlp {
     }
 
     /// `x`: [N, T, features]; `class`, `position`: [N, T] indices (a class index of
-    /// `classes` or more stands for "none" and adds nothing); `valid`: [N, T].
+    /// `classes` or more stands for "none" and adds nothing).
     ///
     /// The first layer runs as one product: the features with the indices' one-hot columns
     /// appended, against the input weights stacked over both embedding tables. A few dozen
     /// columns more in the product replace two gathers and three passes over [N, T, H].
-    pub fn forward(
-        &self,
-        x: Tensor<3>,
-        class: Tensor<2, Int>,
-        position: Tensor<2, Int>,
-        valid: &Tensor<2, Bool>,
-    ) -> Tensor<3> {
-        let [n, t, _] = x.dims();
+    ///
+    /// Invalid tokens never get here (the inputs leave them out, see [`crate::TokenSet`]), and
+    /// the padding rows are not zeroed: they are masked keys, so they reach no output and get
+    /// a gradient of exactly 0.
+    pub fn forward(&self, x: Tensor<3>, class: Tensor<2, Int>, position: Tensor<2, Int>) -> Tensor<3> {
         let [positions, _] = self.position.weight.dims();
         let features = Tensor::cat(vec![x, one_hot(class, self.classes), one_hot(position, positions)], 2);
         let weight = Tensor::cat(vec![self.input.weight.val(), self.class.weight.val(), self.position.weight.val()], 0);
@@ -59,8 +56,7 @@ impl TokenMlp {
             None => Tensor::zeros([weight.dims()[1]], &weight.device()),
         };
         let h = with_weights(features, weight, bias, true);
-        let h = dense(&self.hidden2, dense(&self.hidden1, h, true), true);
-        h * valid.clone().float().reshape([n, t, 1])
+        dense(&self.hidden2, dense(&self.hidden1, h, true), true)
     }
 }
 
@@ -115,7 +111,7 @@ impl LocalEncoder {
             .iter()
             .map(|(mlp, table, set)| {
                 let [n, t] = set.position.dims();
-                let encoded = mlp.forward(set.features.clone(), set.class.clone(), set.position.clone(), &set.valid);
+                let encoded = mlp.forward(set.features.clone(), set.class.clone(), set.position.clone());
                 let [_, hidden] = table.dims();
                 encoded + table.val().select(0, set.position.clone().reshape([n * t])).reshape([n, t, hidden])
             })

@@ -100,16 +100,15 @@ fn a_token_mlps_first_layer_adds_the_embedding_rows_of_its_indices() {
     // Index 11 is "no class": it adds nothing.
     let class = Tensor::<2, Int>::from_ints([[0, 3, 10, 11, 5], [11, 1, 2, 7, 9]], &d);
     let position = Tensor::<2, Int>::from_ints([[0, 1, 2, 3, 4], [4, 3, 2, 1, 0]], &d);
-    let valid = Tensor::<2, Bool>::from_bool(TensorData::from([[true, true, false, true, true], [true; 5]]), &d);
 
-    let got = values(mlp.forward(x.clone(), class.clone(), position.clone(), &valid));
+    let got = values(mlp.forward(x.clone(), class.clone(), position.clone()));
     // MODEL.md's form: a linear layer of the continuous features plus one embedding row per index.
     let known = class.clone().lower_elem(classes as i64).float().reshape([n, t, 1]);
     let class_rows = mlp.class.forward(class.clamp_max(classes as i64 - 1)) * known;
     let h = burn::tensor::activation::relu(mlp.input.forward(x) + class_rows + mlp.position.forward(position));
     let h = burn::tensor::activation::relu(mlp.hidden1.forward(h));
     let h = burn::tensor::activation::relu(mlp.hidden2.forward(h));
-    let want = values(h * valid.float().reshape([n, t, 1]));
+    let want = values(h);
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     assert!(scale > 0.0);
     for (g, w) in got.iter().zip(&want) {

@@ -92,6 +92,30 @@ fn inputs_keep_each_valid_token_once_and_leave_the_invalid_ones_out() {
     assert!(rows < tokens, "the real scene has invalid tokens to leave out");
 }
 
+#[test]
+fn padding_rows_change_no_output() {
+    let config = ModelConfig::tiny();
+    let device = Device::flex();
+    device.seed(9);
+    let model = SceneMotion::new(&config, &device);
+    let bytes = batch_bytes(&scenario());
+    let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
+    let valid = x.map.valid.clone().into_data().try_to_vec::<bool>().unwrap();
+    assert!(valid.contains(&false), "the real scene's views have map padding");
+    // Any finite values in the padding rows: the outputs stay the same to the bit.
+    let [n, rows, f] = x.map.features.dims();
+    let mut features = x.map.features.clone().into_data().try_to_vec::<f32>().unwrap();
+    for (row, _) in valid.iter().enumerate().filter(|(_, v)| !**v) {
+        features[row * f..(row + 1) * f].iter_mut().enumerate().for_each(|(i, v)| *v = 100.0 + i as f32);
+    }
+    let mut padded = x.clone();
+    padded.map.features = Tensor::from_data(TensorData::new(features, [n, rows, f]), &device);
+    let (a, b) = (model.forward(&x, &config), model.forward(&padded, &config));
+    let bits =
+        |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(a.trajectories), bits(b.trajectories));
+}
+
 /// Central differences of `f` at `values[i]`, against the backward gradient `analytic[i]`.
 fn check_gradient(f: &dyn Fn(Vec<f32>) -> f32, values: &[f32], analytic: &[f32], indices: &[usize], eps: f32) {
     for &i in indices {
