@@ -98,21 +98,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let scenarios = vec![s.clone(); scenes];
         let bytes = batch(&scenarios, config.views_per_scene)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
-        let mut times = Vec::new();
+        let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
         for i in 0..=args.iterations {
             let started = Instant::now();
             let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
             let grads = GradientsParams::from_grads(parts.total.backward(), &model);
+            let stepping = Instant::now();
             model = optimizer.step(2e-4, model, grads);
+            let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
             parts.total.into_data();
             if i > 0 {
                 times.push(started.elapsed().as_secs_f64() * 1e3);
+                optimizer_times.push(optimizer_ms);
             }
         }
         println!(
-            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {:8.1} ms, peak RSS so far {:.2} GB",
+            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {:8.1} ms (AdamW {:.1} ms), peak RSS so far {:.2} GB",
             config.views_per_scene,
             median(times),
+            median(optimizer_times),
             peak_rss().unwrap_or(0) as f64 / 1e9
         );
     }
