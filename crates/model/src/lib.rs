@@ -6,6 +6,7 @@
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
 
+pub mod adamw;
 pub mod attention;
 pub mod config;
 mod cpu_attention;

@@ -289,3 +289,59 @@ fn padded_views_of_a_small_scene_leave_loss_and_gradients_finite() {
         assert!(grad.into_data().iter::<f32>().all(f32::is_finite), "{winner:?} gradient is not finite");
     }
 }
+
+/// Every float parameter of a model, in module order.
+fn parameters(model: &SceneMotion) -> Vec<f32> {
+    struct Collect(Vec<f32>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0.extend(param.val().into_data().iter::<f32>());
+        }
+    }
+    let mut collect = Collect(Vec::new());
+    model.visit(&mut collect);
+    collect.0
+}
+
+#[test]
+fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
+    use burn::optim::ModuleOptimizer;
+    use scenemotion_model::adamw::FusedAdamW;
+    let config = ModelConfig::tiny();
+    let device = Device::flex().autodiff();
+    device.seed(4);
+    let start = SceneMotion::new(&config, &device);
+    let bytes = batch_bytes(&scenario());
+    let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
+    let train = |mut optimizer: ModuleOptimizer, mut model: SceneMotion, steps: usize| {
+        for _ in 0..steps {
+            let total = loss(&model.forward(&x, &config), &x.targets, Winner::Joint).total;
+            let grads = GradientsParams::from_grads(total.backward(), &model);
+            model = optimizer.step(1e-3, model, grads);
+        }
+        (model, optimizer)
+    };
+    let burns = || AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(0.01).init();
+    // One step from the same weights and moments (the same gradients, then): a second step
+    // would differ in the parameters softmax ignores, whose gradients are rounding noise that
+    // AdamW turns into full steps.
+    let (by_burn, _) = train(burns(), start.clone(), 1);
+    let (fused, _) = train(FusedAdamW::new(0.01).init(), start.clone(), 1);
+    let moved = parameters(&by_burn).iter().zip(&parameters(&start)).any(|(a, b)| a != b);
+    assert!(moved, "the step changes the weights");
+    assert_close_to_scale("a first step", &parameters(&fused), &parameters(&by_burn), 1e-6);
+    // burn's record after three steps, loaded into the fused optimizer, takes the same fourth.
+    let (model, burn_optimizer) = train(burns(), start, 3);
+    let resumed = FusedAdamW::new(0.01).init().load_record(burn_optimizer.to_record());
+    let (a, _) = train(resumed, model.clone(), 1);
+    let (b, _) = train(burn_optimizer, model, 1);
+    assert_close_to_scale("a fourth step from burn's record", &parameters(&a), &parameters(&b), 1e-6);
+}
+
+/// Every element within `tolerance` of the largest magnitude of `want`.
+fn assert_close_to_scale(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= tolerance * scale, "{what}: worst difference {worst} against scale {scale}");
+}

@@ -5,8 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
+use scenemotion_model::adamw::FusedAdamW;
 use scenemotion_model::loss::{LossCounts, Winner, loss_normalised};
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
@@ -70,7 +71,7 @@ pub struct Trainer {
 
 fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
     // PyTorch's AdamW defaults (betas 0.9, 0.999; eps 1e-8) with the paper's weight decay.
-    AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(config.optim.weight_decay).init()
+    FusedAdamW::new(config.optim.weight_decay).init()
 }
 
 /// The seed of step `step`'s dropout masks.

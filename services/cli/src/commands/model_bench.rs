@@ -4,8 +4,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use scenemotion_formats::Scenario;
+use scenemotion_model::adamw::FusedAdamW;
 use scenemotion_model::loss::{Winner, loss};
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
@@ -94,7 +95,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     train_device.seed(0);
     for &scenes in &args.train_scenes {
         let mut model = SceneMotion::new(&config, &train_device);
-        let mut optimizer = AdamWConfig::new().with_weight_decay(0.01).init();
+        let mut optimizer = FusedAdamW::new(0.01).init();
         let scenarios = vec![s.clone(); scenes];
         let bytes = batch(&scenarios, config.views_per_scene)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;

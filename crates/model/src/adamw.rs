@@ -1,0 +1,195 @@
+//! AdamW with each parameter's update as one backend operation. burn's AdamW takes a dozen
+//! tensor operations per parameter, each a pass over it on one thread (about 85 ms a step for
+//! the default model on the CPU); the CPU backend here reads the parameter, its gradient and
+//! both moments once and writes the three results once, on every thread. The arithmetic and
+//! the optimizer state are burn's (`AdamWState`), so its records load and save unchanged.
+
+use burn::backend::TensorMetadata;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::optim::{AdamWState, AdaptiveMomentumState, ModuleOptimizer, Optimizer};
+use burn::prelude::*;
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+/// The scalars of one update, computed as burn's AdamW computes them.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamWStep {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    /// 1 - lr * weight decay.
+    pub keep: f32,
+    pub learning_rate: f32,
+    /// 1 - beta^t for the step t being taken.
+    pub correction_1: f32,
+    pub correction_2: f32,
+}
+
+impl AdamWStep {
+    fn new(c: &FusedAdamW, learning_rate: f64, time: usize) -> Self {
+        let time = time as i32;
+        AdamWStep {
+            beta_1: c.beta_1,
+            beta_2: c.beta_2,
+            epsilon: c.epsilon,
+            keep: (1.0 - learning_rate * f64::from(c.weight_decay)) as f32,
+            learning_rate: learning_rate as f32,
+            correction_1: 1.0 - c.beta_1.powi(time),
+            correction_2: 1.0 - c.beta_2.powi(time),
+        }
+    }
+}
+
+/// `m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2; p = keep p - lr (m / c1) / (sqrt(v / c2) + eps)`;
+/// returns (p, m, v).
+#[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
+pub trait AdamWBackend: Backend {
+    fn adamw_update(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        step: AdamWStep,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        composed_update::<Self>(param, grad, moment_1, moment_2, step)
+    }
+}
+
+/// burn's AdamW, operation by operation.
+fn composed_update<B: Backend>(
+    param: FloatTensor<B>,
+    grad: FloatTensor<B>,
+    moment_1: FloatTensor<B>,
+    moment_2: FloatTensor<B>,
+    s: AdamWStep,
+) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let moment_1 = B::float_add(
+        B::float_mul_scalar(moment_1, s.beta_1.into()),
+        B::float_mul_scalar(grad.clone(), (1.0 - s.beta_1).into()),
+    );
+    let squared = B::float_mul(grad.clone(), grad);
+    let moment_2 = B::float_add(
+        B::float_mul_scalar(moment_2, s.beta_2.into()),
+        B::float_mul_scalar(squared, (1.0 - s.beta_2).into()),
+    );
+    let corrected_1 = B::float_div_scalar(moment_1.clone(), s.correction_1.into());
+    let corrected_2 = B::float_div_scalar(moment_2.clone(), s.correction_2.into());
+    let delta = B::float_div(corrected_1, B::float_add_scalar(B::float_sqrt(corrected_2), s.epsilon.into()));
+    let param =
+        B::float_sub(B::float_mul_scalar(param, s.keep.into()), B::float_mul_scalar(delta, s.learning_rate.into()));
+    (param, moment_1, moment_2)
+}
+
+#[cfg(feature = "wgpu")]
+impl AdamWBackend for burn::backend::Cube {}
+
+/// Parameters per task.
+const CHUNK: usize = 1 << 15;
+
+impl AdamWBackend for Flex {
+    fn adamw_update(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        s: AdamWStep,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let contiguous = |t: FlexTensor| if t.is_contiguous() { t } else { t.to_contiguous() };
+        let (param, grad, moment_1, moment_2) =
+            (contiguous(param), contiguous(grad), contiguous(moment_1), contiguous(moment_2));
+        let shape = param.shape();
+        let inputs = [&param, &grad, &moment_1, &moment_2];
+        if inputs.iter().any(|t| t.dtype() != burn::tensor::DType::F32 || t.shape() != shape) {
+            return composed_update::<Self>(param, grad, moment_1, moment_2, s);
+        }
+        let len = shape.num_elements();
+        // A contiguous tensor may still start inside its buffer (a slice of a larger gradient).
+        let [p, g, m, v] = inputs.map(|t| &t.storage::<f32>()[t.layout().start_offset()..][..len]);
+        let mut outputs = [(); 3].map(|_| Vec::<f32>::with_capacity(len));
+        let [new_p, new_m, new_v] = &mut outputs;
+        let (f1, f2) = (1.0 - s.beta_1, 1.0 - s.beta_2);
+        new_p.spare_capacity_mut()[..len]
+            .par_chunks_mut(CHUNK)
+            .zip(new_m.spare_capacity_mut()[..len].par_chunks_mut(CHUNK))
+            .zip(new_v.spare_capacity_mut()[..len].par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(chunk, ((out_p, out_m), out_v))| {
+                let first = chunk * CHUNK;
+                for i in 0..out_p.len() {
+                    let j = first + i;
+                    let m = m[j] * s.beta_1 + g[j] * f1;
+                    let v = v[j] * s.beta_2 + (g[j] * g[j]) * f2;
+                    let delta = (m / s.correction_1) / ((v / s.correction_2).sqrt() + s.epsilon);
+                    out_p[i].write(p[j] * s.keep - delta * s.learning_rate);
+                    out_m[i].write(m);
+                    out_v[i].write(v);
+                }
+            });
+        let [new_p, new_m, new_v] = outputs.map(|mut values| {
+            // SAFETY: the loop above wrote every one of the first `len` elements.
+            unsafe { values.set_len(len) };
+            FlexTensor::from_data(TensorData::new(values, shape.clone()))
+        });
+        (new_p, new_m, new_v)
+    }
+}
+
+/// The optimizer runs on the inner backend; an autodiff tensor never gets here, but the
+/// extension must name the autodiff backend to be dispatched at all.
+impl<B: Backend + AdamWBackend, C: CheckpointStrategy> AdamWBackend for Autodiff<B, C> {}
+
+/// AdamW as burn's `AdamWConfig` builds it (no AMSGrad, no cautious weight decay), with each
+/// parameter's update fused.
+#[derive(Clone, Debug)]
+pub struct FusedAdamW {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    pub weight_decay: f32,
+}
+
+impl FusedAdamW {
+    /// PyTorch's defaults (betas 0.9 and 0.999, epsilon 1e-8) with this weight decay.
+    pub fn new(weight_decay: f32) -> Self {
+        FusedAdamW { beta_1: 0.9, beta_2: 0.999, epsilon: 1e-8, weight_decay }
+    }
+
+    pub fn init(self) -> ModuleOptimizer {
+        ModuleOptimizer::from(self)
+    }
+}
+
+impl Optimizer for FusedAdamW {
+    type State<const D: usize> = AdamWState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        learning_rate: f64,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
+        // The first step starts from zero moments: b m + (1 - b) g is then (1 - b) g exactly.
+        let (time, moment_1, moment_2) = match state {
+            Some(state) => (state.momentum.time + 1, state.momentum.moment_1, state.momentum.moment_2),
+            None => (1, grad.zeros_like(), grad.zeros_like()),
+        };
+        let (param, moment_1, moment_2) = <Dispatch as AdamWBackend>::adamw_update(
+            tensor.into_dispatch(),
+            grad.into_dispatch(),
+            moment_1.into_dispatch(),
+            moment_2.into_dispatch(),
+            AdamWStep::new(self, learning_rate, time),
+        );
+        let momentum =
+            AdaptiveMomentumState::new(time, Tensor::from_dispatch(moment_1), Tensor::from_dispatch(moment_2));
+        (Tensor::from_dispatch(param), Some(AdamWState::new(momentum)))
+    }
+
+    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
+        state.momentum = state.momentum.to_device(device);
+        state
+    }
+}
