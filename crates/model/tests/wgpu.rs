@@ -67,7 +67,7 @@ fn attention_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
+    assert_same(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
 }
 
 /// The dense operation's output and gradients on wgpu (burn's linear and ReLU with their own
@@ -102,7 +102,7 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(["output", "dx", "dW", "db"], &on_cpu, &on_gpu);
+    assert_same(&["output", "dx", "dW", "db"], &on_cpu, &on_gpu);
 }
 
 /// Layer normalisation's output and gradients on wgpu (its tensor-operation backward) equal
@@ -137,11 +137,42 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
     };
     let on_cpu = gradients(&cpu);
     let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(["output", "dx", "dgamma", "dbeta"], &on_cpu, &on_gpu);
+    assert_same(&["output", "dx", "dgamma", "dbeta"], &on_cpu, &on_gpu);
+}
+
+/// The AdamW update on wgpu (tensor operations) gives flex's kernel's results.
+#[test]
+fn adamw_updates_on_wgpu_match_the_cpu() {
+    use burn::backend::Dispatch;
+    use burn::tensor::Distribution;
+    use scenemotion_model::adamw::{AdamWBackend, AdamWStep};
+
+    let cpu = Device::flex();
+    cpu.seed(6);
+    let random = |low: f64| Tensor::<2>::random([33, 70], Distribution::Uniform(low, 1.0), &cpu);
+    let (param, grad, moment_1, moment_2) = (random(-1.0), random(-1.0), random(-0.1), random(0.0));
+    let step = AdamWStep {
+        beta_1: 0.9,
+        beta_2: 0.999,
+        epsilon: 1e-8,
+        // A large step, so that a wrong update could not hide in the tolerance.
+        keep: 0.99,
+        learning_rate: 0.5,
+        correction_1: 1.0 - 0.9f32.powi(3),
+        correction_2: 1.0 - 0.999f32.powi(3),
+    };
+    let update = |device: &Device| {
+        let on = |t: &Tensor<2>| Tensor::<2>::from_data(t.to_data(), device).into_dispatch();
+        let (p, m, v) =
+            <Dispatch as AdamWBackend>::adamw_update(on(&param), on(&grad), on(&moment_1), on(&moment_2), step);
+        [p, m, v].map(|t| Tensor::<2>::from_dispatch(t).into_data().try_to_vec::<f32>().unwrap())
+    };
+    let (on_cpu, on_gpu) = (update(&cpu), update(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)));
+    assert_same(&["parameter", "first moment", "second moment"], &on_cpu, &on_gpu);
 }
 
 /// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
-fn assert_same(names: [&str; 4], on_cpu: &[Vec<f32>; 4], on_gpu: &[Vec<f32>; 4]) {
+fn assert_same(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>]) {
     for (name, (a, b)) in names.iter().zip(on_cpu.iter().zip(on_gpu)) {
         let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
