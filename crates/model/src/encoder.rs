@@ -107,13 +107,17 @@ impl LocalEncoder {
             (&self.light, &self.light_position, &x.light),
             (&self.map, &self.map_position, &x.map),
         ];
+        // Positional embeddings as a product of the positions' one-hot rows with the table: its
+        // gradient is then summed by the dense backward pass, in blocks (a row-by-row gather's
+        // backward adds tens of thousands of rows into each table row one after another, and
+        // data-parallel ranks, each summing part of them, would drift apart).
         let tokens = sets
             .iter()
             .map(|(mlp, table, set)| {
-                let [n, t] = set.position.dims();
                 let encoded = mlp.forward(set.features.clone(), set.class.clone(), set.position.clone());
-                let [_, hidden] = table.dims();
-                encoded + table.val().select(0, set.position.clone().reshape([n * t])).reshape([n, t, hidden])
+                let [positions, hidden] = table.dims();
+                let no_bias = Tensor::zeros([hidden], &encoded.device());
+                encoded + with_weights(one_hot(set.position.clone(), positions), table.val(), no_bias, false)
             })
             .collect();
         let valid = sets.iter().map(|(_, _, set)| set.valid.clone()).collect();
