@@ -105,10 +105,12 @@ fn check_union(world_size: usize) {
     }
     // The rest differ by summation order only; AdamW divides each element's step by the size of
     // its gradient, so elements whose gradient is nearly cancelled (a layer norm bias's share
-    // through the keys, positions few tokens reach) turn that rounding into a few 1e-6 of their
-    // tensor's scale (bias gradients are summed by blocks of rows, which keeps it that small).
+    // through the keys, positions few tokens reach) turn that rounding into up to a few 1e-5 of
+    // their tensor's scale. Inputs pad each token set to the longest view of their own batch, so
+    // a rank's rows and the union's rows fall into different blocks of the gradient sums (with
+    // every view padded to the same length they lined up, and the gap was a few 1e-6).
     // A wrong reduction or normalisation shows as 1e-2 or more.
-    assert!(worst.0 <= 2e-5, "{world_size} ranks: {} differs by {:.2e} of its scale", worst.1, worst.0);
+    assert!(worst.0 <= 5e-5, "{world_size} ranks: {} differs by {:.2e} of its scale", worst.1, worst.0);
     eprintln!(
         "{world_size} ranks against one process on the union: largest relative difference {:.2e} ({})",
         worst.0, worst.1
