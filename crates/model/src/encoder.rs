@@ -49,7 +49,12 @@ impl TokenMlp {
     /// a gradient of exactly 0.
     pub fn forward(&self, x: Tensor<3>, class: Tensor<2, Int>, position: Tensor<2, Int>) -> Tensor<3> {
         let [positions, _] = self.position.weight.dims();
-        let features = Tensor::cat(vec![x, one_hot(class, self.classes), one_hot(position, positions)], 2);
+        self.encode(x, class, one_hot(position, positions))
+    }
+
+    /// `forward` with the positions already as one-hot rows [N, T, positions].
+    fn encode(&self, x: Tensor<3>, class: Tensor<2, Int>, position_rows: Tensor<3>) -> Tensor<3> {
+        let features = Tensor::cat(vec![x, one_hot(class, self.classes), position_rows], 2);
         let weight = Tensor::cat(vec![self.input.weight.val(), self.class.weight.val(), self.position.weight.val()], 0);
         let bias = match &self.input.bias {
             Some(bias) => bias.val(),
@@ -107,17 +112,19 @@ impl LocalEncoder {
             (&self.light, &self.light_position, &x.light),
             (&self.map, &self.map_position, &x.map),
         ];
-        // Positional embeddings as a product of the positions' one-hot rows with the table: its
-        // gradient is then summed by the dense backward pass, in blocks (a row-by-row gather's
-        // backward adds tens of thousands of rows into each table row one after another, and
-        // data-parallel ranks, each summing part of them, would drift apart).
+        // Positional embeddings as a product of the positions' one-hot rows (the same rows the
+        // MLP's first layer reads) with the table: its gradient is then summed by the dense
+        // backward pass, in blocks (a row-by-row gather's backward adds tens of thousands of
+        // rows into each table row one after another, and data-parallel ranks, each summing
+        // part of them, would drift apart).
         let tokens = sets
             .iter()
             .map(|(mlp, table, set)| {
-                let encoded = mlp.forward(set.features.clone(), set.class.clone(), set.position.clone());
                 let [positions, hidden] = table.dims();
+                let position_rows = one_hot(set.position.clone(), positions);
+                let encoded = mlp.encode(set.features.clone(), set.class.clone(), position_rows.clone());
                 let no_bias = Tensor::zeros([hidden], &encoded.device());
-                encoded + with_weights(one_hot(set.position.clone(), positions), table.val(), no_bias, false)
+                encoded + with_weights(position_rows, table.val(), no_bias, false)
             })
             .collect();
         let valid = sets.iter().map(|(_, _, set)| set.valid.clone()).collect();
