@@ -13,6 +13,8 @@ use burn::prelude::*;
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
+use crate::cpu_dense::{Rows, contiguous};
+
 /// The scalars of one update, computed as burn's AdamW computes them.
 #[derive(Clone, Copy, Debug)]
 pub struct AdamWStep {
@@ -96,17 +98,16 @@ impl AdamWBackend for Flex {
         moment_2: FloatTensor<Self>,
         s: AdamWStep,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let contiguous = |t: FlexTensor| if t.is_contiguous() { t } else { t.to_contiguous() };
         let (param, grad, moment_1, moment_2) =
             (contiguous(param), contiguous(grad), contiguous(moment_1), contiguous(moment_2));
         let shape = param.shape();
         let inputs = [&param, &grad, &moment_1, &moment_2];
-        if inputs.iter().any(|t| t.dtype() != burn::tensor::DType::F32 || t.shape() != shape) {
+        // `Rows` reads from the tensor's start offset: a gradient may be a slice of a larger one.
+        let [Some(p), Some(g), Some(m), Some(v)] = inputs.map(|t| Rows::of(t).filter(|_| t.shape() == shape)) else {
             return composed_update::<Self>(param, grad, moment_1, moment_2, s);
-        }
+        };
+        let (p, g, m, v) = (p.values, g.values, m.values, v.values);
         let len = shape.num_elements();
-        // A contiguous tensor may still start inside its buffer (a slice of a larger gradient).
-        let [p, g, m, v] = inputs.map(|t| &t.storage::<f32>()[t.layout().start_offset()..][..len]);
         let mut outputs = [(); 3].map(|_| Vec::<f32>::with_capacity(len));
         let [new_p, new_m, new_v] = &mut outputs;
         let (f1, f2) = (1.0 - s.beta_1, 1.0 - s.beta_2);

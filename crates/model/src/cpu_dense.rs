@@ -15,6 +15,11 @@ use crate::cpu_gemm::product;
 /// Rows per block, about: enough for gemm to run at full speed on one thread.
 const BLOCK_ROWS: usize = 256;
 
+/// `t`, copied into one contiguous buffer if it is a strided view (the kernels read rows).
+pub(crate) fn contiguous(t: FlexTensor) -> FlexTensor {
+    if t.is_contiguous() { t } else { t.to_contiguous() }
+}
+
 /// An f32 tensor stored contiguously, read as rows of its last dimension.
 pub(crate) struct Rows<'a> {
     pub values: &'a [f32],

@@ -45,7 +45,7 @@ impl DenseBackend for Flex {
         bias: FloatTensor<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        let x = if x.is_contiguous() { x } else { x.to_contiguous() };
+        let x = cpu_dense::contiguous(x);
         match cpu_dense::dense(&x, &weight, &bias, relu) {
             Some(out) => out,
             None => composed_dense::<Self>(x, weight, bias, relu),
@@ -94,7 +94,7 @@ impl DenseGradients for Flex {
         grad_out: FloatTensor<Self>,
         want_x: bool,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
-        let grad_out = if grad_out.is_contiguous() { grad_out } else { grad_out.to_contiguous() };
+        let grad_out = cpu_dense::contiguous(grad_out);
         match cpu_dense::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x) {
             Some(grads) => grads,
             None => composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x),

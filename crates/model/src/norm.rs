@@ -13,6 +13,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::prelude::*;
 
+use crate::cpu_dense::contiguous;
 use crate::cpu_norm;
 
 /// `gamma (x - mean) / sqrt(var + epsilon) + beta` over x's last dimension.
@@ -86,8 +87,8 @@ impl NormGradients for Flex {
         grad_out: FloatTensor<Self>,
         epsilon: f64,
     ) -> [FloatTensor<Self>; 3] {
-        let x = if x.is_contiguous() { x } else { x.to_contiguous() };
-        let grad_out = if grad_out.is_contiguous() { grad_out } else { grad_out.to_contiguous() };
+        let x = contiguous(x);
+        let grad_out = contiguous(grad_out);
         match cpu_norm::layer_norm_gradients(&x, &gamma, &grad_out, epsilon) {
             Some(grads) => grads,
             None => composed_gradients::<Self>(x, gamma, grad_out, epsilon),
