@@ -74,7 +74,7 @@ impl<'a> Problem<'a> {
         let [batch, heads, lq, d] = dims(q)?;
         let [_, _, lk, _] = dims(k)?;
         let [_, _, _, dv] = dims(v)?;
-        if dims(k)? != [batch, heads, lk, d] || dims(v)? != [batch, heads, lk, dv] || lk == 0 {
+        if dims(k)? != [batch, heads, lk, d] || dims(v)? != [batch, heads, lk, dv] || lk == 0 || lq == 0 {
             return None;
         }
         let key_bias = match hidden_keys {
@@ -116,7 +116,8 @@ impl<'a> Problem<'a> {
 }
 
 /// A [B, L, h, w] buffer that the threads fill by (batch, head) pair: a pair owns the w-wide
-/// slice of each of its rows, so no two pairs write the same element.
+/// slice of each of its rows, so no two pairs write the same element. The kernels write every
+/// element (the first block of queries without accumulating), so the buffer starts unwritten.
 #[derive(Clone, Copy)]
 struct PairRows {
     start: *mut f32,
@@ -131,8 +132,11 @@ unsafe impl Send for PairRows {}
 unsafe impl Sync for PairRows {}
 
 impl PairRows {
-    fn of(values: &mut [f32], [_, rows, heads, width]: [usize; 4]) -> Self {
-        PairRows { start: values.as_mut_ptr(), rows, heads, width }
+    /// Over the spare capacity of `buffer`, which must hold the whole shape.
+    fn over(buffer: &mut Vec<f32>, [batch, rows, heads, width]: [usize; 4]) -> Self {
+        let spare = buffer.spare_capacity_mut();
+        assert!(spare.len() >= batch * rows * heads * width, "the buffer holds the shape");
+        PairRows { start: spare.as_mut_ptr().cast(), rows, heads, width }
     }
 
     /// Row `row` of pair (b, h).
@@ -158,8 +162,18 @@ impl PairRows {
     }
 }
 
+/// An empty buffer with room for `shape`, for `PairRows::over`.
+fn unwritten(shape: [usize; 4]) -> Vec<f32> {
+    Vec::with_capacity(shape.iter().product())
+}
+
 /// A [B, L, h, w] buffer as the [B, h, L, w] tensor it holds.
-fn heads_view(values: Vec<f32>, [batch, rows, heads, width]: [usize; 4]) -> FlexTensor {
+///
+/// # Safety
+/// Every element of the shape must have been written through `PairRows::over(&mut values, ..)`.
+unsafe fn heads_view(mut values: Vec<f32>, shape @ [batch, rows, heads, width]: [usize; 4]) -> FlexTensor {
+    // SAFETY: the caller wrote all of them, within the capacity `unwritten` reserved.
+    unsafe { values.set_len(shape.iter().product()) };
     FlexTensor::from_data(TensorData::new(values, Shape::new([batch, rows, heads, width]))).transpose(1, 2)
 }
 
@@ -169,8 +183,8 @@ pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Op
     let p = Problem::new(q, k, v, hidden_keys)?;
     let (lq, lk, dv) = (p.lq, p.lk, p.dv);
     let shape = [p.batch, lq, p.heads, dv];
-    let mut out = vec![0.0f32; shape.iter().product()];
-    let rows_out = PairRows::of(&mut out, shape);
+    let mut out = unwritten(shape);
+    let rows_out = PairRows::over(&mut out, shape);
     (0..p.batch * p.heads).into_par_iter().for_each_init(
         || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
         |(scores, sums), pair| {
@@ -192,7 +206,8 @@ pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Op
             }
         },
     );
-    Some(heads_view(out, shape))
+    // SAFETY: the blocks of every pair cover all its queries (lq >= 1), each written whole.
+    Some(unsafe { heads_view(out, shape) })
 }
 
 /// The gradients of q, k and v of `attention` given its output and the output's gradient,
@@ -213,11 +228,11 @@ pub fn attention_gradients(
         return None;
     }
     let shapes = [[p.batch, lq, p.heads, d], [p.batch, lk, p.heads, d], [p.batch, lk, p.heads, dv]];
-    let [mut grad_q, mut grad_k, mut grad_v] = shapes.map(|shape| vec![0.0f32; shape.iter().product()]);
+    let [mut grad_q, mut grad_k, mut grad_v] = shapes.map(unwritten);
     let (rows_q, rows_k, rows_v) = (
-        PairRows::of(&mut grad_q, shapes[0]),
-        PairRows::of(&mut grad_k, shapes[1]),
-        PairRows::of(&mut grad_v, shapes[2]),
+        PairRows::over(&mut grad_q, shapes[0]),
+        PairRows::over(&mut grad_k, shapes[1]),
+        PairRows::over(&mut grad_v, shapes[2]),
     );
     (0..p.batch * p.heads).into_par_iter().for_each_init(
         || (vec![0.0f32; p.block * lk], vec![0.0f32; p.block * lk], vec![0.0f32; p.block]),
@@ -234,10 +249,10 @@ pub fn attention_gradients(
                 // of v and dV, lk x d of k and dK, rows x d of q and dQ — and this thread
                 // owns pair (b, h) of dQ, dK and dV.
                 unsafe {
-                    // dV += P^T dO
+                    // dV += P^T dO (the first block writes dV)
                     product(
                         [lk, dv, rows],
-                        (rows_v.at(b, h, 0), rows_v.stride() as isize, true),
+                        (rows_v.at(b, h, 0), rows_v.stride() as isize, first > 0),
                         (weights.as_ptr(), 1, lk as isize),
                         (grad_out_rows.0, grad_out_rows.1, 1),
                     );
@@ -267,10 +282,10 @@ pub fn attention_gradients(
                         (grad_scores.as_ptr(), lk as isize, 1),
                         (p.k.start(b, h, 0), p.k.row as isize, 1),
                     );
-                    // dK += dS^T q
+                    // dK += dS^T q (the first block writes dK)
                     product(
                         [lk, d, rows],
-                        (rows_k.at(b, h, 0), rows_k.stride() as isize, true),
+                        (rows_k.at(b, h, 0), rows_k.stride() as isize, first > 0),
                         (grad_scores.as_ptr(), 1, lk as isize),
                         (p.q.start(b, h, first), p.q.row as isize, 1),
                     );
@@ -278,7 +293,9 @@ pub fn attention_gradients(
             }
         },
     );
-    Some([heads_view(grad_q, shapes[0]), heads_view(grad_k, shapes[1]), heads_view(grad_v, shapes[2])])
+    // SAFETY: every pair's blocks write all its rows of dQ, and its first block all of its dK
+    // and dV (lq >= 1).
+    Some(unsafe { [heads_view(grad_q, shapes[0]), heads_view(grad_k, shapes[1]), heads_view(grad_v, shapes[2])] })
 }
 
 /// Divides each row of `width` values by its sum; a row whose sum is 0 (no visible key) becomes 0.
