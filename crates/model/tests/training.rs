@@ -8,6 +8,10 @@ use scenemotion_model::loss::{Winner, loss};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
+mod common;
+
+use common::{assert_close, values};
+
 /// The real WOMD scenario if the sample data is there, a generated one otherwise.
 fn scenario() -> Scenario {
     let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
@@ -45,7 +49,7 @@ fn assert_compacted(
     position: impl Fn(usize) -> usize,
 ) -> usize {
     let [n, rows, f] = set.features.dims();
-    let got = set.features.clone().into_data().try_to_vec::<f32>().unwrap();
+    let got = values(set.features.clone());
     let valid = set.valid.clone().into_data().try_to_vec::<bool>().unwrap();
     let positions = set.position.clone().into_data().iter::<i64>().collect::<Vec<_>>();
     let per_view = mask.len() / n;
@@ -329,19 +333,11 @@ fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
     let (fused, _) = train(FusedAdamW::new(0.01).init(), start.clone(), 1);
     let moved = parameters(&by_burn).iter().zip(&parameters(&start)).any(|(a, b)| a != b);
     assert!(moved, "the step changes the weights");
-    assert_close_to_scale("a first step", &parameters(&fused), &parameters(&by_burn), 1e-6);
+    assert_close("a first step", parameters(&fused), parameters(&by_burn), 1e-6);
     // burn's record after three steps, loaded into the fused optimizer, takes the same fourth.
     let (model, burn_optimizer) = train(burns(), start, 3);
     let resumed = FusedAdamW::new(0.01).init().load_record(burn_optimizer.to_record());
     let (a, _) = train(resumed, model.clone(), 1);
     let (b, _) = train(burn_optimizer, model, 1);
-    assert_close_to_scale("a fourth step from burn's record", &parameters(&a), &parameters(&b), 1e-6);
-}
-
-/// Every element within `tolerance` of the largest magnitude of `want`.
-fn assert_close_to_scale(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= tolerance * scale, "{what}: worst difference {worst} against scale {scale}");
+    assert_close("a fourth step from burn's record", parameters(&a), parameters(&b), 1e-6);
 }

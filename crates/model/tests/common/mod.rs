@@ -1,4 +1,4 @@
-//! Helpers shared by the tests of the fused operations.
+//! Helpers shared by the model's tests.
 
 use burn::prelude::*;
 
