@@ -275,9 +275,14 @@ fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
 
 #[test]
 fn padded_views_of_a_small_scene_leave_loss_and_gradients_finite() {
-    // Generated scene 2 of seed 1 has fewer agents than views: its last views are padding,
-    // whose outputs (sigmas included) are zeros.
-    let s = scenemotion_synth::generate(1, 2);
+    // A generated scene cut to fewer agents than views: its last views are padding, whose
+    // outputs (sigmas included) are zeros.
+    let mut s = scenemotion_synth::generate(1, 2);
+    s.tracks.truncate(5);
+    s.tracks_to_predict.retain(|r| r.track_index < 5);
+    if s.sdc_track_index >= 5 {
+        s.sdc_track_index = 0;
+    }
     let bytes = batch_bytes(&s);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     assert!(batch.u8s(scenemotion_samples::Array::ViewValid).contains(&0), "the scene should have padded views");

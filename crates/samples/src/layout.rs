@@ -351,7 +351,8 @@ impl ViewMut<'_> {
         self.roles.fill(0);
         *self.view_valid = 0;
         self.ref_pos.fill(0.0);
-        self.ref_rot.fill(0.0);
+        // A padding view is a zero-filled agent, as in the reference: position 0, heading 0.
+        self.ref_rot.copy_from_slice(&[1.0, 0.0, 0.0, 1.0]);
         self.world_pose.fill(0.0);
         *self.track_id = -1;
     }

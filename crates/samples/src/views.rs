@@ -309,25 +309,33 @@ impl<'s> ScenePrep<'s> {
         Ok(())
     }
 
+    /// One focal agent's view. As in the reference, a view is valid when the agent is seen at
+    /// any history step, not only now. An agent seen earlier but not now has no current pose:
+    /// the reference's zero-filled current state puts its view at the scene frame's origin with
+    /// the identity rotation, so its features and targets are in the scene frame and it sees
+    /// no context (every context mask is ANDed with "seen now"). An agent never seen in the
+    /// history leaves the slot as padding: invalid, no role, no type, the identity rotation.
     fn write_view(&self, track: usize, scene_frame: (f64, f64, f64), v: &mut ViewMut<'_>) {
         let scenario = self.scenario;
         let dims = &self.dims;
         let focal = &self.agents[track];
+        if focal.steps.iter().all(Option::is_none) {
+            return;
+        }
         *v.track_id = scenario.tracks[track].id;
         *v.focal_type = focal.type_index;
         v.roles.copy_from_slice(&focal.roles);
-        let Some(now) = focal.steps.last().copied().flatten() else {
-            // A filler agent not seen now: the view stays invalid and fully masked.
-            return;
-        };
         *v.view_valid = 1;
-        let frame = Frame::new(now.x, now.y, now.heading);
-        v.world_pose.copy_from_slice(&[now.x, now.y, now.heading]);
-
         let (sx, sy, sh) = scene_frame;
+        let now = focal.steps.last().copied().flatten();
+        let frame = match now {
+            Some(now) => Frame::new(now.x, now.y, now.heading),
+            None => Frame::new(sx, sy, sh),
+        };
+        v.world_pose.copy_from_slice(&[frame.x, frame.y, frame.heading]);
         let scene = Frame::new(sx, sy, sh);
-        let p = scene.point(now.x, now.y);
-        let h = wrap(now.heading - sh);
+        let p = scene.point(frame.x, frame.y);
+        let h = wrap(frame.heading - sh);
         v.ref_pos.copy_from_slice(&[p[0] as f32, p[1] as f32]);
         v.ref_rot.copy_from_slice(&[h.cos() as f32, -h.sin() as f32, h.sin() as f32, h.cos() as f32]);
 
@@ -342,6 +350,19 @@ impl<'s> ScenePrep<'s> {
                 v.focal_mask[t] = 1;
             }
         }
+
+        let states = &scenario.tracks[track].states;
+        for (f, &k) in self.future_steps.iter().enumerate() {
+            if let Some(s) = states.get(k).filter(|s| s.valid) {
+                let p = frame.point(s.center_x, s.center_y);
+                v.target[2 * f] = p[0] as f32;
+                v.target[2 * f + 1] = p[1] as f32;
+                v.target_mask[f] = 1;
+            }
+        }
+        let Some(now) = now else {
+            return;
+        };
 
         // The nearest other agents seen now, within range.
         let mut others: Vec<(f64, usize)> = (0..self.agents.len())
@@ -404,16 +425,6 @@ impl<'s> ScenePrep<'s> {
                 let geo = geometric(frame.point(n[0], n[1]), frame.vector(n[2], n[3]));
                 v.map_cont[cell * GEO_FEATURES..(cell + 1) * GEO_FEATURES].copy_from_slice(&geo);
                 v.map_mask[cell] = 1;
-            }
-        }
-
-        let states = &scenario.tracks[track].states;
-        for (f, &k) in self.future_steps.iter().enumerate() {
-            if let Some(s) = states.get(k).filter(|s| s.valid) {
-                let p = frame.point(s.center_x, s.center_y);
-                v.target[2 * f] = p[0] as f32;
-                v.target[2 * f + 1] = p[1] as f32;
-                v.target_mask[f] = 1;
             }
         }
     }

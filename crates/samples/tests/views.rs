@@ -127,11 +127,124 @@ fn masks_follow_validity_and_the_focal_agent_being_seen_now() {
     assert_eq!(fm[3], 0);
     assert_eq!(fm.iter().map(|&m| m as usize).sum::<usize>(), 10);
     assert_eq!(b.u8s(Array::OtherMask)[7], 0);
-    // Track 3 fills a slot but is not seen now: its view is invalid and fully masked.
+    // Track 3 fills a slot but is not seen now. As in the reference, it has a valid view
+    // (its history is seen) whose focal steps are not ANDed with "seen now", but it sees no
+    // context.
     let view = 2;
-    assert_eq!(b.u8s(Array::ViewValid)[view], 0);
+    assert_eq!(b.u8s(Array::ViewValid)[view], 1);
+    assert_eq!(&b.u8s(Array::FocalMask)[view * 11..(view + 1) * 11], &[1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0]);
     assert!(b.u8s(Array::OtherMask)[view * 48 * 11..(view + 1) * 48 * 11].iter().all(|&m| m == 0));
-    assert!(b.u8s(Array::FocalMask)[view * 11..(view + 1) * 11].iter().all(|&m| m == 0));
+    assert!(b.u8s(Array::LightMask)[view * 11 * 24..(view + 1) * 11 * 24].iter().all(|&m| m == 0));
+    assert!(b.u8s(Array::MapMask)[view * 128 * 20..(view + 1) * 128 * 20].iter().all(|&m| m == 0));
+}
+
+#[test]
+fn an_agent_not_seen_now_has_the_scene_frame_as_its_own() {
+    // The SDC at (100, 50) heading north; track 2 was seen until step 9 at x = 120, moving east.
+    let mut gone = track(2, 120.0, 50.0, 0.0, 2.0);
+    gone.states[10].valid = false;
+    let s = scene(vec![track(1, 100.0, 50.0, FRAC_PI_2, 0.0), gone]);
+    let bytes = build(&s, Ranking::Training);
+    let b = BatchRef::parse(bytes.as_slice()).unwrap();
+    let view = 1;
+    assert_eq!(b.i64s(Array::TrackId).unwrap()[view], 2);
+    // The reference's zero-filled current state: position 0, the identity rotation.
+    assert_eq!(&b.f32s(Array::RefPos).unwrap()[2 * view..2 * view + 2], &[0.0, 0.0]);
+    assert_eq!(&b.f32s(Array::RefRot).unwrap()[4 * view..4 * view + 4], &[1.0, -0.0, 0.0, 1.0]);
+    assert_eq!(&b.f64s(Array::WorldPose).unwrap()[3 * view..3 * view + 3], &[100.0, 50.0, f64::from(FRAC_PI_2 as f32)]);
+    // Its features are in the scene frame: at step 9, 20 - 0.2 m east of the SDC is -y there.
+    let step9 = &b.f32s(Array::FocalCont).unwrap()[(view * 11 + 9) * AGENT_FEATURES..(view * 11 + 10) * AGENT_FEATURES];
+    assert!(step9[0].abs() < 1e-4 && (step9[1] + 19.8).abs() < 1e-4, "{step9:?}");
+    assert!(step9[2].abs() < 1e-6 && (step9[3] + 1.0).abs() < 1e-6, "heading east is -90 degrees there");
+    let target = &b.f32s(Array::Target).unwrap()[view * 160..view * 160 + 2];
+    assert!(target[0].abs() < 1e-4 && (target[1] + 20.2).abs() < 1e-4, "{target:?}");
+}
+
+#[test]
+fn padding_views_are_zero_filled_agents_without_roles() {
+    // Track 2 is a track to predict that is never seen in the history: no view of it.
+    let mut future_only = track(2, 10.0, 0.0, 0.0, 1.0);
+    for state in &mut future_only.states[..11] {
+        state.valid = false;
+    }
+    let mut s = scene(vec![track(1, 0.0, 0.0, 0.0, 1.0), future_only]);
+    s.tracks_to_predict = vec![RequiredPrediction { track_index: 1, difficulty: Difficulty::None }];
+    s.objects_of_interest = vec![2];
+    let bytes = build(&s, Ranking::Evaluation);
+    let b = BatchRef::parse(bytes.as_slice()).unwrap();
+    let roles = b.u8s(Array::Roles);
+    let rot = b.f32s(Array::RefRot).unwrap();
+    // The track to predict ranks first, the SDC second; neither role reaches the padding.
+    assert_eq!(&b.u8s(Array::ViewValid)[..2], &[0, 1]);
+    assert_eq!(&roles[3..6], &[1, 0, 0]);
+    for view in (0..8).filter(|&v| v != 1) {
+        assert_eq!(b.u8s(Array::ViewValid)[view], 0);
+        assert_eq!(&roles[3 * view..3 * view + 3], &[0, 0, 0], "view {view}: padding has no role");
+        assert_eq!(&rot[4 * view..4 * view + 4], &[1.0, 0.0, 0.0, 1.0], "view {view}: the identity rotation");
+        assert_eq!(b.u8s(Array::FocalType)[view], 3);
+    }
+}
+
+#[test]
+fn augmentation_moves_a_view_in_the_scene_frame_with_the_frame() {
+    let mut gone = track(2, 30.0, 5.0, 0.3, 4.0);
+    gone.states[10].valid = false;
+    let s = scene(vec![track(1, 0.0, 0.0, 0.0, 1.0), gone]);
+    let plain = build(&s, Ranking::Training);
+    let dims = Dims::WOMD;
+    let mut moved = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let mut source = MemoryScenes { scenarios: std::slice::from_ref(&s), dims, ranking: Ranking::Training };
+    let no_dropout = Augmentation { dropout: 0.0, ..Augmentation::PAPER };
+    collate(moved.as_mut_slice(), dims, &mut source, &[(3, 0)], Some((&no_dropout, 11)), 2, 0).unwrap();
+    let (plain, moved) = (BatchRef::parse(plain.as_slice()).unwrap(), BatchRef::parse(moved.as_slice()).unwrap());
+    // The SDC's view gives the new frame: its old origin now sits at p0 with heading a.
+    let pos = moved.f32s(Array::RefPos).unwrap();
+    let rot = moved.f32s(Array::RefRot).unwrap();
+    let (p0, a) = ([f64::from(pos[0]), f64::from(pos[1])], f64::from(rot[2]).atan2(f64::from(rot[0])));
+    assert!(p0[0].hypot(p0[1]) > 1e-3, "the frame moved");
+    let to_new = |x: f32, y: f32| {
+        let (x, y) = (f64::from(x), f64::from(y));
+        [a.cos() * x - a.sin() * y + p0[0], a.sin() * x + a.cos() * y + p0[1]]
+    };
+    let view = 1;
+    assert_eq!(&pos[2 * view..2 * view + 2], &[0.0, 0.0], "the view stays at the frame's origin");
+    let (before, after) = (plain.f32s(Array::FocalCont).unwrap(), moved.f32s(Array::FocalCont).unwrap());
+    for step in 0..10 {
+        let row = (view * 11 + step) * AGENT_FEATURES;
+        let expected = to_new(before[row], before[row + 1]);
+        assert!(
+            (f64::from(after[row]) - expected[0]).abs() < 1e-3
+                && (f64::from(after[row + 1]) - expected[1]).abs() < 1e-3
+        );
+        let heading = f64::from(after[row + 3]).atan2(f64::from(after[row + 2]));
+        let old = f64::from(before[row + 3]).atan2(f64::from(before[row + 2]));
+        assert!(
+            ((heading - old - a + 3.0 * std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI)
+                .abs()
+                < 1e-5
+        );
+        assert_eq!(after[row + 6], before[row + 6], "speed does not change");
+    }
+    let (t0, t1) = (plain.f32s(Array::Target).unwrap(), moved.f32s(Array::Target).unwrap());
+    let expected = to_new(t0[view * 160], t0[view * 160 + 1]);
+    assert!((f64::from(t1[view * 160]) - expected[0]).abs() < 1e-3);
+}
+
+#[test]
+fn a_view_whose_history_is_all_dropped_becomes_padding() {
+    // Track 2 is seen only at step 0 and not now: certain dropout leaves it nothing.
+    let mut brief = track(2, 30.0, 5.0, 0.3, 4.0);
+    for state in &mut brief.states[1..11] {
+        state.valid = false;
+    }
+    let s = scene(vec![track(1, 0.0, 0.0, 0.0, 1.0), brief]);
+    let dims = Dims::WOMD;
+    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let mut source = MemoryScenes { scenarios: std::slice::from_ref(&s), dims, ranking: Ranking::Training };
+    let all_dropped = Augmentation { dropout: 1.0, ..Augmentation::PAPER };
+    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], Some((&all_dropped, 1)), 0, 0).unwrap();
+    let b = BatchRef::parse(bytes.as_slice()).unwrap();
+    assert_eq!(&b.u8s(Array::ViewValid)[..2], &[1, 0], "the SDC keeps its current step");
 }
 
 #[test]
