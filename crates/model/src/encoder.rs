@@ -3,7 +3,7 @@
 //! form of MODEL.md's one-hot inputs), then learned positional embeddings.
 
 use burn::module::Param;
-use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
+use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 
 use crate::ModelConfig;
@@ -26,11 +26,16 @@ pub struct TokenMlp {
 }
 
 impl TokenMlp {
+    /// The first layer starts as the reference's `nn.Linear` on the whole one-hot input: the
+    /// continuous weights, both embedding tables and the bias are U(-k, k) with
+    /// k = 1 / sqrt(features + classes + positions).
     fn new(features: usize, classes: usize, positions: usize, c: &ModelConfig, device: &Device) -> Self {
+        let k = 1.0 / ((features + classes + positions) as f64).sqrt();
+        let first = Initializer::Uniform { min: -k, max: k };
         TokenMlp {
-            input: LinearConfig::new(features, c.hidden).init(device),
-            class: EmbeddingConfig::new(classes, c.hidden).init(device),
-            position: EmbeddingConfig::new(positions, c.hidden).init(device),
+            input: LinearConfig::new(features, c.hidden).with_initializer(first.clone()).init(device),
+            class: EmbeddingConfig::new(classes, c.hidden).with_initializer(first.clone()).init(device),
+            position: EmbeddingConfig::new(positions, c.hidden).with_initializer(first).init(device),
             hidden1: LinearConfig::new(c.hidden, c.hidden).init(device),
             hidden2: LinearConfig::new(c.hidden, c.hidden).init(device),
             classes,

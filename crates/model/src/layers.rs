@@ -3,7 +3,7 @@
 //! them reads.
 
 use burn::backend::Dispatch;
-use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Dropout, DropoutConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
 use crate::attention::AttentionBackend;
@@ -25,9 +25,16 @@ pub struct Attention {
 }
 
 impl Attention {
+    /// The reference's initialisation (`nn.MultiheadAttention`'s): the query, key and value
+    /// weights are one xavier-uniform [3H, H] matrix, so each is drawn with the fans (H, 3H);
+    /// the output weights are xavier-uniform over (H, H); every bias starts at zero.
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
-        let linear = || LinearConfig::new(c.hidden, c.hidden).init(device);
-        Attention { query: linear(), key: linear(), value: linear(), output: linear(), heads: c.heads }
+        let h = c.hidden;
+        let linear = |fan_out: usize| Linear {
+            weight: Initializer::XavierUniform { gain: 1.0 }.init_with([h, h], Some(h), Some(fan_out), device),
+            bias: Some(Initializer::Zeros.init([h], device)),
+        };
+        Attention { query: linear(3 * h), key: linear(3 * h), value: linear(3 * h), output: linear(h), heads: c.heads }
     }
 
     /// `q`: [B, Lq, H], `kv`: [B, Lk, H], `key_valid`: [B, Lk] (true where a key may be seen).
