@@ -55,17 +55,27 @@ pub struct Output {
     pub logits: Tensor<2>,
 }
 
-/// Scaled xavier-normal, as the reference initialises learned tokens.
+/// Learned tokens as the reference draws them: `xavier_normal_` on a [1, rows, hidden] tensor,
+/// times 5. PyTorch takes a 3-d tensor's fans as (rows x hidden, 1 x hidden), so the standard
+/// deviation is 5 sqrt(2 / (hidden (rows + 1))), not that of a [rows, hidden] matrix.
 fn tokens(rows: usize, c: &ModelConfig, device: &Device) -> Param<Tensor<2>> {
-    Initializer::XavierNormal { gain: 5.0 }.init_with([rows, c.hidden], Some(rows), Some(c.hidden), device)
+    Initializer::XavierNormal { gain: 5.0 }.init_with([rows, c.hidden], Some(rows * c.hidden), Some(c.hidden), device)
 }
 
-/// Touches every parameter, which draws the lazily initialised ones.
-struct Materialise;
+/// Touches every parameter, which draws the lazily initialised ones, and numbers them in
+/// module order: burn's ids are random, and they are written into records, so the same
+/// weights would otherwise give different checkpoint bytes in every process.
+#[derive(Default)]
+struct Materialise {
+    next_id: u64,
+}
 
-impl burn::module::ModuleVisitor for Materialise {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+impl burn::module::ModuleMapper for Materialise {
+    fn map_float<const D: usize>(&mut self, mut param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let _ = param.val();
+        param.id = burn::module::ParamId::from(self.next_id);
+        self.next_id += 1;
+        param
     }
 }
 
@@ -86,8 +96,7 @@ impl SceneMotion {
             pred: Head::new(c, c.future * 5, device),
             conf: Head::new(c, 1, device),
         };
-        model.visit(&mut Materialise);
-        model
+        model.map(&mut Materialise::default())
     }
 
     pub fn forward(&self, x: &Inputs, c: &ModelConfig) -> Output {
