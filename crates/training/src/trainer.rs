@@ -299,6 +299,7 @@ impl Trainer {
         let every = self.config.checkpoint.every_steps;
         let max_steps = self.config.schedule.max_steps;
         let mut saved_at = self.state.step;
+        let mut validated_at_step = None;
         let end = loop {
             let Some(expected) = self.next_position() else { break RunEnd::Finished };
             if max_steps > 0 && self.state.step >= max_steps {
@@ -340,6 +341,7 @@ impl Trainer {
                 {
                     self.validate(set)?;
                     self.state.validated_epochs = finished;
+                    validated_at_step = Some(self.state.step);
                 }
             }
             let stage_done = epoch_done && next.is_none_or(|p| stage_of(&self.config, p.epoch) != report.stage);
@@ -351,12 +353,25 @@ impl Trainer {
         if saved_at != self.state.step {
             self.save_checkpoint()?;
         }
-        if end == RunEnd::Finished
-            && let Some(set) = validation
-            && self.state.validated_epochs < self.config.epochs()
-        {
-            self.validate(set)?;
-            self.state.validated_epochs = self.config.epochs();
+        match end {
+            RunEnd::Finished => {
+                if let Some(set) = validation
+                    && self.state.validated_epochs < self.config.epochs()
+                {
+                    self.validate(set)?;
+                    self.state.validated_epochs = self.config.epochs();
+                }
+            }
+            // A run cut short by the step limit still reports on the model it stops with,
+            // unless the epoch that just ended validated it.
+            RunEnd::StepLimit => {
+                let validated_now = validated_at_step == Some(self.state.step);
+                if let Some(set) = validation
+                    && !validated_now
+                {
+                    self.validate(set)?;
+                }
+            }
         }
         Ok(end)
     }
@@ -457,10 +472,7 @@ impl Trainer {
         let (saved, bytes) =
             checkpoint::save(&self.checkpoints, &self.state, &config_toml, self.config.checkpoint.keep_last, |dir| {
                 save_record(model, &dir.join(checkpoint::MODEL_FILE))?;
-                let path = dir.join(checkpoint::OPTIMIZER_FILE);
-                optimizer
-                    .save(&path)
-                    .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })
+                save_optimizer(optimizer, &dir.join(checkpoint::OPTIMIZER_FILE))
             })?;
         let seconds = started.elapsed().as_secs_f64();
         tracing::info!(step = self.state.step, bytes, seconds, "checkpoint {}", saved.dir.display());
@@ -470,6 +482,29 @@ impl Trainer {
         }
         Ok(Some(saved))
     }
+}
+
+/// Writes the optimizer state with its tensors in parameter order. burn lists them in the
+/// order of a hash map that changes from process to process, so the same state would give
+/// different bytes in every run.
+fn save_optimizer(optimizer: &ModuleOptimizer, path: &std::path::Path) -> Result<(), TrainError> {
+    let fail = |e: &dyn std::fmt::Debug| TrainError::Checkpoint {
+        path: path.display().to_string(),
+        message: format!("{e:?}"),
+    };
+    let bytes = optimizer.to_record().into_bytes().map_err(|e| fail(&e))?;
+    let reader = burn_pack::Reader::from_bytes(bytes).map_err(|e| fail(&e))?;
+    let (scalars, metadata) = (reader.scalars().clone(), reader.metadata().clone());
+    let mut tensors = reader.into_tensors().map_err(|e| fail(&e))?;
+    tensors.sort_by(|a, b| (a.param_id, &a.name).cmp(&(b.param_id, &b.name)));
+    let mut writer = burn_pack::Writer::new(tensors).auto_extension(false);
+    for (key, value) in &scalars {
+        writer = writer.with_scalar(key, *value);
+    }
+    for (key, value) in &metadata {
+        writer = writer.with_metadata(key, value);
+    }
+    writer.write_to_file(path).map_err(|e| fail(&e))
 }
 
 /// The stage an epoch belongs to.
