@@ -21,6 +21,9 @@ pub enum FormatError {
     Av2 { path: PathBuf, message: String },
     #[error("{}: {message}", path.display())]
     Index { path: PathBuf, message: String },
+    /// A challenge submission file that does not decode.
+    #[error("{}: not a valid submission: field at byte {offset}: {error}", path.display())]
+    Submission { path: PathBuf, offset: u64, error: DecodeError },
 }
 
 impl FormatError {

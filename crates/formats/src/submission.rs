@@ -2,7 +2,7 @@
 //! scenario, either one set of scored trajectories per object (motion) or joint trajectories
 //! of several objects (interaction). Trajectories hold 16 points, scenario steps 15, 20, ..., 90.
 
-use crate::error::{DecodeError, DecodeErrorKind};
+use crate::error::{DecodeError, DecodeErrorKind, FormatError};
 use crate::wire::{Reader, WireType, Writer};
 
 type Result<T> = std::result::Result<T, DecodeError>;
@@ -221,43 +221,50 @@ fn encode_trajectory(w: &mut Writer, field: u32, t: &Trajectory) {
     });
 }
 
-/// Encodes a `MotionChallengeSubmission`.
-pub fn encode_submission(s: &Submission) -> Vec<u8> {
+/// One `scenario_predictions` entry as it sits in a `MotionChallengeSubmission`: the tagged,
+/// length-delimited field 1. A submission is its entries followed by its metadata, so shards
+/// can be written an entry at a time.
+pub fn encode_entry(p: &ScenarioPredictions) -> Vec<u8> {
     let mut w = Writer::new();
-    for p in &s.scenarios {
-        w.message(1, |w| {
-            w.bytes(1, p.scenario_id.as_bytes());
-            if !p.joint.is_empty() {
-                w.message(3, |w| {
-                    for j in &p.joint {
-                        w.message(1, |w| {
-                            for (id, t) in &j.objects {
-                                w.message(2, |w| {
-                                    w.int(1, *id);
-                                    encode_trajectory(w, 2, t);
-                                });
-                            }
-                            w.f32(3, j.confidence);
-                        });
-                    }
-                });
-            } else {
-                w.message(2, |w| {
-                    for o in &p.single {
-                        w.message(1, |w| {
-                            w.int(1, o.object_id);
-                            for t in &o.trajectories {
-                                w.message(2, |w| {
-                                    encode_trajectory(w, 1, &t.trajectory);
-                                    w.f32(2, t.confidence);
-                                });
-                            }
-                        });
-                    }
-                });
-            }
-        });
-    }
+    w.message(1, |w| {
+        w.bytes(1, p.scenario_id.as_bytes());
+        if !p.joint.is_empty() {
+            w.message(3, |w| {
+                for j in &p.joint {
+                    w.message(1, |w| {
+                        for (id, t) in &j.objects {
+                            w.message(2, |w| {
+                                w.int(1, *id);
+                                encode_trajectory(w, 2, t);
+                            });
+                        }
+                        w.f32(3, j.confidence);
+                    });
+                }
+            });
+        } else {
+            w.message(2, |w| {
+                for o in &p.single {
+                    w.message(1, |w| {
+                        w.int(1, o.object_id);
+                        for t in &o.trajectories {
+                            w.message(2, |w| {
+                                encode_trajectory(w, 1, &t.trajectory);
+                                w.f32(2, t.confidence);
+                            });
+                        }
+                    });
+                }
+            });
+        }
+    });
+    w.buf
+}
+
+/// The fields of a `MotionChallengeSubmission` after its entries (2 to 13); `s.scenarios` is
+/// not read.
+pub fn encode_metadata(s: &Submission) -> Vec<u8> {
+    let mut w = Writer::new();
     w.int(2, s.submission_type);
     for (field, value) in [
         (3, &s.account_name),
@@ -281,4 +288,132 @@ pub fn encode_submission(s: &Submission) -> Vec<u8> {
         w.bytes(13, n.as_bytes());
     }
     w.buf
+}
+
+/// Encodes a `MotionChallengeSubmission`.
+pub fn encode_submission(s: &Submission) -> Vec<u8> {
+    let mut out: Vec<u8> = s.scenarios.iter().flat_map(encode_entry).collect();
+    out.extend(encode_metadata(s));
+    out
+}
+
+/// Decodes one entry's message (the payload of a field-1 record, see [`scan_submission`]).
+pub fn decode_entry(bytes: &[u8]) -> Result<ScenarioPredictions> {
+    let p = decode_scenario_predictions(Reader::new(bytes))?;
+    if !p.single.is_empty() && !p.joint.is_empty() {
+        return Err(DecodeError::new("", DecodeErrorKind::Mixed));
+    }
+    Ok(p)
+}
+
+/// Where one entry of a submission file is: its payload's bytes and its scenario.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EntrySpan {
+    pub offset: u64,
+    pub length: u64,
+    pub scenario_id: String,
+}
+
+/// A submission file read front to back, counting bytes.
+struct FileCursor {
+    reader: std::io::BufReader<std::fs::File>,
+    path: std::path::PathBuf,
+    offset: u64,
+}
+
+impl FileCursor {
+    fn fail(&self, at: u64, kind: crate::wire::WireErrorKind) -> FormatError {
+        FormatError::Submission {
+            path: self.path.clone(),
+            offset: at,
+            error: DecodeError::new("", DecodeErrorKind::Wire(kind)),
+        }
+    }
+
+    fn read(&mut self, buf: &mut [u8], at: u64) -> std::result::Result<(), FormatError> {
+        use std::io::Read;
+        self.reader.read_exact(buf).map_err(|e| match e.kind() {
+            std::io::ErrorKind::UnexpectedEof => self.fail(at, crate::wire::WireErrorKind::Truncated),
+            _ => FormatError::io(&self.path, e),
+        })?;
+        self.offset += buf.len() as u64;
+        Ok(())
+    }
+
+    /// A varint's value and bytes; None at a clean end of the file.
+    fn varint(&mut self, at: u64) -> std::result::Result<Option<(u64, Vec<u8>)>, FormatError> {
+        use std::io::BufRead;
+        let at_end = self.reader.fill_buf().map_err(|e| FormatError::io(&self.path, e))?.is_empty();
+        if at_end {
+            return Ok(None);
+        }
+        let mut bytes = Vec::with_capacity(10);
+        let mut value = 0u64;
+        loop {
+            let mut b = [0u8];
+            self.read(&mut b, at)?;
+            bytes.push(b[0]);
+            if bytes.len() > 10 {
+                return Err(self.fail(at, crate::wire::WireErrorKind::MalformedVarint));
+            }
+            value |= u64::from(b[0] & 0x7f) << (7 * (bytes.len() - 1));
+            if b[0] & 0x80 == 0 {
+                return Ok(Some((value, bytes)));
+            }
+        }
+    }
+
+    fn bytes(&mut self, n: u64, at: u64) -> std::result::Result<Vec<u8>, FormatError> {
+        let mut buf = vec![0u8; n as usize];
+        self.read(&mut buf, at)?;
+        Ok(buf)
+    }
+}
+
+/// A submission file read without holding it: its metadata (`scenarios` empty) and where each
+/// entry is. Every entry is decoded once on the way, so a malformed one is an error here.
+pub fn scan_submission(path: &std::path::Path) -> std::result::Result<(Submission, Vec<EntrySpan>), FormatError> {
+    use crate::wire::WireErrorKind;
+    let file = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
+    let reader = std::io::BufReader::with_capacity(1 << 20, file);
+    let mut c = FileCursor { reader, path: path.to_owned(), offset: 0 };
+    let mut metadata = Vec::new();
+    let mut entries = Vec::new();
+    loop {
+        let at = c.offset;
+        let Some((key, mut raw)) = c.varint(at)? else { break };
+        let (field, wire) = (key >> 3, key & 7);
+        if field == 0 {
+            return Err(c.fail(at, WireErrorKind::ZeroFieldNumber));
+        }
+        match wire {
+            0 => raw.extend(c.varint(at)?.ok_or_else(|| c.fail(at, WireErrorKind::Truncated))?.1),
+            1 => raw.extend(c.bytes(8, at)?),
+            5 => raw.extend(c.bytes(4, at)?),
+            2 => {
+                let (length, length_bytes) = c.varint(at)?.ok_or_else(|| c.fail(at, WireErrorKind::Truncated))?;
+                let offset = c.offset;
+                let payload = c.bytes(length, at)?;
+                if field == 1 {
+                    let entry = decode_entry(&payload).map_err(|e| FormatError::Submission {
+                        path: path.to_owned(),
+                        offset: at,
+                        error: e.within_index("scenario_predictions", entries.len()),
+                    })?;
+                    entries.push(EntrySpan { offset, length, scenario_id: entry.scenario_id });
+                    continue;
+                }
+                raw.extend(length_bytes);
+                raw.extend(payload);
+            }
+            other => return Err(c.fail(at, WireErrorKind::UnsupportedWireType(other))),
+        }
+        metadata.extend(raw);
+    }
+    let metadata = decode_submission(&metadata).map_err(|error| FormatError::Submission {
+        path: path.to_owned(),
+        offset: 0,
+        error,
+    })?;
+    Ok((metadata, entries))
 }

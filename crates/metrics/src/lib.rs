@@ -2,21 +2,26 @@
 //! miss rate, overlap rate, mAP and soft mAP, per object type and measurement step, for
 //! marginal (one agent a group) and joint (the agents predicted together) predictions.
 //!
-//! Invariants: pure functions of the ground-truth scenarios and the predictions; the first
-//! `MAX_MODES` predictions are used in the order given; empty breakdowns report -1.
+//! Invariants: pure functions of the ground truth and the predictions; the first `MAX_MODES`
+//! predictions are used in the order given; empty breakdowns report -1. The ground truth
+//! is taken one scenario at a time in its compact form (`truth`), so a split is scored in
+//! memory that does not grow with its scenarios (`Accumulator`); `evaluate` is the same
+//! accumulation over scenarios held in memory.
 
 pub mod ap;
 pub mod geometry;
 pub mod interactions;
 pub mod submission;
+pub mod truth;
 
 use std::collections::BTreeMap;
 use std::f64::consts::PI;
 
-use scenemotion_formats::{ObjectType, Scenario, Track};
+use scenemotion_formats::{ObjectState, ObjectType, Scenario, Track};
 
 use crate::ap::{Sample, average_precision};
 use crate::geometry::{OrientedBox, intersection_area};
+pub use crate::truth::{ScenarioTruth, TrackTruth};
 
 /// Predicted points per trajectory (2 Hz, 0.5 s to 8 s).
 pub const PREDICTION_STEPS: usize = 16;
@@ -62,7 +67,8 @@ pub struct JointMode {
 /// The predictions of one group: one agent (marginal) or the agents predicted jointly.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GroupPrediction {
-    /// Index of the scenario in the ground truth.
+    /// Index of the scenario in the ground truth (`evaluate`); the accumulator takes a
+    /// scenario's groups together and does not read it.
     pub scenario: usize,
     /// Indices of the group's tracks in that scenario.
     pub tracks: Vec<usize>,
@@ -132,7 +138,7 @@ impl TrajectoryType {
 
 /// A ground-truth position as the official implementation sees it: rounded to f32 (its
 /// tensors are float32), which matters at the 1e-4 level for coordinates in the thousands.
-fn f32_position(s: &scenemotion_formats::ObjectState) -> (f64, f64) {
+fn f32_position(s: &ObjectState) -> (f64, f64) {
     (f64::from(s.center_x as f32), f64::from(s.center_y as f32))
 }
 
@@ -147,33 +153,39 @@ fn wrap_angle(a: f64) -> f64 {
 /// The trajectory type of a track's ground truth, from the current step to its last valid
 /// state after it; none when either is missing.
 pub fn trajectory_type(track: &Track) -> Option<TrajectoryType> {
-    let start = track.states.get(CURRENT_STEP).filter(|s| s.valid)?;
-    let last = track.states.iter().skip(CURRENT_STEP + 1).rposition(|s| s.valid)?;
-    let end = &track.states[CURRENT_STEP + 1 + last];
-    let ((sx, sy), (ex, ey)) = (f32_position(start), f32_position(end));
-    let (dx_world, dy_world) = (ex - sx, ey - sy);
-    let h = f64::from(start.heading);
-    let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
-    let heading_change = wrap_angle(f64::from(end.heading) - h);
-    let speed = |s: &scenemotion_formats::ObjectState| f64::from(s.velocity_x).hypot(f64::from(s.velocity_y));
-    let max_speed = speed(start).max(speed(end));
-    Some(if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
-        TrajectoryType::Stationary
-    } else if heading_change.abs() < PI / 6.0 {
-        if dy.abs() < 2.5 {
-            TrajectoryType::Straight
+    TrackTruth::of(track).trajectory_type()
+}
+
+impl TrackTruth {
+    /// See [`trajectory_type`].
+    pub fn trajectory_type(&self) -> Option<TrajectoryType> {
+        let start = Some(&self.current).filter(|s| s.valid)?;
+        let end = self.last_future.as_ref()?;
+        let ((sx, sy), (ex, ey)) = (f32_position(start), f32_position(end));
+        let (dx_world, dy_world) = (ex - sx, ey - sy);
+        let h = f64::from(start.heading);
+        let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
+        let heading_change = wrap_angle(f64::from(end.heading) - h);
+        let speed = |s: &ObjectState| f64::from(s.velocity_x).hypot(f64::from(s.velocity_y));
+        let max_speed = speed(start).max(speed(end));
+        Some(if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
+            TrajectoryType::Stationary
+        } else if heading_change.abs() < PI / 6.0 {
+            if dy.abs() < 2.5 {
+                TrajectoryType::Straight
+            } else if dy < 0.0 {
+                TrajectoryType::StraightRight
+            } else {
+                TrajectoryType::StraightLeft
+            }
         } else if dy < 0.0 {
-            TrajectoryType::StraightRight
+            if dx < 0.0 { TrajectoryType::RightUTurn } else { TrajectoryType::RightTurn }
+        } else if dx < 0.0 {
+            TrajectoryType::LeftUTurn
         } else {
-            TrajectoryType::StraightLeft
-        }
-    } else if dy < 0.0 {
-        if dx < 0.0 { TrajectoryType::RightUTurn } else { TrajectoryType::RightTurn }
-    } else if dx < 0.0 {
-        TrajectoryType::LeftUTurn
-    } else {
-        TrajectoryType::LeftTurn
-    })
+            TrajectoryType::LeftTurn
+        })
+    }
 }
 
 fn type_priority(t: ObjectType) -> u8 {
@@ -188,11 +200,12 @@ fn type_priority(t: ObjectType) -> u8 {
 
 /// Everything one group contributes at one measurement step.
 #[derive(Clone, Debug, Default)]
-struct GroupStep {
-    min_ade: Option<f64>,
-    min_fde: Option<f64>,
-    miss: Option<bool>,
-    overlap: bool,
+pub struct GroupStep {
+    pub min_ade: Option<f64>,
+    pub min_fde: Option<f64>,
+    /// None where no prediction could be matched (the ground truth is invalid there).
+    pub miss: Option<bool>,
+    pub overlap: bool,
     /// (confidence, match result) of the candidates in confidence order.
     candidates: Vec<(f32, bool)>,
 }
@@ -202,9 +215,9 @@ fn point(t: &[[f32; 2]; PREDICTION_STEPS], p: usize) -> (f64, f64) {
 }
 
 /// ADE and FDE of one trajectory of one track up to step `m`.
-fn displacement(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> (Option<f64>, Option<f64>) {
+fn displacement(track: &TrackTruth, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> (Option<f64>, Option<f64>) {
     let error = |p: usize| {
-        let s = &track.states[track_step(p)];
+        let s = &track.steps[p];
         s.valid.then(|| {
             let (x, y) = point(t, p);
             let (gx, gy) = f32_position(s);
@@ -218,12 +231,12 @@ fn displacement(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> (O
 
 /// Whether one trajectory of one track is within the miss thresholds at `m` (None when the
 /// ground truth is invalid there).
-fn within(track: &Track, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> Option<bool> {
-    let s = &track.states[track_step(m)];
+fn within(track: &TrackTruth, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> Option<bool> {
+    let s = &track.steps[m];
     if !s.valid {
         return None;
     }
-    let now = &track.states[CURRENT_STEP];
+    let now = &track.current;
     let scale = speed_scale(f64::from(now.velocity_x).hypot(f64::from(now.velocity_y)));
     let (lat_threshold, lon_threshold) = thresholds(m);
     let (x, y) = point(t, m);
@@ -251,23 +264,22 @@ fn headings(t: &[[f32; 2]; PREDICTION_STEPS]) -> [f64; PREDICTION_STEPS] {
     })
 }
 
-fn overlaps(scenario: &Scenario, group: &GroupPrediction, mode: &JointMode, m: usize) -> bool {
+fn overlaps(scenario: &ScenarioTruth, group: &GroupPrediction, mode: &JointMode, m: usize) -> bool {
     for (agent, &track_index) in group.tracks.iter().enumerate() {
         let t = &mode.trajectories[agent];
         let heading = headings(t);
         let track = &scenario.tracks[track_index];
         for (p, &heading) in heading.iter().enumerate().take(m + 1) {
-            let step = track_step(p);
             // The box takes the agent's dimensions at that step, valid or not, as the official
             // implementation does.
-            let own = &track.states[step];
+            let own = &track.steps[p];
             let (x, y) = point(t, p);
             let predicted =
                 OrientedBox { x, y, heading, length: f64::from(own.length).abs(), width: f64::from(own.width).abs() };
             let hit = scenario.tracks.iter().enumerate().any(|(i, other)| {
-                let s = &other.states[step];
+                let s = &other.steps[p];
                 i != track_index
-                    && other.states[CURRENT_STEP].valid
+                    && other.current.valid
                     && s.valid
                     && intersection_area(
                         &predicted,
@@ -288,9 +300,9 @@ fn overlaps(scenario: &Scenario, group: &GroupPrediction, mode: &JointMode, m: u
     false
 }
 
-fn group_step(scenario: &Scenario, group: &GroupPrediction, m: usize) -> GroupStep {
+fn group_step(scenario: &ScenarioTruth, group: &GroupPrediction, m: usize) -> GroupStep {
     let modes = &group.modes[..group.modes.len().min(MAX_MODES)];
-    let tracks: Vec<&Track> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
+    let tracks: Vec<&TrackTruth> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
     let mut out = GroupStep::default();
     let mut matches = Vec::with_capacity(modes.len());
     for mode in modes {
@@ -332,59 +344,111 @@ fn group_step(scenario: &Scenario, group: &GroupPrediction, m: usize) -> GroupSt
     out
 }
 
+/// A running mean: the sum in the order values arrive, so it equals the mean of the list.
+#[derive(Clone, Copy, Debug, Default)]
+struct Mean {
+    sum: f64,
+    count: u64,
+}
+
+impl Mean {
+    fn add(&mut self, value: f64) {
+        self.sum += value;
+        self.count += 1;
+    }
+
+    /// 0 without values, as the official implementation reports a metric no group gave.
+    fn value(&self) -> f64 {
+        if self.count == 0 { 0.0 } else { self.sum / self.count as f64 }
+    }
+}
+
+/// The mAP candidates of one trajectory-type bucket: each candidate's confidence and flags,
+/// 5 bytes each; the rest of a cell is running means.
+#[derive(Default)]
+struct Bucket {
+    confidences: Vec<f32>,
+    /// `TRUE_POSITIVE` and `SOFT` bits.
+    flags: Vec<u8>,
+    ground_truths: usize,
+}
+
+const TRUE_POSITIVE: u8 = 1;
+/// The candidate counts in soft mAP too (a true positive, or a miss; not a later match).
+const SOFT: u8 = 2;
+
+impl Bucket {
+    fn samples(&self, soft: bool) -> Vec<Sample> {
+        self.confidences
+            .iter()
+            .zip(&self.flags)
+            .filter(|(_, f)| !soft || **f & SOFT != 0)
+            .map(|(&confidence, f)| Sample { confidence, true_positive: f & TRUE_POSITIVE != 0 })
+            .collect()
+    }
+}
+
 /// Accumulates one breakdown.
 #[derive(Default)]
 struct Cell {
-    ade: Vec<f64>,
-    fde: Vec<f64>,
-    misses: Vec<f64>,
-    overlaps: Vec<f64>,
-    /// Per trajectory-type bucket: samples and ground truths, for mAP and soft mAP.
-    buckets: BTreeMap<usize, (Vec<Sample>, Vec<Sample>, usize)>,
+    ade: Mean,
+    fde: Mean,
+    misses: Mean,
+    overlaps: Mean,
+    /// Per trajectory-type bucket, for mAP and soft mAP.
+    buckets: BTreeMap<usize, Bucket>,
 }
 
 impl Cell {
     /// Adds a group; one without a trajectory type (no valid ground truth after the current
     /// step) takes no part in mAP.
-    fn add(&mut self, s: GroupStep, bucket: Option<usize>) {
-        self.ade.extend(s.min_ade);
-        self.fde.extend(s.min_fde);
-        self.misses.extend(s.miss.map(f64::from));
-        self.overlaps.push(f64::from(u8::from(s.overlap)));
+    fn add(&mut self, s: &GroupStep, bucket: Option<usize>) {
+        if let Some(v) = s.min_ade {
+            self.ade.add(v);
+        }
+        if let Some(v) = s.min_fde {
+            self.fde.add(v);
+        }
+        if let Some(miss) = s.miss {
+            self.misses.add(f64::from(u8::from(miss)));
+        }
+        self.overlaps.add(f64::from(u8::from(s.overlap)));
         let Some(bucket) = bucket.filter(|_| !s.candidates.is_empty()) else { return };
-        let (hard, soft, truths) = self.buckets.entry(bucket).or_default();
-        *truths += 1;
+        let b = self.buckets.entry(bucket).or_default();
+        b.ground_truths += 1;
         let mut found = false;
-        for (confidence, matched) in s.candidates {
+        for &(confidence, matched) in &s.candidates {
             let first = matched && !found;
             found |= matched;
-            hard.push(Sample { confidence, true_positive: first });
-            if first || !matched {
-                soft.push(Sample { confidence, true_positive: first });
-            }
+            b.confidences.push(confidence);
+            b.flags.push(if first {
+                TRUE_POSITIVE | SOFT
+            } else if matched {
+                0
+            } else {
+                SOFT
+            });
         }
     }
 
     /// The breakdown's metrics: -1 without any group; a metric no group gave a value for is 0,
     /// as in the official implementation.
     fn metrics(&self) -> Metrics {
-        if self.overlaps.is_empty() {
+        if self.overlaps.count == 0 {
             return Metrics::EMPTY;
         }
-        let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
         let map = |soft: bool| {
-            let aps: Vec<f64> = self
-                .buckets
-                .values()
-                .map(|(hard, soft_samples, truths)| average_precision(if soft { soft_samples } else { hard }, *truths))
-                .collect();
-            mean(&aps)
+            let mut aps = Mean::default();
+            for b in self.buckets.values() {
+                aps.add(average_precision(&b.samples(soft), b.ground_truths));
+            }
+            aps.value()
         };
         Metrics {
-            min_ade: mean(&self.ade),
-            min_fde: mean(&self.fde),
-            miss_rate: mean(&self.misses),
-            overlap_rate: mean(&self.overlaps),
+            min_ade: self.ade.value(),
+            min_fde: self.fde.value(),
+            miss_rate: self.misses.value(),
+            overlap_rate: self.overlaps.value(),
             mean_average_precision: map(false),
             soft_mean_average_precision: map(true),
         }
@@ -398,32 +462,87 @@ pub type Report = BTreeMap<String, Metrics>;
 pub const REPORTED_TYPES: [(ObjectType, &str); 3] =
     [(ObjectType::Vehicle, "VEHICLE"), (ObjectType::Pedestrian, "PEDESTRIAN"), (ObjectType::Cyclist, "CYCLIST")];
 
-/// Evaluates `groups` against `scenarios`. Groups must be valid (see `check` in the
-/// submission reader): track indices in range, trajectories of `PREDICTION_STEPS` points.
+/// What one group scored at the three measurement steps, for per-scenario results.
+#[derive(Clone, Debug)]
+pub struct GroupResult {
+    /// The group's tracks, as indices into its scenario's tracks.
+    pub tracks: Vec<usize>,
+    /// The type the group is reported under (the highest-priority type of its tracks).
+    pub object_type: ObjectType,
+    /// One entry per `MEASUREMENT_STEPS` entry.
+    pub steps: [GroupStep; 3],
+}
+
+/// The metrics of a split, fed one scenario at a time: the memory it keeps is a running mean
+/// per breakdown and 5 bytes per mAP candidate (at most 6 per group and measurement step).
+#[derive(Default)]
+pub struct Accumulator {
+    cells: BTreeMap<(u8, usize), Cell>,
+    groups: u64,
+}
+
+impl Accumulator {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Groups scored so far.
+    pub fn groups(&self) -> u64 {
+        self.groups
+    }
+
+    /// Scores the groups of one scenario. Groups must be valid against `truth` (see
+    /// [`submission::scenario_groups`]): track indices in range, `PREDICTION_STEPS` points.
+    pub fn add(&mut self, truth: &ScenarioTruth, groups: &[GroupPrediction]) -> Vec<GroupResult> {
+        let mut results = Vec::with_capacity(groups.len());
+        for group in groups {
+            let tracks: Vec<&TrackTruth> = group.tracks.iter().map(|&i| &truth.tracks[i]).collect();
+            let object_type = tracks.iter().map(|t| t.object_type).max_by_key(|&t| type_priority(t));
+            let object_type = object_type.unwrap_or(ObjectType::Unset);
+            let types: Option<Vec<TrajectoryType>> = tracks.iter().map(|t| t.trajectory_type()).collect();
+            let bucket = types.and_then(|t| t.into_iter().max()).map(TrajectoryType::bucket);
+            let steps = MEASUREMENT_STEPS.map(|(m, _)| group_step(truth, group, m));
+            for ((m, _), step) in MEASUREMENT_STEPS.iter().zip(&steps) {
+                self.cells.entry((type_priority(object_type), *m)).or_default().add(step, bucket);
+            }
+            self.groups += 1;
+            results.push(GroupResult { tracks: group.tracks.clone(), object_type, steps });
+        }
+        results
+    }
+
+    /// The report of everything added so far.
+    pub fn report(&self) -> Report {
+        let mut report = Report::new();
+        let mut all = Vec::new();
+        for (object_type, name) in REPORTED_TYPES {
+            let mut per_type = Vec::new();
+            for (m, _) in MEASUREMENT_STEPS {
+                let metrics = self.cells.get(&(type_priority(object_type), m)).map_or(Metrics::EMPTY, Cell::metrics);
+                report.insert(format!("TYPE_{name}_{m}"), metrics);
+                per_type.push(metrics);
+            }
+            report.insert(format!("TYPE_{name}"), Metrics::average(&per_type));
+            all.extend(per_type);
+        }
+        report.insert("ALL".into(), Metrics::average(&all));
+        report
+    }
+}
+
+/// Evaluates `groups` against `scenarios` held in memory: the accumulator fed scenario by
+/// scenario, in the scenarios' order (so the streaming path gives the same numbers). Groups
+/// must be valid (see `check` in the submission reader).
 pub fn evaluate(scenarios: &[Scenario], groups: &[GroupPrediction]) -> Report {
-    let mut cells: BTreeMap<(u8, usize), Cell> = BTreeMap::new();
-    for group in groups {
-        let scenario = &scenarios[group.scenario];
-        let tracks: Vec<&Track> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
-        let object_type = tracks.iter().map(|t| type_priority(t.object_type)).max().unwrap_or(0);
-        let types: Option<Vec<TrajectoryType>> = tracks.iter().map(|t| trajectory_type(t)).collect();
-        let bucket = types.and_then(|t| t.into_iter().max()).map(TrajectoryType::bucket);
-        for (m, _) in MEASUREMENT_STEPS {
-            cells.entry((object_type, m)).or_default().add(group_step(scenario, group, m), bucket);
+    let mut by_scenario: Vec<Vec<GroupPrediction>> = vec![Vec::new(); scenarios.len()];
+    for g in groups {
+        by_scenario[g.scenario].push(g.clone());
+    }
+    let mut acc = Accumulator::new();
+    for (scenario, groups) in scenarios.iter().zip(&by_scenario) {
+        if !groups.is_empty() {
+            acc.add(&ScenarioTruth::of(scenario), groups);
         }
     }
-    let mut report = Report::new();
-    let mut all = Vec::new();
-    for (object_type, name) in REPORTED_TYPES {
-        let mut per_type = Vec::new();
-        for (m, _) in MEASUREMENT_STEPS {
-            let metrics = cells.get(&(type_priority(object_type), m)).map_or(Metrics::EMPTY, Cell::metrics);
-            report.insert(format!("TYPE_{name}_{m}"), metrics);
-            per_type.push(metrics);
-        }
-        report.insert(format!("TYPE_{name}"), Metrics::average(&per_type));
-        all.extend(per_type);
-    }
-    report.insert("ALL".into(), Metrics::average(&all));
-    report
+    acc.report()
 }
