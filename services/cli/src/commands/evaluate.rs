@@ -1,28 +1,27 @@
-//! `scenemotion metrics`, `submit` and `eval`: Waymo's motion metrics on a submission, a
-//! submission written from a checkpoint (or the constant-velocity baseline), and both at once.
+//! `scenemotion metrics`, `submit`, `eval`, `interactions` and `render`: thin over
+//! `scenemotion_evaluation`, which streams the split (memory does not grow with it).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use burn::prelude::Device;
-use scenemotion_formats::Scenario;
-use scenemotion_formats::submission::{
-    JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Submission, Trajectory,
-    decode_submission, encode_submission,
-};
+use scenemotion_evaluation::forecast::submission_entry;
+use scenemotion_evaluation::per_scenario::PerScenarioWriter;
+use scenemotion_evaluation::submission::{DEFAULT_SHARD_BYTES, SubmissionFiles, SubmissionWriter, check_entry};
+use scenemotion_evaluation::{EvalError, Forecaster, Model, Options, ScenarioFiles, Scored, Timing};
+use scenemotion_formats::submission::Submission;
 use scenemotion_metrics::interactions::{AgentForecast, SceneInteractions, analyse_scene, table};
-use scenemotion_metrics::{PREDICTION_STEPS, Report, evaluate, track_step};
-use scenemotion_model::SceneMotion;
+use scenemotion_metrics::submission::{missing_scenario, scenario_groups};
+use scenemotion_metrics::{Accumulator, Report};
 use scenemotion_model::predict::ScenePrediction;
-use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
-use scenemotion_training::{Checkpoint, TrainConfig};
 
+use super::model_bench::peak_rss;
 use super::progress;
-use crate::inputs::open_scenarios;
+use crate::inputs::expand;
 
 #[derive(clap::Args)]
 pub struct MetricsArgs {
-    /// Submission files (serialized MotionChallengeSubmission; shards are merged).
+    /// Submission files: serialized MotionChallengeSubmission (`.bin`; shards are merged) or
+    /// the `.tar.gz` of shards that `submit` writes for the challenge site.
     #[arg(long, num_args = 1.., required = true)]
     submission: Vec<PathBuf>,
     #[command(flatten)]
@@ -30,13 +29,90 @@ pub struct MetricsArgs {
     /// One JSON object with an entry per breakdown instead of the table.
     #[arg(long)]
     json: bool,
+    /// Also write per-object results (Arrow IPC): scenario id, object id, type, and minADE,
+    /// minFDE and miss at 3, 5 and 8 s.
+    #[arg(long, value_name = "F.arrow")]
+    per_scenario: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Clone)]
 pub struct GroundTruth {
-    /// The ground-truth scenarios: a dataset index (`.arrow`) or TFRecord shards.
+    /// The ground-truth scenarios: a dataset index (`.arrow`) or TFRecord shards (files,
+    /// folders or globs).
     #[arg(long, num_args = 1.., required = true)]
     pub data: Vec<String>,
+}
+
+impl GroundTruth {
+    /// Where the scenarios are; a shard's records are located by their headers only.
+    pub fn files(&self) -> anyhow::Result<ScenarioFiles> {
+        let files = if let [single] = self.data.as_slice()
+            && single.ends_with(".arrow")
+        {
+            let rows = scenemotion_formats::index::read_index(Path::new(single))?;
+            ScenarioFiles::from_index(&rows)
+        } else {
+            ScenarioFiles::from_shards(&expand(&self.data)?)?
+        };
+        anyhow::ensure!(!files.is_empty(), "no scenarios in {:?}", self.data);
+        Ok(files)
+    }
+}
+
+/// What a submission says of its method (the challenge's metadata fields).
+#[derive(clap::Args, Clone)]
+pub struct Metadata {
+    /// The account on the challenge site (`account_name`).
+    #[arg(long, default_value = "")]
+    account_name: String,
+    /// `unique_method_name`; default: `SceneMotion`, or `constant-velocity` for the baseline.
+    #[arg(long)]
+    method_name: Option<String>,
+    /// An author (repeat for several).
+    #[arg(long = "authors", value_name = "NAME")]
+    authors: Vec<String>,
+    #[arg(long, default_value = "")]
+    affiliation: String,
+    #[arg(long, default_value = "written by scenemotion submit")]
+    description: String,
+    #[arg(long, default_value = "")]
+    method_link: String,
+    #[arg(long)]
+    uses_lidar_data: bool,
+    #[arg(long)]
+    uses_camera_data: bool,
+    #[arg(long)]
+    uses_public_model_pretraining: bool,
+    /// A public model the method builds on (repeat for several).
+    #[arg(long = "public-model-names", value_name = "NAME")]
+    public_model_names: Vec<String>,
+    /// Largest shard of a `.tar.gz` submission, in MB (entries are never split).
+    #[arg(long, default_value_t = DEFAULT_SHARD_BYTES >> 20)]
+    shard_megabytes: u64,
+}
+
+impl Metadata {
+    fn submission(&self, choice: &Forecaster, joint: bool) -> Submission {
+        let (name, parameters) = match choice {
+            Forecaster::Model(m) => ("SceneMotion", burn::module::Module::num_params(&m.model)),
+            Forecaster::ConstantVelocity => ("constant-velocity", 0),
+        };
+        Submission {
+            submission_type: if joint { 2 } else { 1 },
+            account_name: self.account_name.clone(),
+            unique_method_name: self.method_name.clone().unwrap_or_else(|| name.into()),
+            authors: self.authors.clone(),
+            affiliation: self.affiliation.clone(),
+            description: self.description.clone(),
+            method_link: self.method_link.clone(),
+            uses_lidar_data: self.uses_lidar_data,
+            uses_camera_data: self.uses_camera_data,
+            uses_public_model_pretraining: self.uses_public_model_pretraining,
+            num_model_parameters: parameters.to_string(),
+            public_model_names: self.public_model_names.clone(),
+            scenarios: Vec::new(),
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -45,12 +121,15 @@ pub struct SubmitArgs {
     model: ModelChoice,
     #[command(flatten)]
     data: GroundTruth,
-    /// The submission file to write.
+    /// The submission to write: `F.tar.gz` (shards in a gzipped tar, what the challenge site
+    /// takes) or `F.bin` (one serialized MotionChallengeSubmission).
     #[arg(long)]
     out: PathBuf,
     /// Joint predictions of the tracks to predict (the interaction challenge).
     #[arg(long)]
     joint: bool,
+    #[command(flatten)]
+    metadata: Metadata,
 }
 
 #[derive(clap::Args)]
@@ -62,11 +141,16 @@ pub struct EvalArgs {
     /// Joint predictions and metrics (the interaction challenge).
     #[arg(long)]
     joint: bool,
-    /// Also keep the submission here.
+    /// Also keep the submission here (`.tar.gz` or `.bin`, as `submit` writes it).
     #[arg(long)]
     out: Option<PathBuf>,
     #[arg(long)]
     json: bool,
+    /// Also write per-object results (see `metrics --per-scenario`).
+    #[arg(long, value_name = "F.arrow")]
+    per_scenario: Option<PathBuf>,
+    #[command(flatten)]
+    metadata: Metadata,
 }
 
 #[derive(clap::Args, Clone)]
@@ -85,28 +169,56 @@ pub struct ModelChoice {
     backend: String,
 }
 
-pub fn read_scenarios(data: &GroundTruth) -> anyhow::Result<Vec<Scenario>> {
-    let mut indexed = open_scenarios(&data.data, false)?;
-    (0..indexed.len()).map(|i| Ok(indexed.read(i)?)).collect()
+impl ModelChoice {
+    fn forecaster(&self) -> anyhow::Result<Forecaster> {
+        match (&self.checkpoint, self.model.as_deref()) {
+            (Some(checkpoint), _) => Ok(Forecaster::Model(Box::new(load(checkpoint, &self.backend)?))),
+            (None, Some("constant-velocity")) => Ok(Forecaster::ConstantVelocity),
+            (None, other) => anyhow::bail!("unknown model {other:?}: give --checkpoint or --model constant-velocity"),
+        }
+    }
+
+    fn options(&self) -> Options {
+        Options { batch_scenes: self.batch_scenes.max(1), keep_scenarios: false }
+    }
 }
 
-fn read_submission(files: &[PathBuf]) -> anyhow::Result<Submission> {
-    let mut merged = Submission::default();
-    for file in files {
-        let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-        let s = decode_submission(&bytes).with_context(|| format!("{} is not a valid submission", file.display()))?;
-        merged.submission_type = s.submission_type;
-        merged.scenarios.extend(s.scenarios);
-    }
-    Ok(merged)
+/// The model of a checkpoint on a backend's device.
+pub fn load(checkpoint: &Path, backend: &str) -> anyhow::Result<Model> {
+    let device = crate::backend::device_for(backend, 0)?;
+    Model::load(checkpoint, device).with_context(|| format!("loading checkpoint {}", checkpoint.display()))
 }
 
-fn metrics_of(submission: &Submission, scenarios: &[Scenario]) -> anyhow::Result<Report> {
-    let (groups, ignored) = scenemotion_metrics::submission::groups(submission, scenarios)?;
-    if ignored > 0 {
-        tracing::info!(ignored, "predictions of tracks that are not to be predicted were left out");
-    }
-    Ok(evaluate(scenarios, &groups))
+/// Runs the pipeline with a progress bar.
+fn run(
+    files: ScenarioFiles,
+    forecaster: &Forecaster,
+    options: Options,
+    what: &str,
+    consume: &mut dyn FnMut(Scored) -> Result<(), EvalError>,
+) -> anyhow::Result<Timing> {
+    let bar = progress(files.len() as u64, what);
+    let timing = scenemotion_evaluation::run(files, forecaster, options, &mut |scored| {
+        consume(scored)?;
+        bar.inc(1);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    Ok(timing)
+}
+
+fn report_timing(timing: &Timing, forecaster: &Forecaster) {
+    let memory = peak_rss().map(|b| format!(", peak resident memory {:.0} MB", b as f64 / 1e6)).unwrap_or_default();
+    let model = match forecaster {
+        Forecaster::Model(_) => format!(", {:.0} % of the time outside the model", 100.0 * timing.outside_model()),
+        Forecaster::ConstantVelocity => String::new(),
+    };
+    eprintln!(
+        "{} scenes in {:.2} s ({:.1} scenes/s{model}{memory})",
+        timing.scenes,
+        timing.elapsed.as_secs_f64(),
+        timing.scenes_per_second()
+    );
 }
 
 fn print(report: &Report, json: bool) -> anyhow::Result<()> {
@@ -130,90 +242,133 @@ fn print(report: &Report, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
-    let scenarios = read_scenarios(&args.data)?;
-    let submission = read_submission(&args.submission)?;
-    print(&metrics_of(&submission, &scenarios)?, args.json)
+/// Metrics and per-object results, fed scenario by scenario.
+struct Scoring {
+    metrics: Accumulator,
+    per_scenario: Option<PerScenarioWriter>,
+    ignored: usize,
 }
 
-fn trajectory(points: impl Iterator<Item = [f64; 2]>) -> Trajectory {
-    let (center_x, center_y) = points.map(|p| (p[0] as f32, p[1] as f32)).unzip();
-    Trajectory { center_x, center_y }
-}
-
-/// One trajectory per track to predict: its current position moved on at its current velocity.
-fn constant_velocity(s: &Scenario, track: usize) -> Trajectory {
-    let now = &s.tracks[track].states[s.current_time_index];
-    trajectory((0..PREDICTION_STEPS).map(|p| {
-        let dt = (track_step(p) - s.current_time_index) as f64 * 0.1;
-        [now.center_x + f64::from(now.velocity_x) * dt, now.center_y + f64::from(now.velocity_y) * dt]
-    }))
-}
-
-/// Predictions per scenario and track to predict: (track id, modes of (scene mode, score, 16 points)).
-type Predicted = Vec<Vec<(i64, Vec<(usize, f32, Trajectory)>)>>;
-
-/// The model of a checkpoint on a device.
-pub fn load_model(checkpoint: &Path, backend: &str) -> anyhow::Result<(SceneMotion, TrainConfig, Device)> {
-    let checkpoint = Checkpoint::open(checkpoint)?;
-    let config = TrainConfig::parse(&checkpoint.config_text()?, &[])?;
-    let device: Device = crate::backend::device_for(backend, 0)?;
-    let mut model = SceneMotion::new(&config.model, &device);
-    scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
-    Ok((model, config, device))
-}
-
-/// Scene-wide forecasts of every focal agent (tracks to predict first), in the world frame.
-pub fn forecast(
-    checkpoint: &Path,
-    backend: &str,
-    batch_scenes: usize,
-    scenarios: &[Scenario],
-) -> anyhow::Result<Vec<ScenePrediction>> {
-    let (model, config, device) = load_model(checkpoint, backend)?;
-    let dims = Dims::WOMD;
-    let batch_scenes = batch_scenes.max(1);
-    let mut buffer = AlignedBytes::zeroed(Layout::new(dims, batch_scenes).total_bytes);
-    let mut source = MemoryScenes { scenarios, dims, ranking: Ranking::Evaluation };
-    let bar = progress(scenarios.len() as u64, "predicting");
-    let mut out = Vec::with_capacity(scenarios.len());
-    let indices: Vec<usize> = (0..scenarios.len()).collect();
-    for chunk in indices.chunks(batch_scenes) {
-        let picks: Vec<(u64, usize)> = chunk.iter().map(|&i| (i as u64, i)).collect();
-        let bytes = Layout::new(dims, picks.len()).total_bytes;
-        collate(&mut buffer.as_mut_slice()[..bytes], dims, &mut source, &picks, None, 0, 0)?;
-        let batch = BatchRef::parse(&buffer.as_slice()[..bytes])?;
-        let x = scenemotion_model::Inputs::from_batch(&batch, &device)?;
-        out.extend(scenemotion_model::predict::postprocess(&model.forward(&x, &config.model), &batch)?);
-        bar.inc(chunk.len() as u64);
+impl Scoring {
+    fn new(per_scenario: Option<&Path>) -> anyhow::Result<Self> {
+        let per_scenario = per_scenario.map(PerScenarioWriter::create).transpose()?;
+        Ok(Scoring { metrics: Accumulator::new(), per_scenario, ignored: 0 })
     }
-    bar.finish_and_clear();
-    Ok(out)
-}
 
-fn predict_model(choice: &ModelChoice, checkpoint: &Path, scenarios: &[Scenario]) -> anyhow::Result<Predicted> {
-    let predictions = forecast(checkpoint, &choice.backend, choice.batch_scenes, scenarios)?;
-    let mut out = Vec::with_capacity(scenarios.len());
-    for (scene, s) in predictions.iter().zip(scenarios) {
-        let mut tracks = Vec::new();
-        for required in &s.tracks_to_predict {
-            let id = s.tracks[required.track_index].id;
-            let agent = scene
-                .agents
-                .iter()
-                .find(|a| a.track_id == id && !a.modes.is_empty())
-                .with_context(|| format!("scenario {}: track {id} to predict has no view", s.scenario_id))?;
-            // The model's 80 steps are 0.1 s apart; the submission takes every fifth.
-            let modes = agent
-                .modes
-                .iter()
-                .map(|m| (m.scene_mode, m.score, trajectory((0..PREDICTION_STEPS).map(|p| m.positions[p * 5 + 4]))))
-                .collect();
-            tracks.push((id, modes));
+    fn add(
+        &mut self,
+        truth: &scenemotion_metrics::ScenarioTruth,
+        groups: &[scenemotion_metrics::GroupPrediction],
+    ) -> Result<(), EvalError> {
+        let results = self.metrics.add(truth, groups);
+        if let Some(w) = &mut self.per_scenario {
+            w.add(truth, &results)?;
         }
-        out.push(tracks);
+        Ok(())
     }
-    Ok(out)
+
+    fn finish(self) -> anyhow::Result<Report> {
+        if self.ignored > 0 {
+            tracing::info!(ignored = self.ignored, "predictions of tracks that are not to be predicted were left out");
+        }
+        if let Some(w) = self.per_scenario {
+            w.finish()?;
+        }
+        Ok(self.metrics.report())
+    }
+}
+
+pub fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
+    let files = args.data.files()?;
+    let mut submission = SubmissionFiles::open(&args.submission)?;
+    let mut scoring = Scoring::new(args.per_scenario.as_deref())?;
+    let bar = progress(files.len() as u64, "scoring");
+    // A scenario the submission lacks is reported after the scan: an entry whose scenario is
+    // not in the ground truth (a wrong id, most likely the cause) is the better message.
+    let mut missing: Option<String> = None;
+    scenemotion_evaluation::pipeline::read_truths(files, &mut |truth| {
+        bar.inc(1);
+        let Some((p, entry)) = submission.take(&truth.scenario_id)? else {
+            missing.get_or_insert(truth.scenario_id);
+            return Ok(());
+        };
+        let (groups, ignored) = scenario_groups(&p, entry, &truth, 0)?;
+        scoring.ignored += ignored;
+        scoring.add(&truth, &groups)
+    })?;
+    bar.finish_and_clear();
+    submission.check_all_used()?;
+    if let Some(id) = missing {
+        return Err(missing_scenario(&id).into());
+    }
+    print(&scoring.finish()?, args.json)
+}
+
+pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
+    let files = args.data.files()?;
+    let forecaster = args.model.forecaster()?;
+    let mut writer = SubmissionWriter::create(
+        &args.out,
+        &args.metadata.submission(&forecaster, args.joint),
+        args.metadata.shard_megabytes << 20,
+    )?;
+    let joint = args.joint;
+    let timing = run(files, &forecaster, args.model.options(), "predicting", &mut |s| {
+        writer.add(&submission_entry(&s.truth.scenario_id, s.tracks, joint), &s.truth).map(drop)
+    })?;
+    let scenarios = writer.entries();
+    let shards = writer.finish()?;
+    report_timing(&timing, &forecaster);
+    println!(
+        "wrote {} ({scenarios} scenarios, {shards} shard{})",
+        args.out.display(),
+        if shards == 1 { "" } else { "s" }
+    );
+    Ok(())
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let files = args.data.files()?;
+    let forecaster = args.model.forecaster()?;
+    let mut writer = match &args.out {
+        Some(out) => Some(SubmissionWriter::create(
+            out,
+            &args.metadata.submission(&forecaster, args.joint),
+            args.metadata.shard_megabytes << 20,
+        )?),
+        None => None,
+    };
+    let mut scoring = Scoring::new(args.per_scenario.as_deref())?;
+    let joint = args.joint;
+    let timing = run(files, &forecaster, args.model.options(), "evaluating", &mut |s| {
+        let entry = submission_entry(&s.truth.scenario_id, s.tracks, joint);
+        let groups = match &mut writer {
+            Some(w) => w.add(&entry, &s.truth)?,
+            None => check_entry(&entry, s.index, &s.truth)?,
+        };
+        scoring.add(&s.truth, &groups)
+    })?;
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    report_timing(&timing, &forecaster);
+    print(&scoring.finish()?, args.json)
+}
+
+/// Waymo's metrics (marginal) of a checkpoint, or of constant velocity without one, on a split.
+pub fn waymo_metrics(checkpoint: Option<&Path>, data: &GroundTruth) -> anyhow::Result<Report> {
+    let forecaster = match checkpoint {
+        Some(c) => Forecaster::Model(Box::new(load(c, "cpu")?)),
+        None => Forecaster::ConstantVelocity,
+    };
+    let mut scoring = Scoring::new(None)?;
+    let options = Options { batch_scenes: 8, keep_scenarios: false };
+    run(data.files()?, &forecaster, options, "evaluating", &mut |s| {
+        let entry = submission_entry(&s.truth.scenario_id, s.tracks, false);
+        let groups = check_entry(&entry, s.index, &s.truth)?;
+        scoring.add(&s.truth, &groups)
+    })?;
+    scoring.finish()
 }
 
 #[derive(clap::Args)]
@@ -249,16 +404,16 @@ pub fn agent_forecasts(scene: &ScenePrediction) -> Vec<AgentForecast> {
 }
 
 pub fn interactions(args: InteractionsArgs) -> anyhow::Result<()> {
-    let scenarios = read_scenarios(&args.data)?;
-    let predictions = forecast(&args.checkpoint, &args.backend, args.batch_scenes, &scenarios)?;
-    let scenes: Vec<SceneInteractions> = predictions
-        .iter()
-        .enumerate()
-        .map(|(i, scene)| {
-            let mut rng = scenemotion_rng::Rng::for_item(args.seed, i as u64);
-            analyse_scene(&scene.scenario_id, &agent_forecasts(scene), &mut |n| rng.int(0, n - 1))
-        })
-        .collect();
+    let forecaster = Forecaster::Model(Box::new(load(&args.checkpoint, &args.backend)?));
+    let options = Options { batch_scenes: args.batch_scenes.max(1), keep_scenarios: false };
+    let mut scenes: Vec<SceneInteractions> = Vec::new();
+    let timing = run(args.data.files()?, &forecaster, options, "clustering", &mut |s| {
+        let scene = s.scene.expect("a model forecasts every focal agent");
+        let mut rng = scenemotion_rng::Rng::for_item(args.seed, s.index as u64);
+        scenes.push(analyse_scene(&scene.scenario_id, &agent_forecasts(&scene), &mut |n| rng.int(0, n - 1)));
+        Ok(())
+    })?;
+    report_timing(&timing, &forecaster);
     let t = table(&scenes);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "table": t, "scenes": scenes }))?);
@@ -285,80 +440,6 @@ pub fn interactions(args: InteractionsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn submission(choice: &ModelChoice, scenarios: &[Scenario], joint: bool) -> anyhow::Result<Submission> {
-    let predicted: Predicted = match (&choice.checkpoint, choice.model.as_deref()) {
-        (Some(checkpoint), _) => predict_model(choice, checkpoint, scenarios)?,
-        (None, Some("constant-velocity")) => scenarios
-            .iter()
-            .map(|s| {
-                s.tracks_to_predict
-                    .iter()
-                    .map(|r| (s.tracks[r.track_index].id, vec![(0, 1.0, constant_velocity(s, r.track_index))]))
-                    .collect()
-            })
-            .collect(),
-        (None, other) => anyhow::bail!("unknown model {other:?}: give --checkpoint or --model constant-velocity"),
-    };
-    let scenarios = scenarios
-        .iter()
-        .zip(predicted)
-        .map(|(s, tracks)| {
-            let mut p = ScenarioPredictions { scenario_id: s.scenario_id.clone(), ..Default::default() };
-            if joint {
-                // Modes are scene-wide: joint mode k is every agent's mode k, scored by the sum.
-                let modes: std::collections::BTreeSet<usize> =
-                    tracks.iter().flat_map(|(_, m)| m.iter().map(|(k, _, _)| *k)).collect();
-                for k in modes {
-                    let mut joint = JointTrajectory::default();
-                    for (id, m) in &tracks {
-                        if let Some((_, score, t)) = m.iter().find(|(mk, _, _)| *mk == k) {
-                            joint.objects.push((*id, t.clone()));
-                            joint.confidence += score;
-                        }
-                    }
-                    p.joint.push(joint);
-                }
-            } else {
-                p.single = tracks
-                    .into_iter()
-                    .map(|(object_id, modes)| ObjectPrediction {
-                        object_id,
-                        trajectories: modes
-                            .into_iter()
-                            .map(|(_, confidence, trajectory)| ScoredTrajectory { trajectory, confidence })
-                            .collect(),
-                    })
-                    .collect();
-            }
-            p
-        })
-        .collect();
-    Ok(Submission {
-        submission_type: if joint { 2 } else { 1 },
-        unique_method_name: choice.model.clone().unwrap_or_else(|| "SceneMotion".into()),
-        description: "written by scenemotion submit".into(),
-        scenarios,
-        ..Default::default()
-    })
-}
-
-pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
-    let scenarios = read_scenarios(&args.data)?;
-    let s = submission(&args.model, &scenarios, args.joint)?;
-    std::fs::write(&args.out, encode_submission(&s)).with_context(|| format!("writing {}", args.out.display()))?;
-    println!("wrote {} ({} scenarios)", args.out.display(), s.scenarios.len());
-    Ok(())
-}
-
-pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let scenarios = read_scenarios(&args.data)?;
-    let s = submission(&args.model, &scenarios, args.joint)?;
-    if let Some(out) = &args.out {
-        std::fs::write(out, encode_submission(&s)).with_context(|| format!("writing {}", out.display()))?;
-    }
-    print(&metrics_of(&s, &scenarios)?, args.json)
-}
-
 #[derive(clap::Args)]
 pub struct RenderArgs {
     /// A checkpoint folder written by `scenemotion train`.
@@ -380,14 +461,17 @@ pub struct RenderArgs {
 }
 
 pub fn render(args: RenderArgs) -> anyhow::Result<()> {
-    let mut scenarios = read_scenarios(&args.data)?;
+    let mut files = args.data.files()?;
     if args.scenes > 0 {
-        scenarios.truncate(args.scenes);
+        files.truncate(args.scenes);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let predictions = forecast(&args.checkpoint, &args.backend, 8, &scenarios)?;
-    for (scene, scenario) in predictions.iter().zip(&scenarios) {
-        let agents = agent_forecasts(scene);
+    let forecaster = Forecaster::Model(Box::new(load(&args.checkpoint, &args.backend)?));
+    let options = Options { batch_scenes: 8, keep_scenarios: true };
+    let mut drawn = 0;
+    run(files, &forecaster, options, "drawing", &mut |s| {
+        let (scene, scenario) = (s.scene.expect("a model forecast"), s.scenario.expect("scenarios are kept"));
+        let agents = agent_forecasts(&scene);
         let forecasts: Vec<scenemotion_render::Forecast> = agents
             .iter()
             .map(|a| scenemotion_render::Forecast {
@@ -397,22 +481,17 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
             .collect();
         let clustered = scenemotion_metrics::interactions::clustered_waypoints(&agents);
         let path = args.out.join(format!("{}.png", scenario.scenario_id));
-        let picture =
-            scenemotion_render::Picture { scenario, forecasts: &forecasts, clustered: &clustered, size: args.size };
-        scenemotion_render::write_png(&picture, &path)?;
-    }
-    println!("wrote {} pictures to {}", predictions.len(), args.out.display());
+        let picture = scenemotion_render::Picture {
+            scenario: &scenario,
+            forecasts: &forecasts,
+            clustered: &clustered,
+            size: args.size,
+        };
+        scenemotion_render::write_png(&picture, &path)
+            .map_err(|e| EvalError::Input(format!("{}: {e}", path.display())))?;
+        drawn += 1;
+        Ok(())
+    })?;
+    println!("wrote {drawn} pictures to {}", args.out.display());
     Ok(())
-}
-
-/// Waymo's metrics (marginal) of a checkpoint, or of constant velocity without one, on
-/// `scenarios`.
-pub fn waymo_metrics(checkpoint: Option<&Path>, scenarios: &[Scenario]) -> anyhow::Result<Report> {
-    let choice = ModelChoice {
-        checkpoint: checkpoint.map(Path::to_path_buf),
-        model: checkpoint.is_none().then(|| "constant-velocity".to_string()),
-        batch_scenes: 8,
-        backend: "cpu".into(),
-    };
-    metrics_of(&submission(&choice, scenarios, false)?, scenarios)
 }

@@ -38,8 +38,8 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
-            let (m, t, d) = super::evaluate::load_model(c, &args.backend)?;
-            (m, t.model, d)
+            let m = super::evaluate::load(c, &args.backend)?;
+            (m.model, m.config, m.device)
         }
         None => {
             let config = load_config(args.config.as_ref())?;

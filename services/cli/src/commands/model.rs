@@ -39,7 +39,7 @@ pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
 pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
         Model::Export { checkpoint, out } => {
-            let (model, _, _) = super::evaluate::load_model(&checkpoint, "cpu")?;
+            let model = super::evaluate::load(&checkpoint, "cpu")?.model;
             scenemotion_model::weights::export_safetensors(&model, &out)?;
             println!(
                 "wrote {} ({} parameters, from {})",

@@ -1,0 +1,128 @@
+//! What makes the predictions: a checkpoint's model on a device, or the constant-velocity
+//! baseline; and their forms for the challenge (16 points at 2 Hz per mode).
+
+use std::path::Path;
+
+use burn::prelude::Device;
+use scenemotion_formats::submission::{
+    JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Trajectory,
+};
+use scenemotion_metrics::{PREDICTION_STEPS, ScenarioTruth, track_step};
+use scenemotion_model::predict::ScenePrediction;
+use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
+use scenemotion_samples::BatchRef;
+use scenemotion_training::{Checkpoint, TrainConfig};
+
+use crate::EvalError;
+
+/// A model with the configuration it was trained with, on a device.
+pub struct Model {
+    pub model: SceneMotion,
+    pub config: ModelConfig,
+    pub device: Device,
+}
+
+impl Model {
+    /// The model of a checkpoint folder written by `scenemotion train`.
+    pub fn load(checkpoint: &Path, device: Device) -> Result<Self, EvalError> {
+        let checkpoint = Checkpoint::open(checkpoint)?;
+        let config = TrainConfig::parse(&checkpoint.config_text()?, &[])?.model;
+        let mut model = SceneMotion::new(&config, &device);
+        scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
+        Ok(Model { model, config, device })
+    }
+
+    /// Scene-wide forecasts of every focal agent of a batch, in the world frame.
+    pub fn forecast(&self, batch: &BatchRef<'_>) -> Result<Vec<ScenePrediction>, EvalError> {
+        let x = Inputs::from_batch(batch, &self.device)?;
+        Ok(scenemotion_model::predict::postprocess(&self.model.forward(&x, &self.config), batch)?)
+    }
+}
+
+pub enum Forecaster {
+    Model(Box<Model>),
+    /// One trajectory per track to predict: its current position moved on at its current velocity.
+    ConstantVelocity,
+}
+
+/// A track's modes for the challenge: (scene-wide mode, score, 16 points).
+pub type TrackModes = Vec<(usize, f32, Trajectory)>;
+
+fn trajectory(points: impl Iterator<Item = [f64; 2]>) -> Trajectory {
+    let (center_x, center_y) = points.map(|p| (p[0] as f32, p[1] as f32)).unzip();
+    Trajectory { center_x, center_y }
+}
+
+/// The constant-velocity baseline's prediction of every track to predict.
+pub fn constant_velocity(truth: &ScenarioTruth) -> Vec<(i64, TrackModes)> {
+    truth
+        .tracks_to_predict
+        .iter()
+        .map(|&t| {
+            let track = &truth.tracks[t];
+            let now = &track.current;
+            let points = (0..PREDICTION_STEPS).map(|p| {
+                let dt = (track_step(p) - scenemotion_metrics::CURRENT_STEP) as f64 * 0.1;
+                [now.center_x + f64::from(now.velocity_x) * dt, now.center_y + f64::from(now.velocity_y) * dt]
+            });
+            (track.id, vec![(0, 1.0, trajectory(points))])
+        })
+        .collect()
+}
+
+/// The model's modes of every track to predict, every fifth of its 80 steps.
+pub fn tracks_to_predict(scene: &ScenePrediction, truth: &ScenarioTruth) -> Result<Vec<(i64, TrackModes)>, EvalError> {
+    truth
+        .tracks_to_predict
+        .iter()
+        .map(|&t| {
+            let id = truth.tracks[t].id;
+            let agent = scene
+                .agents
+                .iter()
+                .find(|a| a.track_id == id && !a.modes.is_empty())
+                .ok_or_else(|| EvalError::Unpredicted { scenario_id: truth.scenario_id.clone(), track_id: id })?;
+            let modes = agent
+                .modes
+                .iter()
+                .map(|m| (m.scene_mode, m.score, trajectory((0..PREDICTION_STEPS).map(|p| m.positions[p * 5 + 4]))))
+                .collect();
+            Ok((id, modes))
+        })
+        .collect()
+}
+
+/// A scenario's submission entry: per object its scored trajectories (motion), or (`joint`)
+/// one joint prediction per scene-wide mode k, of every track's mode k, whose confidence is
+/// the mean of their scores (in [0, 1] as the interaction challenge expects; with two tracks
+/// to predict a scenario, as in WOMD's interactive split, it ranks the modes as the sum does).
+pub fn submission_entry(scenario_id: &str, tracks: Vec<(i64, TrackModes)>, joint: bool) -> ScenarioPredictions {
+    let mut p = ScenarioPredictions { scenario_id: scenario_id.to_owned(), ..Default::default() };
+    if joint {
+        let modes: std::collections::BTreeSet<usize> =
+            tracks.iter().flat_map(|(_, m)| m.iter().map(|(k, _, _)| *k)).collect();
+        for k in modes {
+            let mut joint = JointTrajectory::default();
+            for (id, m) in &tracks {
+                if let Some((_, score, t)) = m.iter().find(|(mk, _, _)| *mk == k) {
+                    joint.objects.push((*id, t.clone()));
+                    joint.confidence += score;
+                }
+            }
+            joint.confidence /= joint.objects.len().max(1) as f32;
+            p.joint.push(joint);
+        }
+    } else {
+        p.single = tracks
+            .into_iter()
+            .map(|(object_id, modes)| ObjectPrediction {
+                object_id,
+                trajectories: modes
+                    .into_iter()
+                    .map(|(_, confidence, trajectory)| ScoredTrajectory { trajectory, confidence })
+                    .collect(),
+            })
+            .collect();
+    }
+    p
+}
