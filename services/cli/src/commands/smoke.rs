@@ -21,10 +21,10 @@ pub struct Args {
     #[arg(long, default_value = "runs/smoke")]
     out: PathBuf,
     /// Generated training scenarios.
-    #[arg(long, default_value_t = 192)]
+    #[arg(long, default_value_t = 256)]
     train_scenarios: u64,
     /// Generated held-out scenarios (another seed, so other worlds).
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 64)]
     val_scenarios: u64,
     /// Overrides of the built-in smoke config (configs/smoke.toml), e.g. `schedule.joint_epochs=2`.
     overrides: Vec<String>,
@@ -62,7 +62,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let first = outcome.first_loss.context("no step was trained")?;
     let last = mean(&outcome.last_losses).context("no step was trained")?;
     let v = t.last_validation.as_ref().context("the run ended without a validation")?;
-    let learned = last < first - 0.25 * first.abs().max(1.0) && v.min_ade < v.constant_velocity_ade;
     println!(
         "smoke run: {} steps, {} scenes in {:.0} s ({:.2} scenes/s, {:.2} samples/s)",
         outcome.steps,
@@ -83,27 +82,43 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "  constant-velocity baseline:       ADE {:.2} m, FDE {:.2} m",
         v.constant_velocity_ade, v.constant_velocity_fde
     );
-    let latest = checkpoint::latest(t.checkpoint_root())?;
-    if let Some(c) = &latest {
-        // The official metrics of the final checkpoint and of constant velocity on the same scenes.
-        let scenarios =
-            super::evaluate::read_scenarios(&super::evaluate::GroundTruth { data: vec![val_glob.clone()] })?;
-        let model = super::evaluate::waymo_metrics(Some(&c.dir), &scenarios)?["ALL"];
-        let cv = super::evaluate::waymo_metrics(None, &scenarios)?["ALL"];
-        println!(
-            "  Waymo metrics (all types and horizons): mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
-            model.mean_average_precision, model.min_ade, model.min_fde, model.miss_rate, model.overlap_rate
-        );
-        println!(
-            "    constant velocity:                    mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
-            cv.mean_average_precision, cv.min_ade, cv.min_fde, cv.miss_rate, cv.overlap_rate
-        );
-        println!("  checkpoint: {}", c.dir.display());
-    }
+    let checkpoint = checkpoint::latest(t.checkpoint_root())?.context("the run wrote no checkpoint")?;
+    // The official metrics of the final checkpoint and of constant velocity on the same scenes.
+    let held_out = super::evaluate::GroundTruth { data: vec![val_glob] };
+    let model = super::evaluate::waymo_metrics(Some(&checkpoint.dir), &held_out)?["ALL"];
+    let cv = super::evaluate::waymo_metrics(None, &held_out)?["ALL"];
+    println!(
+        "  Waymo metrics (all types and horizons): mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
+        model.mean_average_precision, model.min_ade, model.min_fde, model.miss_rate, model.overlap_rate
+    );
+    println!(
+        "    constant velocity:                    mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
+        cv.mean_average_precision, cv.min_ade, cv.min_fde, cv.miss_rate, cv.overlap_rate
+    );
+    // Higher is better for mAP, lower for the rest.
+    let margins = [
+        ("mAP", model.mean_average_precision - cv.mean_average_precision, ""),
+        ("minADE", cv.min_ade - model.min_ade, " m"),
+        ("minFDE", cv.min_fde - model.min_fde, " m"),
+        ("miss rate", cv.miss_rate - model.miss_rate, ""),
+    ];
+    let better: Vec<String> = margins.iter().map(|(name, by, unit)| format!("{name} by {by:.3}{unit}")).collect();
+    println!("    the model is better on {}", better.join(", "));
+    println!("  checkpoint: {}", checkpoint.dir.display());
     if let Some(addr) = outcome.metrics_addr {
         println!("  metrics were served at http://{addr}/metrics (the endpoint closes with the run)");
     }
-    println!("  learned: {}", if learned { "yes (loss fell, minADE below constant velocity)" } else { "NO" });
-    anyhow::ensure!(learned, "the smoke run did not show learning");
+    let loss_fell = last < first - 0.25 * first.abs().max(1.0);
+    let beats_baseline = margins.iter().all(|(_, by, _)| *by > 0.0);
+    let learned = loss_fell && beats_baseline;
+    println!(
+        "  learned: {}",
+        if learned { "yes (loss fell; mAP, minADE, minFDE and miss rate better than constant velocity)" } else { "NO" }
+    );
+    anyhow::ensure!(loss_fell, "the smoke run did not show learning: the training loss did not fall");
+    anyhow::ensure!(
+        beats_baseline,
+        "the smoke run did not show learning: constant velocity is as good on a Waymo metric"
+    );
     Ok(())
 }
