@@ -1,5 +1,8 @@
-//! `scenemotion submit`, `metrics` and `eval` on the real WOMD sample: a submission written
-//! and read back, the JSON breakdowns, and clear errors for inconsistent submissions.
+//! `scenemotion submit`, `metrics` and `eval` as a user runs them: on the real WOMD sample a
+//! submission written and read back, the JSON breakdowns, the challenge's metadata and
+//! `.tar.gz` shards, per-object results and clear errors for inconsistent submissions; on
+//! generated splits, memory that does not grow with the split and artifacts that are the same
+//! bytes for the same inputs.
 
 use std::path::Path;
 
@@ -126,4 +129,201 @@ fn inconsistent_submissions_are_refused_naming_the_entry() {
     std::fs::write(&junk, b"\xff\xff\xff").unwrap();
     let out = run(&["metrics", "--submission", junk.to_str().unwrap(), "--data", sample.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("not a valid submission"));
+}
+
+/// The peak resident memory an evaluation command reports on standard error, in MB.
+fn peak_megabytes(stderr: &str) -> f64 {
+    let at = stderr.find("peak resident memory ").unwrap_or_else(|| panic!("no memory figure in:\n{stderr}"));
+    let rest = &stderr[at + "peak resident memory ".len()..];
+    rest.split(' ').next().and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("bad memory figure in:\n{stderr}"))
+}
+
+#[test]
+fn evaluation_memory_does_not_grow_with_the_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut peaks = Vec::new();
+    for scenes in [150, 1500] {
+        let out = dir.path().join(format!("s{scenes}"));
+        let out = out.to_str().unwrap();
+        run_ok(&["synth", "--out", out, "--scenarios", &scenes.to_string(), "--shards", "2", "--split", "validation"]);
+        let result = run(&["eval", "--model", "constant-velocity", "--data", out, "--json"]);
+        assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+        let stderr = String::from_utf8_lossy(&result.stderr);
+        assert!(stderr.contains(&format!("{scenes} scenes in")), "{stderr}");
+        peaks.push(peak_megabytes(&stderr));
+        std::fs::remove_dir_all(out).unwrap();
+    }
+    // Held in memory, 1,500 generated scenes are about 500 MB more than 150.
+    assert!(
+        peaks[1] <= 1.3 * peaks[0],
+        "peak memory {:.0} MB for 1,500 scenes against {:.0} MB for 150",
+        peaks[1],
+        peaks[0]
+    );
+}
+
+#[test]
+fn submissions_carry_their_metadata_and_tar_gz_shards_score_as_the_bin() {
+    let Some(data) = shared_data("submissions_carry_their_metadata_and_tar_gz_shards_score_as_the_bin") else { return };
+    let sample = womd_sample(&data);
+    let sample = sample.to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let tar = dir.path().join("cv.tar.gz");
+    let results = dir.path().join("results.arrow");
+    let eval = run_ok(&[
+        "eval",
+        "--model",
+        "constant-velocity",
+        "--data",
+        sample,
+        "--json",
+        "--out",
+        tar.to_str().unwrap(),
+        "--per-scenario",
+        results.to_str().unwrap(),
+        "--account-name",
+        "someone@example.org",
+        "--method-name",
+        "CV",
+        "--authors",
+        "A. Author",
+        "--authors",
+        "B. Author",
+        "--affiliation",
+        "A lab",
+        "--description",
+        "constant velocity",
+        "--method-link",
+        "https://example.org/cv",
+        "--uses-public-model-pretraining",
+        "--public-model-names",
+        "none",
+    ]);
+    let scored = run_ok(&["metrics", "--submission", tar.to_str().unwrap(), "--data", sample, "--json"]);
+    assert_eq!(eval, scored, "the tar.gz scores as the in-process predictions");
+
+    // The archive holds one shard, a MotionChallengeSubmission with the metadata.
+    let gz = std::process::Command::new("tar").arg("-xzf").arg(&tar).arg("-C").arg(dir.path()).status().unwrap();
+    assert!(gz.success());
+    let shard = dir.path().join("cv.bin-00000-of-00001");
+    let s = decode_submission(&std::fs::read(&shard).unwrap()).unwrap();
+    assert_eq!(s.account_name, "someone@example.org");
+    assert_eq!(s.unique_method_name, "CV");
+    assert_eq!(s.authors, ["A. Author", "B. Author"]);
+    assert_eq!((s.affiliation.as_str(), s.description.as_str()), ("A lab", "constant velocity"));
+    assert_eq!(s.method_link, "https://example.org/cv");
+    assert!(!s.uses_lidar_data && !s.uses_camera_data && s.uses_public_model_pretraining);
+    assert_eq!(s.public_model_names, ["none"]);
+    assert_eq!((s.submission_type, s.num_model_parameters.as_str()), (1, "0"));
+
+    // Per-object results: one row per track to predict (three in the sample).
+    let reader =
+        arrow_ipc::reader::FileReader::try_new(std::fs::File::open(&results).unwrap(), None).expect("an Arrow file");
+    let names: Vec<String> = reader.schema().fields().iter().map(|f| f.name().clone()).collect();
+    for column in ["scenario_id", "object_id", "object_type", "min_ade_3s", "min_fde_8s", "miss_5s"] {
+        assert!(names.iter().any(|n| n == column), "{column} in {names:?}");
+    }
+    let rows: usize = reader.map(|b| b.unwrap().num_rows()).sum();
+    assert_eq!(rows, s.scenarios[0].single.len());
+}
+
+#[test]
+fn the_same_inputs_give_the_same_artifact_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = scenemotion_e2e::generated_splits(&dir.path().join("data"), 6, 3);
+    let read = |p: &Path| std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let mut artifacts: Vec<Vec<(String, Vec<u8>)>> = Vec::new();
+    for attempt in ["a", "b"] {
+        let root = dir.path().join(attempt);
+        std::fs::create_dir(&root).unwrap();
+        let path = |name: &str| root.join(name).display().to_string();
+        run_ok(&["index", &train, "--out", &path("index.arrow")]);
+        run_ok(&["preprocess", "--data", &train, "--out", &path("cache")]);
+        let mut args: Vec<String> = vec![
+            "train".into(),
+            "--config".into(),
+            scenemotion_e2e::workspace_root().join("configs/smoke.toml").display().to_string(),
+            // The run folder is part of the config a checkpoint keeps: the same for both.
+            format!("run.out={:?}", dir.path().join("run").display().to_string()),
+            format!("data.train=[{train:?}]"),
+            format!("data.val=[{val:?}]"),
+            "data.batch_scenes=2".into(),
+            "schedule.max_steps=3".into(),
+            "metrics.addr=\"\"".into(),
+            "--resume".into(),
+            "none".into(),
+        ];
+        args.extend(scenemotion_e2e::TINY_MODEL.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        run_ok(&args);
+        let checkpoint = dir.path().join("run/checkpoints/step-00000003");
+        run_ok(&["model", "export", "--checkpoint", checkpoint.to_str().unwrap(), "--out", &path("model.safetensors")]);
+        let sub = root.join("sub");
+        std::fs::create_dir(&sub).unwrap();
+        for out in ["cv.bin", "cv.tar.gz"] {
+            run_ok(&[
+                "submit",
+                "--model",
+                "constant-velocity",
+                "--data",
+                &val,
+                "--out",
+                sub.join(out).to_str().unwrap(),
+            ]);
+        }
+        run_ok(&[
+            "submit",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--data",
+            &val,
+            "--out",
+            sub.join("model.bin").to_str().unwrap(),
+        ]);
+        let parameters = decode_submission(&read(&sub.join("model.bin"))).unwrap().num_model_parameters;
+        assert!(parameters.parse::<u64>().is_ok_and(|n| n > 1000), "num_model_parameters {parameters:?}");
+        let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+        for name in ["index.arrow", "model.safetensors", "sub/cv.bin", "sub/cv.tar.gz", "sub/model.bin"] {
+            files.push((name.into(), read(&root.join(name))));
+        }
+        let mut cache: Vec<_> = std::fs::read_dir(root.join("cache")).unwrap().map(|e| e.unwrap().path()).collect();
+        cache.sort();
+        for f in cache {
+            files.push((format!("cache/{}", f.file_name().unwrap().to_string_lossy()), read(&f)));
+        }
+        let mut saved: Vec<_> = std::fs::read_dir(&checkpoint).unwrap().map(|e| e.unwrap().path()).collect();
+        saved.sort();
+        for f in saved {
+            files.push((format!("checkpoint/{}", f.file_name().unwrap().to_string_lossy()), read(&f)));
+        }
+        std::fs::remove_dir_all(dir.path().join("run")).unwrap();
+        artifacts.push(files);
+    }
+    let (a, b) = (&artifacts[0], &artifacts[1]);
+    assert_eq!(a.len(), b.len());
+    for ((name, x), (_, y)) in a.iter().zip(b) {
+        assert!(x == y, "{name} differs between two runs on the same inputs");
+    }
+    assert!(a.iter().any(|(n, _)| n == "checkpoint/optimizer.bpk") && a.iter().any(|(n, _)| n.starts_with("cache/")));
+}
+
+#[test]
+fn a_smoke_run_cut_short_still_validates_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("smoke");
+    let result = run(&[
+        "smoke",
+        "--out",
+        out.to_str().unwrap(),
+        "--train-scenarios",
+        "16",
+        "--val-scenarios",
+        "4",
+        "schedule.max_steps=20",
+    ]);
+    let (stdout, stderr) = (String::from_utf8_lossy(&result.stdout), String::from_utf8_lossy(&result.stderr));
+    assert!(!stderr.contains("without a validation"), "{stderr}");
+    assert!(stdout.contains("smoke run: 20 steps"), "{stdout}\n{stderr}");
+    assert!(stdout.contains("validation (4 held-out scenes") && stdout.contains("Waymo metrics"), "{stdout}");
+    assert!(stdout.contains("lead over constant velocity: mAP"), "{stdout}");
 }

@@ -95,15 +95,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "    constant velocity:                    mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
         cv.mean_average_precision, cv.min_ade, cv.min_fde, cv.miss_rate, cv.overlap_rate
     );
-    // Higher is better for mAP, lower for the rest.
+    // The model's lead on each metric: higher is better for mAP, lower for the rest.
     let margins = [
         ("mAP", model.mean_average_precision - cv.mean_average_precision, ""),
         ("minADE", cv.min_ade - model.min_ade, " m"),
         ("minFDE", cv.min_fde - model.min_fde, " m"),
         ("miss rate", cv.miss_rate - model.miss_rate, ""),
     ];
-    let better: Vec<String> = margins.iter().map(|(name, by, unit)| format!("{name} by {by:.3}{unit}")).collect();
-    println!("    the model is better on {}", better.join(", "));
+    let lead: Vec<String> = margins.iter().map(|(name, by, unit)| format!("{name} {by:+.3}{unit}")).collect();
+    println!("    the model's lead over constant velocity: {}", lead.join(", "));
     println!("  checkpoint: {}", checkpoint.dir.display());
     if let Some(addr) = outcome.metrics_addr {
         println!("  metrics were served at http://{addr}/metrics (the endpoint closes with the run)");
