@@ -65,6 +65,10 @@ pub struct ShardInfo {
     pub scenes: usize,
 }
 
+/// The cache's version: 2 since views follow the reference's conventions for views that are
+/// not valid now (a cache of version 1 holds other views and is refused).
+const VERSION: u32 = 2;
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Manifest {
     version: u32,
@@ -122,7 +126,7 @@ pub fn write_shard(path: &Path, batch: &BatchRef<'_>) -> Result<()> {
 pub fn write_manifest(dir: &Path, dims: &Dims, ranking: Ranking, shards: &[ShardInfo]) -> Result<()> {
     let path = dir.join("manifest.json");
     let manifest = Manifest {
-        version: 1,
+        version: VERSION,
         ranking: match ranking {
             Ranking::Training => "training",
             Ranking::Evaluation => "evaluation",
@@ -149,6 +153,13 @@ impl SampleCache {
         let path = dir.join("manifest.json");
         let text = std::fs::read(&path).map_err(|e| cache_error(&path, e))?;
         let manifest: Manifest = serde_json::from_slice(&text).map_err(|e| cache_error(&path, e))?;
+        if manifest.version != VERSION {
+            let message = format!(
+                "cache version {}, this build reads {VERSION}: rebuild it with `scenemotion preprocess`",
+                manifest.version
+            );
+            return Err(cache_error(&path, message));
+        }
         let ranking = match manifest.ranking.as_str() {
             "training" => Ranking::Training,
             "evaluation" => Ranking::Evaluation,
