@@ -1,5 +1,6 @@
-//! Data-parallel `scenemotion train` processes on loopback: the job's update equals one
-//! process trained on the union of the ranks' batches, and a dead peer stops the others.
+//! Data-parallel `scenemotion train` processes on this machine, over the TCP ring and over
+//! shared memory: the job's update equals one process trained on the union of the ranks'
+//! batches (and is the same bits on both transports), and a dead peer stops the others.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -68,12 +69,15 @@ fn latest(run: &Path) -> PathBuf {
     steps.pop().expect("a checkpoint")
 }
 
-fn check_union(world_size: usize) {
+type Weights = std::collections::BTreeMap<String, Vec<f32>>;
+
+fn check_union(world_size: usize, transport: &str) -> Weights {
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 12, 2);
     let job = dir.path().join("job");
     let port = free_port();
-    let job_args = args(&job, &train, 2, &[]);
+    let transport_override = format!("distributed.transport={transport:?}");
+    let job_args = args(&job, &train, 2, &[&transport_override]);
     let ranks: Vec<Child> = (0..world_size).map(|r| spawn_rank(&job_args, r, world_size, port)).collect();
     for (rank, out) in ranks.into_iter().map(finished).enumerate() {
         assert!(out.status.success(), "rank {rank} failed:\n{}", String::from_utf8_lossy(&out.stderr));
@@ -110,31 +114,58 @@ fn check_union(world_size: usize) {
     // a rank's rows and the union's rows fall into different blocks of the gradient sums (with
     // every view padded to the same length they lined up, and the gap was a few 1e-6).
     // A wrong reduction or normalisation shows as 1e-2 or more.
-    assert!(worst.0 <= 5e-5, "{world_size} ranks: {} differs by {:.2e} of its scale", worst.1, worst.0);
+    assert!(
+        worst.0 <= 5e-5,
+        "{world_size} ranks over {transport}: {} differs by {:.2e} of its scale",
+        worst.1,
+        worst.0
+    );
     eprintln!(
-        "{world_size} ranks against one process on the union: largest relative difference {:.2e} ({})",
+        "{world_size} ranks over {transport} against one process on the union: largest relative difference {:.2e} ({})",
         worst.0, worst.1
     );
+    job_weights
+}
+
+/// Both transports make the union's update, and the same bits: their sums add in one order.
+fn check_union_on_every_transport(world_size: usize) {
+    let tcp = check_union(world_size, "tcp");
+    let shm = check_union(world_size, "shm");
+    for (name, x) in &tcp {
+        let same = x.iter().zip(&shm[name]).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "{world_size} ranks: {name} differs between the TCP ring and shared memory");
+    }
 }
 
 #[test]
 fn two_trainers_make_the_update_of_the_union_of_their_batches() {
-    check_union(2);
+    check_union_on_every_transport(2);
 }
 
 #[test]
 fn three_trainers_make_the_update_of_the_union_of_their_batches() {
-    check_union(3);
+    check_union_on_every_transport(3);
 }
 
 #[test]
 fn a_killed_peer_stops_the_other_rank_with_an_error_naming_it() {
+    for transport in ["tcp", "shm"] {
+        killed_peer_over(transport);
+    }
+}
+
+fn killed_peer_over(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);
     let job = dir.path().join("job");
     let port = free_port();
-    let job_args =
-        args(&job, &train, 2, &["schedule.joint_epochs=20", "distributed.timeout_s=10", "checkpoint.every_steps=2"]);
+    let transport = format!("distributed.transport={transport:?}");
+    let job_args = args(
+        &job,
+        &train,
+        2,
+        &["schedule.joint_epochs=20", "distributed.timeout_s=10", "checkpoint.every_steps=2", &transport],
+    );
     let rank0 = spawn_rank(&job_args, 0, 2, port);
     let mut rank1 = spawn_rank(&job_args, 1, 2, port);
     // Let them train a little (rank 0 writes checkpoints), then kill rank 1.
@@ -149,6 +180,6 @@ fn a_killed_peer_stops_the_other_rank_with_an_error_naming_it() {
     assert!(killed.elapsed() < Duration::from_secs(15), "rank 0 took {:?} to stop", killed.elapsed());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "rank 0 should fail");
-    assert!(stderr.contains("rank 1"), "the error names the dead rank:\n{stderr}");
+    assert!(stderr.contains("rank 1"), "{transport}: the error names the dead rank:\n{stderr}");
     let _ = rank1.wait();
 }

@@ -3,11 +3,18 @@
 //!
 //! A job finds itself through a rendezvous (`rendezvous`: torchrun-style variables, Slurm, or a
 //! Kubernetes indexed Job): rank 0 runs a small store that collects every rank's data address
-//! and hands out the table; then each rank connects to its right neighbour in a ring. Every
-//! connection proves it belongs to the job with a shared token; strangers are refused and
-//! logged. On the ring: a bandwidth-optimal all-reduce (reduce-scatter then all-gather, in
-//! chunks, sending and receiving at once), broadcast from rank 0, all-gather of a value, and a
-//! barrier.
+//! and host identity (host name and boot id) and hands out the table with a fresh session
+//! nonce. Every connection proves it belongs to the job with a shared token; strangers are
+//! refused and logged. Then the transport (`Transport`, `auto` by default):
+//! - `tcp`: every rank in one ring (`ring`): a bandwidth-optimal all-reduce (reduce-scatter then
+//!   all-gather, in chunks, sending and receiving at once), broadcast from rank 0, all-gather
+//!   of a value.
+//! - `shm`: every rank on one host, through one shared-memory segment (`shm`), with the ring's
+//!   order of additions, so a sum is the same bits as over TCP.
+//! - hierarchical (what `auto` picks for several hosts with several ranks each): the sum within
+//!   each host through shared memory, a ring over TCP among one leader per host (its lowest
+//!   rank), then the leaders' result to their host. Broadcast goes the same way; all-gathers
+//!   of values are sums of one-hot vectors, which are exact.
 //!
 //! The sockets live on a communication thread with its own tokio runtime; callers submit
 //! operations (in the same order on every rank) and may go on working until they need the
@@ -19,12 +26,15 @@
 
 pub mod rendezvous;
 mod ring;
+mod shm;
 
 pub use rendezvous::Rendezvous;
 
 use std::sync::mpsc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+pub use shm::host_identity;
 
 #[derive(Clone, Debug, thiserror::Error)]
 pub enum CollectiveError {
@@ -52,6 +62,45 @@ pub struct Options {
     pub chunk_bytes: usize,
     /// Interface the store and the data listener bind to.
     pub bind_host: String,
+    pub transport: Transport,
+    /// Bytes of a shared-memory piece per rank (each rank's segment holds three).
+    pub shm_piece_bytes: usize,
+    /// This host's identity (`host_identity()` by default): ranks with the same one share
+    /// memory.
+    pub host: String,
+}
+
+/// How ranks exchange data.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// Shared memory within a host, TCP between hosts (hierarchical when both are needed).
+    #[default]
+    Auto,
+    /// Every rank in one TCP ring, wherever it is.
+    Tcp,
+    /// Shared memory only: every rank must be on one host.
+    Shm,
+}
+
+impl std::str::FromStr for Transport {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Transport::Auto),
+            "tcp" => Ok(Transport::Tcp),
+            "shm" => Ok(Transport::Shm),
+            other => Err(format!("unknown transport `{other}`: expected auto, tcp or shm")),
+        }
+    }
+}
+
+/// What a job ended up using.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Links {
+    Tcp,
+    Shm,
+    Hierarchical,
 }
 
 impl Options {
@@ -62,6 +111,9 @@ impl Options {
             join_timeout: Duration::from_secs(300),
             chunk_bytes: 1 << 20,
             bind_host: "0.0.0.0".into(),
+            transport: Transport::Auto,
+            shm_piece_bytes: 256 << 10,
+            host: host_identity(),
         }
     }
 }
@@ -92,12 +144,13 @@ impl<T> Pending<T> {
 pub struct Collective {
     pub rank: usize,
     pub world_size: usize,
+    pub links: Links,
     requests: Option<mpsc::Sender<Request>>,
     thread: Option<JoinHandle<()>>,
 }
 
 impl Collective {
-    /// Joins the job described by `rv`; returns once every rank has joined and the ring is up.
+    /// Joins the job described by `rv`; returns once every rank has joined and its links are up.
     pub fn connect(rv: &Rendezvous, options: Options) -> Result<Self, CollectiveError> {
         let (requests, inbox) = mpsc::channel::<Request>();
         let (ready_tx, ready_rx) = mpsc::channel();
@@ -112,24 +165,32 @@ impl Collective {
                         return;
                     }
                 };
-                let ring = if rv_thread.world_size == 1 {
-                    None
+                let connected = if rv_thread.world_size == 1 {
+                    Ok(Connected::single())
                 } else {
-                    match runtime.block_on(ring::Ring::connect(&rv_thread, &options)) {
-                        Ok(ring) => Some(ring),
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e));
-                            return;
-                        }
-                    }
+                    connect(&runtime, &rv_thread, &options)
                 };
-                let _ = ready_tx.send(Ok(()));
-                serve(runtime, ring, inbox);
+                match connected {
+                    Ok(c) => {
+                        let _ = ready_tx.send(Ok(c.links));
+                        serve(runtime, c, inbox);
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                }
             })
             .map_err(|e| CollectiveError::Peer(format!("starting the communication thread: {e}")))?;
-        ready_rx.recv().unwrap_or_else(|_| Err(CollectiveError::Broken("the communication thread died".into())))?;
-        tracing::debug!(rank = rv.rank, world_size = rv.world_size, "ring up");
-        Ok(Collective { rank: rv.rank, world_size: rv.world_size, requests: Some(requests), thread: Some(thread) })
+        let links =
+            ready_rx.recv().unwrap_or_else(|_| Err(CollectiveError::Broken("the communication thread died".into())))?;
+        tracing::debug!(rank = rv.rank, world_size = rv.world_size, ?links, "collective up");
+        Ok(Collective {
+            rank: rv.rank,
+            world_size: rv.world_size,
+            links,
+            requests: Some(requests),
+            thread: Some(thread),
+        })
     }
 
     fn submit<T>(&self, make: impl FnOnce(mpsc::Sender<Result<T, CollectiveError>>) -> Request) -> Pending<T> {
@@ -189,59 +250,157 @@ impl Drop for Collective {
     }
 }
 
+/// This rank's links, as `connect` made them.
+struct Connected {
+    links: Links,
+    ring: Option<ring::Ring>,
+    local: Option<shm::LocalGroup>,
+    world_size: usize,
+    rank: usize,
+}
+
+impl Connected {
+    fn single() -> Self {
+        Connected { links: Links::Tcp, ring: None, local: None, world_size: 1, rank: 0 }
+    }
+}
+
+/// Rendezvous, then the links the transport asks for.
+fn connect(runtime: &tokio::runtime::Runtime, rv: &Rendezvous, opts: &Options) -> Result<Connected, CollectiveError> {
+    let deadline = Instant::now() + opts.join_timeout;
+    let (table, data) = runtime.block_on(ring::rendezvous(rv, opts, &opts.host, deadline))?;
+    let n = rv.world_size;
+    let local: Vec<usize> = (0..n).filter(|&r| table.hosts[r] == table.hosts[rv.rank]).collect();
+    let leaders: Vec<usize> = (0..n).filter(|&r| (0..r).all(|q| table.hosts[q] != table.hosts[r])).collect();
+    let links = match opts.transport {
+        Transport::Tcp => Links::Tcp,
+        Transport::Shm if leaders.len() == 1 => Links::Shm,
+        Transport::Shm => {
+            return Err(CollectiveError::Rendezvous(format!(
+                "distributed.transport = \"shm\" needs every rank on one host; the ranks are on {} hosts",
+                leaders.len()
+            )));
+        }
+        Transport::Auto if leaders.len() == 1 => Links::Shm,
+        Transport::Auto if leaders.len() == n => Links::Tcp,
+        Transport::Auto => Links::Hierarchical,
+    };
+    tracing::info!(rank = rv.rank, ?links, hosts = leaders.len(), local_ranks = local.len(), "links between ranks");
+    let ring_members = match links {
+        Links::Tcp => Some((0..n).collect::<Vec<_>>()),
+        Links::Hierarchical if leaders.contains(&rv.rank) => Some(leaders),
+        _ => None,
+    };
+    let ring = match ring_members {
+        Some(members) => Some(runtime.block_on(ring::Ring::connect(rv.rank, members, &table, data, opts, deadline))?),
+        None => {
+            drop(data);
+            None
+        }
+    };
+    let local = match links {
+        Links::Shm | Links::Hierarchical if local.len() > 1 => {
+            let me = local.iter().position(|&r| r == rv.rank).expect("a member of its own host");
+            let key = shm::SegmentKey { token: &opts.token, nonce: table.nonce, host: &table.hosts[rv.rank] };
+            Some(shm::LocalGroup::join(local, me, &key, opts.shm_piece_bytes, opts.timeout, deadline)?)
+        }
+        _ => None,
+    };
+    Ok(Connected { links, ring, local, world_size: n, rank: rv.rank })
+}
+
 /// The communication thread: runs requests in order; after the first error it closes the
-/// ring (so the neighbours notice at once) and answers every later request with that error.
-fn serve(runtime: tokio::runtime::Runtime, ring: Option<ring::Ring>, inbox: mpsc::Receiver<Request>) {
-    let mut state = Served { ring, broken: None, bytes_sent: 0 };
+/// links (so the neighbours notice at once) and answers every later request with that error.
+fn serve(runtime: tokio::runtime::Runtime, links: Connected, inbox: mpsc::Receiver<Request>) {
+    let mut state = Served { links: Some(links), broken: None, bytes_sent: 0 };
     for request in inbox {
         match request {
             Request::AllReduce(mut data, reply) => {
-                let result =
-                    state.run(&runtime, |r| Box::pin(async move { r.all_reduce_sum(&mut data).await.map(|()| data) }));
-                let _ = reply.send(result);
+                let _ = reply.send(state.run(|c| all_reduce(&runtime, c, &mut data)).map(|()| data));
             }
             Request::Broadcast(mut data, reply) => {
-                let result =
-                    state.run(&runtime, |r| Box::pin(async move { r.broadcast(&mut data).await.map(|()| data) }));
-                let _ = reply.send(result);
+                let _ = reply.send(state.run(|c| broadcast(&runtime, c, &mut data)).map(|()| data));
             }
             Request::AllGather(value, reply) => {
-                let result = state.run(&runtime, move |r| Box::pin(r.all_gather_u64(value)));
-                let _ = reply.send(result);
+                let _ = reply.send(state.run(|c| all_gather_u64(&runtime, c, value)));
             }
             Request::BytesSent(reply) => {
-                let _ = reply.send(state.ring.as_ref().map_or(state.bytes_sent, |r| r.bytes_sent));
+                let _ = reply.send(state.links.as_ref().map_or(state.bytes_sent, bytes_sent));
             }
         }
     }
 }
 
-type RingFuture<'a, T> = std::pin::Pin<Box<dyn std::future::Future<Output = Result<T, CollectiveError>> + 'a>>;
+fn bytes_sent(c: &Connected) -> u64 {
+    c.ring.as_ref().map_or(0, |r| r.bytes_sent) + c.local.as_ref().map_or(0, |l| l.bytes_written)
+}
+
+fn all_reduce(rt: &tokio::runtime::Runtime, c: &mut Connected, data: &mut [f32]) -> Result<(), CollectiveError> {
+    if let Some(local) = c.local.as_mut() {
+        local.all_reduce_sum(data)?;
+    }
+    if let Some(ring) = c.ring.as_mut() {
+        rt.block_on(ring.all_reduce_sum(data))?;
+    }
+    if c.links == Links::Hierarchical
+        && let Some(local) = c.local.as_mut()
+    {
+        local.broadcast_from_first(data)?;
+    }
+    Ok(())
+}
+
+fn broadcast(rt: &tokio::runtime::Runtime, c: &mut Connected, data: &mut [f32]) -> Result<(), CollectiveError> {
+    // Rank 0 leads its host and comes first in the leaders' ring.
+    if let Some(ring) = c.ring.as_mut() {
+        rt.block_on(ring.broadcast(data))?;
+    }
+    if let Some(local) = c.local.as_mut() {
+        local.broadcast_from_first(data)?;
+    }
+    Ok(())
+}
+
+/// Every rank's value: over the TCP ring directly; otherwise as a sum in which each rank fills
+/// only its own slot, 16 bits to an f32, which adds exactly.
+fn all_gather_u64(rt: &tokio::runtime::Runtime, c: &mut Connected, value: u64) -> Result<Vec<u64>, CollectiveError> {
+    if c.links == Links::Tcp
+        && let Some(ring) = c.ring.as_mut()
+    {
+        return rt.block_on(ring.all_gather_u64(value));
+    }
+    let (n, rank) = (c.world_size, c.rank);
+    let mut slots = vec![0f32; 4 * n];
+    for (k, slot) in slots[4 * rank..4 * rank + 4].iter_mut().enumerate() {
+        *slot = ((value >> (16 * k)) & 0xffff) as f32;
+    }
+    all_reduce(rt, c, &mut slots)?;
+    Ok(slots.chunks_exact(4).map(|s| s.iter().enumerate().map(|(k, &v)| (v as u64) << (16 * k)).sum()).collect())
+}
 
 struct Served {
-    ring: Option<ring::Ring>,
+    links: Option<Connected>,
     broken: Option<CollectiveError>,
     bytes_sent: u64,
 }
 
 impl Served {
-    /// Runs `op` on the ring.
-    fn run<T>(
-        &mut self,
-        runtime: &tokio::runtime::Runtime,
-        op: impl for<'a> FnOnce(&'a mut ring::Ring) -> RingFuture<'a, T>,
-    ) -> Result<T, CollectiveError> {
+    /// Runs `op` on the links.
+    fn run<T>(&mut self, op: impl FnOnce(&mut Connected) -> Result<T, CollectiveError>) -> Result<T, CollectiveError> {
         if let Some(e) = &self.broken {
             return Err(e.clone());
         }
-        let Some(ring) = self.ring.as_mut() else {
-            return Err(CollectiveError::Broken("no ring".into()));
+        let Some(links) = self.links.as_mut() else {
+            return Err(CollectiveError::Broken("no links".into()));
         };
-        let result = runtime.block_on(op(ring));
+        let result = op(links);
         if let Err(e) = &result {
             tracing::error!("collective: {e}");
-            self.bytes_sent = ring.bytes_sent;
-            self.ring = None;
+            if let Some(local) = &links.local {
+                local.mark_broken(&e.to_string());
+            }
+            self.bytes_sent = bytes_sent(links);
+            self.links = None;
             self.broken = Some(CollectiveError::Broken(e.to_string()));
         }
         result

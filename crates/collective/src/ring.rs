@@ -10,7 +10,7 @@ use tokio::net::{TcpListener, TcpStream};
 
 use crate::{CollectiveError, Options, Rendezvous};
 
-const STORE_MAGIC: &[u8; 8] = b"SMSTORE1";
+const STORE_MAGIC: &[u8; 8] = b"SMSTORE2";
 const RING_MAGIC: &[u8; 8] = b"SMRING01";
 /// Status bytes the store answers a hello with.
 const ACCEPTED: u8 = 1;
@@ -25,9 +25,20 @@ pub enum Op {
     AllGather = 3,
 }
 
+/// What the store tells every rank: the session's nonce and, per rank, its data address and
+/// its host's identity.
+pub struct Table {
+    pub nonce: u64,
+    pub addrs: Vec<SocketAddr>,
+    pub hosts: Vec<String>,
+}
+
+/// A ring over some of the job's ranks (all of them, or one per host): `rank` and
+/// `world_size` are positions in it, `ranks` maps them to the job's ranks for messages.
 pub struct Ring {
     pub rank: usize,
     pub world_size: usize,
+    ranks: Vec<usize>,
     left: OwnedReadHalf,
     right: OwnedWriteHalf,
     left_addr: SocketAddr,
@@ -52,6 +63,10 @@ async fn within<T>(
 }
 
 async fn write_hello(stream: &mut TcpStream, magic: &[u8; 8], token: &str, fields: &[u64]) -> std::io::Result<()> {
+    stream.write_all(&hello_bytes(magic, token, fields)).await
+}
+
+fn hello_bytes(magic: &[u8; 8], token: &str, fields: &[u64]) -> Vec<u8> {
     let mut msg = Vec::with_capacity(64);
     msg.extend_from_slice(magic);
     msg.extend_from_slice(&(token.len() as u32).to_le_bytes());
@@ -59,7 +74,18 @@ async fn write_hello(stream: &mut TcpStream, magic: &[u8; 8], token: &str, field
     for f in fields {
         msg.extend_from_slice(&f.to_le_bytes());
     }
-    stream.write_all(&msg).await
+    msg
+}
+
+/// A length-prefixed string on a stream, at most 4 KB.
+async fn read_text(stream: &mut TcpStream) -> std::io::Result<String> {
+    let len = stream.read_u32_le().await? as usize;
+    if len > 4096 {
+        return Err(std::io::Error::other(format!("a {len}-byte string")));
+    }
+    let mut bytes = vec![0u8; len];
+    stream.read_exact(&mut bytes).await?;
+    String::from_utf8(bytes).map_err(|_| std::io::Error::other("not UTF-8"))
 }
 
 /// Reads a hello; `None` when the magic or the token is wrong (a stranger).
@@ -94,7 +120,7 @@ pub async fn serve_store(
     token: String,
     deadline: Instant,
 ) -> Result<(), CollectiveError> {
-    let mut ranks: Vec<Option<(TcpStream, SocketAddr)>> = (0..world_size).map(|_| None).collect();
+    let mut ranks: Vec<Option<(TcpStream, SocketAddr, String)>> = (0..world_size).map(|_| None).collect();
     while ranks.iter().any(Option::is_none) {
         let left = deadline.saturating_duration_since(Instant::now());
         let missing: Vec<usize> = ranks.iter().enumerate().filter(|(_, r)| r.is_none()).map(|(i, _)| i).collect();
@@ -109,12 +135,22 @@ pub async fn serve_store(
         match hello {
             Ok(Some(v)) => {
                 let (rank, size, port) = (v[0] as usize, v[1] as usize, v[2] as u16);
+                let host =
+                    match within(Duration::from_secs(10), || format!("store: host of {peer}"), read_text(&mut stream))
+                        .await
+                    {
+                        Ok(host) => host,
+                        Err(e) => {
+                            tracing::warn!(%peer, "store: dropped a connection: {e}");
+                            continue;
+                        }
+                    };
                 if size != world_size || rank >= world_size || ranks[rank].is_some() {
                     tracing::warn!(%peer, rank, size, "store: refused a rank that does not fit this job (world size {world_size})");
                     let _ = stream.write_u8(REFUSED).await;
                     continue;
                 }
-                ranks[rank] = Some((stream, SocketAddr::new(peer.ip(), port)));
+                ranks[rank] = Some((stream, SocketAddr::new(peer.ip(), port), host));
             }
             Ok(None) => {
                 tracing::warn!(%peer, "store: refused a connection without the job's token");
@@ -123,9 +159,20 @@ pub async fn serve_store(
             Err(e) => tracing::warn!(%peer, "store: dropped a connection: {e}"),
         }
     }
-    let table: Vec<String> = ranks.iter().map(|r| r.as_ref().expect("all joined").1.to_string()).collect();
-    let encoded = table.join("\n");
-    for (stream, addr) in ranks.iter_mut().map(|r| r.as_mut().expect("all joined")) {
+    // A fresh nonce per session names its shared-memory segments apart from any earlier one's.
+    let nonce = {
+        use std::hash::{BuildHasher, Hasher};
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos());
+        h.finish()
+    };
+    let mut lines = vec![format!("{nonce:016x}")];
+    lines.extend(ranks.iter().map(|r| {
+        let (_, addr, host) = r.as_ref().expect("all joined");
+        format!("{addr}\t{host}")
+    }));
+    let encoded = lines.join("\n");
+    for (stream, addr, _) in ranks.iter_mut().map(|r| r.as_mut().expect("all joined")) {
         let mut msg = vec![ACCEPTED];
         msg.extend_from_slice(&(encoded.len() as u32).to_le_bytes());
         msg.extend_from_slice(encoded.as_bytes());
@@ -136,12 +183,13 @@ pub async fn serve_store(
     Ok(())
 }
 
-async fn join_store(
+pub async fn join_store(
     rv: &Rendezvous,
     opts: &Options,
     data_port: u16,
+    host: &str,
     deadline: Instant,
-) -> Result<Vec<SocketAddr>, CollectiveError> {
+) -> Result<Table, CollectiveError> {
     let store = format!("{}:{}", rv.master_addr, rv.master_port);
     // Rank 0 may not be listening yet: retry until the deadline.
     let mut stream = loop {
@@ -156,12 +204,10 @@ async fn join_store(
     };
     stream.set_nodelay(true).map_err(|e| CollectiveError::Peer(format!("store {store}: {e}")))?;
     let fields = [rv.rank as u64, rv.world_size as u64, u64::from(data_port)];
-    within(
-        opts.timeout,
-        || format!("joining the store at {store}"),
-        write_hello(&mut stream, STORE_MAGIC, &opts.token, &fields),
-    )
-    .await?;
+    let mut hello = hello_bytes(STORE_MAGIC, &opts.token, &fields);
+    hello.extend_from_slice(&(host.len() as u32).to_le_bytes());
+    hello.extend_from_slice(host.as_bytes());
+    within(opts.timeout, || format!("joining the store at {store}"), stream.write_all(&hello)).await?;
     let left = deadline.saturating_duration_since(Instant::now()).max(opts.timeout);
     let status = within(left, || format!("waiting at the store {store} for every rank"), stream.read_u8()).await?;
     if status != ACCEPTED {
@@ -174,35 +220,64 @@ async fn join_store(
     let mut table = vec![0u8; len];
     within(opts.timeout, || format!("store {store}"), stream.read_exact(&mut table)).await?;
     let table = String::from_utf8(table).map_err(|_| CollectiveError::Peer("store sent a bad table".into()))?;
-    table
-        .lines()
-        .map(|l| l.parse().map_err(|_| CollectiveError::Peer(format!("store sent a bad address {l:?}"))))
-        .collect()
+    let bad = |l: &str| CollectiveError::Peer(format!("store sent a bad table line {l:?}"));
+    let mut lines = table.lines();
+    let first = lines.next().unwrap_or("");
+    let nonce = u64::from_str_radix(first, 16).map_err(|_| bad(first))?;
+    let (mut addrs, mut hosts) = (Vec::new(), Vec::new());
+    for l in lines {
+        let (addr, host) = l.split_once('\t').ok_or_else(|| bad(l))?;
+        addrs.push(addr.parse().map_err(|_| bad(l))?);
+        hosts.push(host.to_owned());
+    }
+    if addrs.len() != rv.world_size {
+        return Err(bad(&table));
+    }
+    Ok(Table { nonce, addrs, hosts })
+}
+
+/// Binds this rank's data listener and, on rank 0, starts the store; then registers with the
+/// store and returns the table with the listener.
+pub async fn rendezvous(
+    rv: &Rendezvous,
+    opts: &Options,
+    host: &str,
+    deadline: Instant,
+) -> Result<(Table, TcpListener), CollectiveError> {
+    let io = |what: &str, e: std::io::Error| CollectiveError::Peer(format!("{what}: {e}"));
+    let data = TcpListener::bind((opts.bind_host.as_str(), 0)).await.map_err(|e| io("data listener", e))?;
+    let data_port = data.local_addr().map_err(|e| io("data listener", e))?.port();
+    let store = if rv.rank == 0 {
+        let listener = TcpListener::bind((opts.bind_host.as_str(), rv.master_port))
+            .await
+            .map_err(|e| io(&format!("store on port {}", rv.master_port), e))?;
+        Some(tokio::spawn(serve_store(listener, rv.world_size, opts.token.clone(), deadline)))
+    } else {
+        None
+    };
+    let table = join_store(rv, opts, data_port, host, deadline).await?;
+    if let Some(store) = store {
+        store.await.map_err(|e| CollectiveError::Peer(format!("store task: {e}")))??;
+    }
+    Ok((table, data))
 }
 
 impl Ring {
-    /// Joins the job: registers with rank 0's store (which this call also runs on rank 0),
-    /// then connects to the right neighbour and accepts the left one, both authenticated.
-    pub async fn connect(rv: &Rendezvous, opts: &Options) -> Result<Ring, CollectiveError> {
-        let deadline = Instant::now() + opts.join_timeout;
+    /// Connects the ring of `members` (job ranks, in ring order; this rank among them) to
+    /// its right neighbour and accepts the left one on `data`, both authenticated.
+    pub async fn connect(
+        rank: usize,
+        members: Vec<usize>,
+        table: &Table,
+        data: TcpListener,
+        opts: &Options,
+        deadline: Instant,
+    ) -> Result<Ring, CollectiveError> {
         let io = |what: &str, e: std::io::Error| CollectiveError::Peer(format!("{what}: {e}"));
-        let data = TcpListener::bind((opts.bind_host.as_str(), 0)).await.map_err(|e| io("data listener", e))?;
-        let data_port = data.local_addr().map_err(|e| io("data listener", e))?.port();
-        let store = if rv.rank == 0 {
-            let listener = TcpListener::bind((opts.bind_host.as_str(), rv.master_port))
-                .await
-                .map_err(|e| io(&format!("store on port {}", rv.master_port), e))?;
-            Some(tokio::spawn(serve_store(listener, rv.world_size, opts.token.clone(), deadline)))
-        } else {
-            None
-        };
-        let table = join_store(rv, opts, data_port, deadline).await?;
-        if let Some(store) = store {
-            store.await.map_err(|e| CollectiveError::Peer(format!("store task: {e}")))??;
-        }
-        let n = rv.world_size;
-        let (right_rank, left_rank) = ((rv.rank + 1) % n, (rv.rank + n - 1) % n);
-        let right_addr = table[right_rank];
+        let n = members.len();
+        let me = members.iter().position(|&r| r == rank).expect("a member of its own ring");
+        let (right_rank, left_rank) = (members[(me + 1) % n], members[(me + n - 1) % n]);
+        let right_addr = table.addrs[right_rank];
         let connect_right = async {
             let mut stream = loop {
                 match TcpStream::connect(right_addr).await {
@@ -220,7 +295,7 @@ impl Ring {
             };
             stream.set_nodelay(true).map_err(|e| io("ring", e))?;
             let what = || format!("greeting rank {right_rank} at {right_addr}");
-            within(opts.timeout, what, write_hello(&mut stream, RING_MAGIC, &opts.token, &[rv.rank as u64])).await?;
+            within(opts.timeout, what, write_hello(&mut stream, RING_MAGIC, &opts.token, &[rank as u64])).await?;
             Ok(stream)
         };
         let accept_left = async {
@@ -247,8 +322,9 @@ impl Ring {
         let (left, _) = left.into_split();
         let (_, right) = right.into_split();
         Ok(Ring {
-            rank: rv.rank,
+            rank: me,
             world_size: n,
+            ranks: members,
             left,
             right,
             left_addr,
@@ -261,12 +337,13 @@ impl Ring {
         })
     }
 
+    /// The job rank of the left neighbour (for messages).
     fn left_rank(&self) -> usize {
-        (self.rank + self.world_size - 1) % self.world_size
+        self.ranks[(self.rank + self.world_size - 1) % self.world_size]
     }
 
     fn right_rank(&self) -> usize {
-        (self.rank + 1) % self.world_size
+        self.ranks[(self.rank + 1) % self.world_size]
     }
 
     /// Exchanges the header of the next collective with both neighbours: the same operation
@@ -293,7 +370,7 @@ impl Ring {
                 got[0],
                 u64::from_le_bytes(got[1..9].try_into().expect("8 bytes")),
                 u64::from_le_bytes(got[9..17].try_into().expect("8 bytes")),
-                self.rank,
+                self.ranks[self.rank],
                 self.sequence
             )));
         }
@@ -433,7 +510,9 @@ impl Ring {
 
 /// Two disjoint ranges of `data`, the first shared and the second mutable.
 fn disjoint(data: &mut [f32], a: (usize, usize), b: (usize, usize)) -> (&[f32], &mut [f32]) {
-    if a.0 < b.0 {
+    // Segments are empty where there are fewer elements than ranks; an empty one may start
+    // where the other does.
+    if a.1 <= b.0 {
         let (head, tail) = data.split_at_mut(b.0);
         (&head[a.0..a.1], &mut tail[..b.1 - b.0])
     } else {

@@ -32,6 +32,7 @@ pub struct TrainerMetrics {
     pub validation_min_fde: Gauge,
     pub resident_memory: IntGauge,
     pub allreduce_seconds: Histogram,
+    pub allreduce_wait_ratio: Gauge,
     pub allreduce_bytes: IntCounter,
     pub build_info: IntGauge,
 }
@@ -118,6 +119,11 @@ impl TrainerMetrics {
                 registry,
                 "allreduce_seconds",
                 "Time a step spent in collectives with the other ranks (gradient all-reduce included)",
+            )?,
+            allreduce_wait_ratio: gauge(
+                registry,
+                "allreduce_wait_ratio",
+                "Share of step time spent blocked on collectives (what copying gradients out did not hide), over the recent steps",
             )?,
             allreduce_bytes: counter(
                 registry,

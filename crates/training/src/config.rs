@@ -146,6 +146,8 @@ pub struct DistributedConfig {
     pub hash_every_steps: u64,
     /// Interface the store and the ring listen on.
     pub bind_host: String,
+    /// `auto` (shared memory within a host, TCP between hosts), `tcp` or `shm`.
+    pub transport: scenemotion_collective::Transport,
 }
 
 impl Default for DistributedConfig {
@@ -157,6 +159,7 @@ impl Default for DistributedConfig {
             chunk_kb: 1024,
             hash_every_steps: 100,
             bind_host: "0.0.0.0".into(),
+            transport: scenemotion_collective::Transport::Auto,
         }
     }
 }

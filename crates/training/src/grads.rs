@@ -86,13 +86,14 @@ impl FlatGradients {
     }
 
     /// Copies the gradients out and sums them over all ranks of `collective`, bucket by
-    /// bucket: each full bucket is reduced while the next one is copied.
+    /// bucket: each full bucket is reduced while the next one is copied. Also returns the time
+    /// spent blocked on the sums after the copying was done.
     pub fn collect_summed<M: Module>(
         module: &M,
         grads: &GradientsParams,
         collective: &Collective,
         bucket_elements: usize,
-    ) -> Result<Self, CollectiveError> {
+    ) -> Result<(Self, std::time::Duration), CollectiveError> {
         let bucket_elements = bucket_elements.max(1);
         let reduce = Reduce { collective, bucket_elements, pending: Vec::new() };
         let mut visitor = Collect::new(grads, bucket_elements.min(module.num_params()), Some(reduce));
@@ -103,10 +104,11 @@ impl FlatGradients {
             pending.push(collective.all_reduce_sum(bucket));
         }
         let mut values = Vec::with_capacity(module.num_params());
+        let waiting = std::time::Instant::now();
         for p in pending {
             values.extend_from_slice(&p.wait()?);
         }
-        Ok(FlatGradients { values, slots, device })
+        Ok((FlatGradients { values, slots, device }, waiting.elapsed()))
     }
 
     /// The global L2 norm, in f64 so that millions of squares do not lose precision; not finite

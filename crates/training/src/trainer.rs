@@ -38,6 +38,10 @@ pub struct StepReport {
     pub data_wait: Duration,
     /// Time in collectives (loss counts, the loss, the gradient all-reduce).
     pub communication: Duration,
+    /// Of that, the time blocked on them: gradient buckets are summed while later ones are
+    /// copied out, so only what the copying did not hide. (burn's backward pass returns the
+    /// gradients all at once, so no bucket can start before it ends.)
+    pub collective_wait: Duration,
     pub bytes_sent: u64,
     pub duration: Duration,
 }
@@ -62,6 +66,8 @@ pub struct Trainer {
     checkpoints: PathBuf,
     /// Recent data-wait share and throughput, smoothed.
     wait_share: f64,
+    /// Share of step time blocked on collectives, over the recent steps.
+    pub collective_wait_share: f64,
     scenes_per_second: f64,
     /// The last validation, if any.
     pub last_validation: Option<ValidationReport>,
@@ -141,6 +147,7 @@ impl Trainer {
             metrics,
             checkpoints,
             wait_share: 0.0,
+            collective_wait_share: 0.0,
             scenes_per_second: 0.0,
             last_validation: None,
             dp: None,
@@ -205,6 +212,7 @@ impl Trainer {
         self.device.seed(step_seed(self.state.seed ^ ((self.rank() as u64) << 48), self.state.step));
         let x = Inputs::from_batch(batch, &self.device)?;
         let mut communication = Duration::ZERO;
+        let mut collective_wait = Duration::ZERO;
         let bytes_before = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent());
         // With peers, the loss is normalised by the counts of every rank's batch, so that the
         // summed gradients are those of the union of the batches.
@@ -214,6 +222,7 @@ impl Trainer {
                 let t = Instant::now();
                 let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
                 communication += t.elapsed();
+                collective_wait += t.elapsed();
                 Some(LossCounts { steps: global[0], agents: global[1] })
             }
             None => None,
@@ -232,6 +241,7 @@ impl Trainer {
             let t = Instant::now();
             let job = dp.collective.all_reduce_sum(local).wait()?;
             communication += t.elapsed();
+            collective_wait += t.elapsed();
             (total, nll, ce) = if job[3] > 0.0 {
                 (f64::NAN, f64::NAN, f64::NAN)
             } else {
@@ -244,8 +254,10 @@ impl Trainer {
             let mut flat = match &self.dp {
                 Some(dp) => {
                     let t = Instant::now();
-                    let flat = FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?;
+                    let (flat, waited) =
+                        FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?;
                     communication += t.elapsed();
+                    collective_wait += waited;
                     flat
                 }
                 None => FlatGradients::collect(&self.model, &grads),
@@ -282,6 +294,7 @@ impl Trainer {
             scenes: batch.scenes,
             data_wait: Duration::ZERO,
             communication,
+            collective_wait,
             bytes_sent,
             duration: started.elapsed(),
         })
@@ -396,6 +409,7 @@ impl Trainer {
         let seconds = r.duration.as_secs_f64().max(1e-9);
         let alpha = if self.state.step <= 1 { 1.0 } else { 0.1 };
         self.wait_share += alpha * (r.data_wait.as_secs_f64() / seconds - self.wait_share);
+        self.collective_wait_share += alpha * (r.collective_wait.as_secs_f64() / seconds - self.collective_wait_share);
         self.scenes_per_second += alpha * (r.scenes as f64 / seconds - self.scenes_per_second);
         let Some(m) = &self.metrics else { return };
         m.steps.inc();
@@ -404,6 +418,7 @@ impl Trainer {
         m.data_wait_ratio.set(self.wait_share);
         if self.dp.is_some() {
             m.allreduce_seconds.observe(r.communication.as_secs_f64());
+            m.allreduce_wait_ratio.set(self.collective_wait_share);
             m.allreduce_bytes.inc_by(r.bytes_sent);
         }
         m.scenes_per_second.set(self.scenes_per_second);

@@ -131,6 +131,8 @@ fn join_job(trainer: Trainer, rv: &Rendezvous, config: &TrainConfig) -> anyhow::
         join_timeout: Duration::from_secs(d.join_timeout_s),
         chunk_bytes: d.chunk_kb * 1024,
         bind_host: d.bind_host.clone(),
+        transport: d.transport,
+        ..Options::new("")
     };
     tracing::info!(rank = rv.rank, world_size = rv.world_size, store = %format!("{}:{}", rv.master_addr, rv.master_port), origin = rv.origin, "joining the job");
     let collective = Collective::connect(rv, options)?;
@@ -243,7 +245,8 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         bar.set_position(r.step);
         bar.set_message(format!("training, loss {:.3}", r.loss));
         if r.step.is_multiple_of(50) {
-            tracing::info!(step = r.step, batch = %r.position, loss = r.loss, lr = r.learning_rate, grad_norm = r.gradient_norm, "step");
+            let waiting = r.collective_wait.as_secs_f64() / r.duration.as_secs_f64().max(1e-9);
+            tracing::info!(step = r.step, batch = %r.position, loss = r.loss, lr = r.learning_rate, grad_norm = r.gradient_norm, collective_wait_share = waiting, "step");
         }
     })?;
     bar.finish_and_clear();
