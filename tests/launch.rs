@@ -241,3 +241,96 @@ fn which(program: &str) -> Result<std::path::PathBuf, ()> {
         .and_then(|paths| std::env::split_paths(&paths).map(|d| d.join(program)).find(|p| p.is_file()))
         .ok_or(())
 }
+
+/// The weights of a run folder's newest checkpoint, as exported safetensors bytes' tensors.
+fn final_weights(out: &Path, scratch: &Path) -> (String, std::collections::BTreeMap<String, Vec<f32>>) {
+    let mut steps: Vec<_> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("step-"))
+        .collect();
+    steps.sort();
+    let newest = steps.pop().expect("a checkpoint");
+    let file = scratch.join("weights.safetensors");
+    scenemotion_e2e::run_ok(&[
+        "model",
+        "export",
+        "--checkpoint",
+        newest.to_str().unwrap(),
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    (newest.file_name().unwrap().to_string_lossy().into_owned(), scenemotion_e2e::read_safetensors(&file))
+}
+
+#[test]
+fn workers_and_trainers_killed_at_random_moments_lose_and_repeat_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let extra = ["schedule.joint_epochs=12", "schedule.marginal_epochs=4", "--max-restarts", "8"];
+
+    let calm = dir.path().join("calm");
+    let (ok, log) = launch(&calm, &train, 2, 1, &extra).finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    let (calm_step, calm_weights) = final_weights(&calm, dir.path());
+
+    // The same job, with a worker or a trainer SIGKILLed every 0.2 to 1.0 s, four times.
+    let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    eprintln!("kill schedule seed {seed}");
+    let mut rng = seed | 1;
+    let mut next = move |n: u64| {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng % n
+    };
+    let stormy = dir.path().join("stormy");
+    let mut job = launch(&stormy, &train, 2, 1, &extra);
+    let mut pids: std::collections::BTreeMap<String, i32> = std::collections::BTreeMap::new();
+    let mut kills = Vec::new();
+    while kills.len() < 4 {
+        let wait = Duration::from_millis(200 + next(800));
+        let until = Instant::now() + wait;
+        while Instant::now() < until {
+            while let Ok(line) = job.lines.try_recv() {
+                if let Some(rest) = line.split("started ").nth(1)
+                    && let Some((role, pid)) = rest.split_once(" pid=")
+                {
+                    let pid = pid.split_whitespace().next().unwrap().parse().unwrap();
+                    pids.insert(role.to_owned(), pid);
+                }
+                job.log.push(line);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if job.child.try_wait().unwrap().is_some() {
+            break;
+        }
+        let living: Vec<(&String, &i32)> = pids.iter().filter(|(_, pid)| alive(**pid)).collect();
+        if living.is_empty() {
+            continue;
+        }
+        let (role, pid) = living[next(living.len() as u64) as usize];
+        kill(*pid, "-KILL");
+        kills.push(role.clone());
+    }
+    let (ok, log) = job.finish(Duration::from_secs(600));
+    assert!(ok, "killed {kills:?}:\n{log}");
+    assert!(kills.len() >= 2, "the job ended before it could be disturbed: killed {kills:?}");
+    if kills.iter().any(|k| k.starts_with("trainer")) {
+        assert!(log.contains("restarting the job from its last checkpoint"), "{log}");
+    }
+    if kills.iter().any(|k| k.starts_with("worker")) {
+        assert!(log.contains("died"), "{log}");
+    }
+
+    // Checkpoints, resumes and re-sent batches changed nothing: the same weights, bit for bit.
+    let (stormy_step, stormy_weights) = final_weights(&stormy, dir.path());
+    assert_eq!(calm_step, stormy_step, "killed {kills:?}");
+    for (name, x) in &calm_weights {
+        let same = x.iter().zip(&stormy_weights[name]).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "{name} differs after the kills {kills:?}");
+    }
+    eprintln!("killed {kills:?}; final weights identical to the undisturbed run's at {calm_step}");
+}
