@@ -7,13 +7,14 @@ use burn::prelude::Device;
 use scenemotion_formats::submission::{
     JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Trajectory,
 };
-use scenemotion_metrics::{PREDICTION_STEPS, ScenarioTruth, track_step};
+use scenemotion_metrics::PREDICTION_STEPS;
 use scenemotion_model::predict::ScenePrediction;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
 use scenemotion_training::{Checkpoint, TrainConfig};
 
 use crate::EvalError;
+use crate::source::Truth;
 
 /// A model with the configuration it was trained with, on a device.
 pub struct Model {
@@ -45,51 +46,62 @@ pub enum Forecaster {
     ConstantVelocity,
 }
 
-/// A track's modes for the challenge: (scene-wide mode, score, 16 points).
-pub type TrackModes = Vec<(usize, f32, Trajectory)>;
+/// A track's modes at its challenge's points (WOMD: 16 at 2 Hz; AV2: 60 at 10 Hz):
+/// (scene-wide mode, score, positions).
+pub type TrackModes = Vec<(usize, f32, Vec<[f64; 2]>)>;
 
-fn trajectory(points: impl Iterator<Item = [f64; 2]>) -> Trajectory {
-    let (center_x, center_y) = points.map(|p| (p[0] as f32, p[1] as f32)).unzip();
-    Trajectory { center_x, center_y }
+/// The challenge's points of a dataset: which of the model's steps, and the time of each.
+fn challenge_steps(truth: &Truth) -> Vec<usize> {
+    match truth {
+        // Every fifth of the 80 steps: 0.5 s, 1 s, ... 8 s.
+        Truth::Womd(_) => (0..PREDICTION_STEPS).map(|p| p * 5 + 4).collect(),
+        Truth::Av2(_) => (0..scenemotion_metrics::av2::FUTURE_STEPS).collect(),
+    }
 }
 
 /// The constant-velocity baseline's prediction of every track to predict.
-pub fn constant_velocity(truth: &ScenarioTruth) -> Vec<(i64, TrackModes)> {
+pub fn constant_velocity(truth: &Truth) -> Vec<(i64, TrackModes)> {
+    let steps = challenge_steps(truth);
     truth
-        .tracks_to_predict
-        .iter()
-        .map(|&t| {
-            let track = &truth.tracks[t];
-            let now = &track.current;
-            let points = (0..PREDICTION_STEPS).map(|p| {
-                let dt = (track_step(p) - scenemotion_metrics::CURRENT_STEP) as f64 * 0.1;
-                [now.center_x + f64::from(now.velocity_x) * dt, now.center_y + f64::from(now.velocity_y) * dt]
-            });
-            (track.id, vec![(0, 1.0, trajectory(points))])
+        .to_predict()
+        .into_iter()
+        .map(|(id, now)| {
+            let points = steps
+                .iter()
+                .map(|&k| {
+                    let dt = (k + 1) as f64 * 0.1;
+                    [now.center_x + f64::from(now.velocity_x) * dt, now.center_y + f64::from(now.velocity_y) * dt]
+                })
+                .collect();
+            (id, vec![(0, 1.0, points)])
         })
         .collect()
 }
 
-/// The model's modes of every track to predict, every fifth of its 80 steps.
-pub fn tracks_to_predict(scene: &ScenePrediction, truth: &ScenarioTruth) -> Result<Vec<(i64, TrackModes)>, EvalError> {
+/// The model's modes of every track to predict, at the challenge's points.
+pub fn tracks_to_predict(scene: &ScenePrediction, truth: &Truth) -> Result<Vec<(i64, TrackModes)>, EvalError> {
+    let steps = challenge_steps(truth);
     truth
-        .tracks_to_predict
-        .iter()
-        .map(|&t| {
-            let id = truth.tracks[t].id;
-            let agent = scene
-                .agents
-                .iter()
-                .find(|a| a.track_id == id && !a.modes.is_empty())
-                .ok_or_else(|| EvalError::Unpredicted { scenario_id: truth.scenario_id.clone(), track_id: id })?;
+        .to_predict()
+        .into_iter()
+        .map(|(id, _)| {
+            let agent =
+                scene.agents.iter().find(|a| a.track_id == id && !a.modes.is_empty()).ok_or_else(|| {
+                    EvalError::Unpredicted { scenario_id: truth.scenario_id().to_owned(), track_id: id }
+                })?;
             let modes = agent
                 .modes
                 .iter()
-                .map(|m| (m.scene_mode, m.score, trajectory((0..PREDICTION_STEPS).map(|p| m.positions[p * 5 + 4]))))
+                .map(|m| (m.scene_mode, m.score, steps.iter().map(|&k| m.positions[k]).collect()))
                 .collect();
             Ok((id, modes))
         })
         .collect()
+}
+
+fn trajectory(points: &[[f64; 2]]) -> Trajectory {
+    let (center_x, center_y) = points.iter().map(|p| (p[0] as f32, p[1] as f32)).unzip();
+    Trajectory { center_x, center_y }
 }
 
 /// A scenario's submission entry: per object its scored trajectories (motion), or (`joint`)
@@ -105,7 +117,7 @@ pub fn submission_entry(scenario_id: &str, tracks: Vec<(i64, TrackModes)>, joint
             let mut joint = JointTrajectory::default();
             for (id, m) in &tracks {
                 if let Some((_, score, t)) = m.iter().find(|(mk, _, _)| *mk == k) {
-                    joint.objects.push((*id, t.clone()));
+                    joint.objects.push((*id, trajectory(t)));
                     joint.confidence += score;
                 }
             }
@@ -119,7 +131,7 @@ pub fn submission_entry(scenario_id: &str, tracks: Vec<(i64, TrackModes)>, joint
                 object_id,
                 trajectories: modes
                     .into_iter()
-                    .map(|(_, confidence, trajectory)| ScoredTrajectory { trajectory, confidence })
+                    .map(|(_, confidence, points)| ScoredTrajectory { trajectory: trajectory(&points), confidence })
                     .collect(),
             })
             .collect();

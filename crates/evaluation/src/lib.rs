@@ -9,6 +9,7 @@
 //! never by the split; scenarios reach the consumer in the split's order, so results are the
 //! same whatever the thread count, and equal those of the in-memory `evaluate`.
 
+pub mod av2_submission;
 pub mod forecast;
 pub mod per_scenario;
 pub mod pipeline;
@@ -31,6 +32,8 @@ pub enum EvalError {
     Weights(#[from] scenemotion_model::weights::WeightsError),
     #[error(transparent)]
     Checkpoint(#[from] scenemotion_training::TrainError),
+    #[error(transparent)]
+    Av2(#[from] scenemotion_metrics::av2::Av2Error),
     #[error("scenario {scenario_id}: track {track_id} is to be predicted but has no view (not seen in the history)")]
     Unpredicted { scenario_id: String, track_id: i64 },
     #[error("{}: {message}", path.display())]

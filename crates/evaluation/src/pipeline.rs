@@ -5,20 +5,19 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use scenemotion_formats::Scenario;
-use scenemotion_metrics::ScenarioTruth;
 use scenemotion_model::predict::ScenePrediction;
-use scenemotion_samples::{BatchRef, Dims};
+use scenemotion_samples::BatchRef;
 
 use crate::EvalError;
 use crate::forecast::{Forecaster, TrackModes, constant_velocity, tracks_to_predict};
-use crate::source::{Chunk, ChunkReader, ScenarioFiles};
+use crate::source::{Chunk, ChunkReader, ScenarioFiles, Truth};
 
 /// One scenario's forecasts, as the consumer gets it.
 pub struct Scored {
     /// Position in the split.
     pub index: usize,
-    pub truth: ScenarioTruth,
-    /// Every track to predict with its modes at 2 Hz.
+    pub truth: Truth,
+    /// Every track to predict with its modes at the challenge's points.
     pub tracks: Vec<(i64, TrackModes)>,
     /// Every focal agent's forecast at 10 Hz (a model only).
     pub scene: Option<ScenePrediction>,
@@ -69,8 +68,8 @@ pub fn run(
     consume: &mut dyn FnMut(Scored) -> Result<(), EvalError>,
 ) -> Result<Timing, EvalError> {
     let mut reader = match forecaster {
-        Forecaster::Model(_) => ChunkReader::new(files, options.batch_scenes, Some(Dims::WOMD), options.keep_scenarios),
-        Forecaster::ConstantVelocity => ChunkReader::new(files, BASELINE_CHUNK, None, options.keep_scenarios),
+        Forecaster::Model(_) => ChunkReader::new(files, options.batch_scenes, true, options.keep_scenarios),
+        Forecaster::ConstantVelocity => ChunkReader::new(files, BASELINE_CHUNK, false, options.keep_scenarios),
     };
     let started = Instant::now();
     let mut timing = Timing::default();
@@ -133,9 +132,9 @@ pub fn run(
 /// submission read from files).
 pub fn read_truths(
     files: ScenarioFiles,
-    consume: &mut dyn FnMut(ScenarioTruth) -> Result<(), EvalError>,
+    consume: &mut dyn FnMut(Truth) -> Result<(), EvalError>,
 ) -> Result<(), EvalError> {
-    let mut reader = ChunkReader::new(files, BASELINE_CHUNK, None, false);
+    let mut reader = ChunkReader::new(files, BASELINE_CHUNK, false, false);
     while let Some(chunk) = reader.next_chunk()? {
         for prepared in chunk.scenes {
             consume(prepared.truth)?;

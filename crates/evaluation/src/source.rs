@@ -8,26 +8,41 @@ use std::path::PathBuf;
 use rayon::prelude::*;
 use scenemotion_formats::index::IndexRow;
 use scenemotion_formats::tfrecord::{RecordSpan, read_record_at, scan_records};
-use scenemotion_formats::{FormatError, RecordErrorKind, Scenario, decode_scenario};
+use scenemotion_formats::{Dataset, FormatError, ObjectState, RecordErrorKind, Scenario, decode_scenario};
 use scenemotion_metrics::ScenarioTruth;
-use scenemotion_samples::{AlignedBytes, BatchMut, Dims, Layout, Ranking, build_scene};
+use scenemotion_metrics::av2::Av2Truth;
+use scenemotion_samples::{AlignedBytes, BatchMut, Layout, Ranking, build_scene, dims_for};
 
 use crate::EvalError;
 
-/// Where each scenario of a split is: its shard and its record's span.
+/// Where one scenario is: a record of a WOMD shard, or an Argoverse 2 scenario folder.
+enum Entry {
+    Record { file: usize, record: u64, span: RecordSpan },
+    Folder(PathBuf),
+}
+
+/// Where each scenario of a split is; one dataset.
 pub struct ScenarioFiles {
     files: Vec<PathBuf>,
-    records: Vec<(usize, u64, RecordSpan)>,
+    entries: Vec<Entry>,
+    dataset: Dataset,
 }
 
 impl ScenarioFiles {
     /// The scenarios a dataset index lists, in its order.
-    pub fn from_index(rows: &[IndexRow]) -> Self {
+    pub fn from_index(rows: &[IndexRow]) -> Result<Self, EvalError> {
+        let dataset = rows.first().map_or(Dataset::Womd, |r| r.dataset);
+        if let Some(other) = rows.iter().find(|r| r.dataset != dataset) {
+            return Err(EvalError::Input(format!("the index mixes datasets ({} and {})", rows[0].file, other.file)));
+        }
         let mut files: Vec<PathBuf> = Vec::new();
-        let records = rows
+        let entries = rows
             .iter()
             .map(|row| {
                 let path = PathBuf::from(&row.file);
+                if row.dataset == Dataset::Av2 {
+                    return Entry::Folder(path);
+                }
                 let file = match files.iter().rposition(|f| *f == path) {
                     Some(i) => i,
                     None => {
@@ -35,39 +50,84 @@ impl ScenarioFiles {
                         files.len() - 1
                     }
                 };
-                (file, row.record, row.span())
+                Entry::Record { file, record: row.record, span: row.span() }
             })
             .collect();
-        ScenarioFiles { files, records }
+        Ok(ScenarioFiles { files, entries, dataset })
     }
 
     /// Every record of the shards, in order; only the record headers are read here.
     pub fn from_shards(shards: &[PathBuf]) -> Result<Self, EvalError> {
-        let mut records = Vec::new();
+        let mut entries = Vec::new();
         for (i, shard) in shards.iter().enumerate() {
             let spans = scan_records(shard)?;
-            records.extend(spans.into_iter().enumerate().map(|(r, span)| (i, r as u64, span)));
+            entries.extend(spans.into_iter().enumerate().map(|(r, span)| Entry::Record {
+                file: i,
+                record: r as u64,
+                span,
+            }));
         }
-        Ok(ScenarioFiles { files: shards.to_vec(), records })
+        Ok(ScenarioFiles { files: shards.to_vec(), entries, dataset: Dataset::Womd })
+    }
+
+    /// Argoverse 2 scenario folders, in the order given; each is read when its turn comes.
+    pub fn from_av2_folders(folders: &[PathBuf]) -> Self {
+        let entries = folders.iter().cloned().map(Entry::Folder).collect();
+        ScenarioFiles { files: Vec::new(), entries, dataset: Dataset::Av2 }
+    }
+
+    pub fn dataset(&self) -> Dataset {
+        self.dataset
     }
 
     pub fn len(&self) -> usize {
-        self.records.len()
+        self.entries.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.records.is_empty()
+        self.entries.is_empty()
     }
 
     /// Keeps the first `n` scenarios.
     pub fn truncate(&mut self, n: usize) {
-        self.records.truncate(n);
+        self.entries.truncate(n);
+    }
+}
+
+/// The ground truth a scenario's metrics read, by dataset.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Truth {
+    Womd(ScenarioTruth),
+    Av2(Av2Truth),
+}
+
+impl Truth {
+    pub fn of(s: &Scenario) -> Self {
+        match s.dataset {
+            Dataset::Womd => Truth::Womd(ScenarioTruth::of(s)),
+            Dataset::Av2 => Truth::Av2(Av2Truth::of(s)),
+        }
+    }
+
+    pub fn scenario_id(&self) -> &str {
+        match self {
+            Truth::Womd(t) => &t.scenario_id,
+            Truth::Av2(t) => &t.scenario_id,
+        }
+    }
+
+    /// The tracks to predict, in order: (id, state now).
+    pub fn to_predict(&self) -> Vec<(i64, ObjectState)> {
+        match self {
+            Truth::Womd(t) => t.tracks_to_predict.iter().map(|&i| (t.tracks[i].id, t.tracks[i].current)).collect(),
+            Truth::Av2(t) => t.tracks.iter().map(|tr| (tr.id, tr.current)).collect(),
+        }
     }
 }
 
 /// One scenario as evaluation keeps it.
 pub struct Prepared {
-    pub truth: ScenarioTruth,
+    pub truth: Truth,
     /// The whole scenario, only where the consumer asked for it (pictures).
     pub scenario: Option<Scenario>,
 }
@@ -77,8 +137,14 @@ pub struct Chunk {
     /// Position of the chunk's first scenario in the split.
     pub first: usize,
     pub scenes: Vec<Prepared>,
-    /// The chunk's views (`Ranking::Evaluation`), one scene per scenario, in order.
+    /// The chunk's views (`Ranking::Evaluation`, the dataset's dimensions), one scene per
+    /// scenario, in order.
     pub batch: Option<AlignedBytes>,
+}
+
+enum Raw {
+    Record(Vec<u8>, PathBuf, u64, u64),
+    Folder(PathBuf),
 }
 
 /// Reads chunks of `chunk` scenarios in order; decoding and view building run on every thread.
@@ -87,32 +153,27 @@ pub struct ChunkReader {
     open: Option<(usize, File)>,
     next: usize,
     chunk: usize,
-    /// The batch layout's dimensions when views are built.
-    views: Option<Dims>,
+    views: bool,
     keep_scenarios: bool,
 }
 
 impl ChunkReader {
-    pub fn new(files: ScenarioFiles, chunk: usize, views: Option<Dims>, keep_scenarios: bool) -> Self {
+    pub fn new(files: ScenarioFiles, chunk: usize, views: bool, keep_scenarios: bool) -> Self {
         ChunkReader { files, open: None, next: 0, chunk: chunk.max(1), views, keep_scenarios }
     }
 
-    pub fn len(&self) -> usize {
-        self.files.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.files.is_empty()
-    }
-
-    fn read_record(&mut self, i: usize) -> Result<(Vec<u8>, PathBuf, u64, u64), FormatError> {
-        let (file, record, span) = self.files.records[i];
+    /// A record's bytes (read here, in order), or the folder to read on a worker thread.
+    fn read_raw(&mut self, i: usize) -> Result<Raw, FormatError> {
+        let (file, record, span) = match &self.files.entries[i] {
+            Entry::Folder(dir) => return Ok(Raw::Folder(dir.clone())),
+            Entry::Record { file, record, span } => (*file, *record, *span),
+        };
         let path = &self.files.files[file];
         if self.open.as_ref().is_none_or(|(f, _)| *f != file) {
             self.open = Some((file, File::open(path).map_err(|e| FormatError::io(path, e))?));
         }
         let (_, handle) = self.open.as_mut().expect("opened above");
-        Ok((read_record_at(handle, path, record, span)?, path.clone(), record, span.offset))
+        Ok(Raw::Record(read_record_at(handle, path, record, span)?, path.clone(), record, span.offset))
     }
 
     /// The next chunk, or None at the end of the split.
@@ -122,22 +183,21 @@ impl ChunkReader {
         }
         let first = self.next;
         let end = (first + self.chunk).min(self.files.len());
-        // Reading is sequential (one file handle, records in order); decoding is not.
-        let raw: Vec<_> = (first..end).map(|i| self.read_record(i)).collect::<Result<_, _>>()?;
+        // Reading records is sequential (one file handle, records in order); decoding them,
+        // and reading AV2 folders, is not.
+        let raw: Vec<Raw> = (first..end).map(|i| self.read_raw(i)).collect::<Result<_, _>>()?;
         self.next = end;
-        let decoded: Vec<Scenario> = raw
-            .into_par_iter()
-            .map(|(bytes, path, record, offset)| {
-                decode_scenario(&bytes).map_err(|e| FormatError::Record {
-                    path,
-                    record,
-                    offset,
-                    kind: RecordErrorKind::Decode(e),
+        let decoded: Vec<Scenario> =
+            raw.into_par_iter()
+                .map(|raw| match raw {
+                    Raw::Record(bytes, path, record, offset) => decode_scenario(&bytes)
+                        .map_err(|e| FormatError::Record { path, record, offset, kind: RecordErrorKind::Decode(e) }),
+                    Raw::Folder(dir) => scenemotion_formats::av2::read_scenario_dir(&dir).map(|a| a.scenario),
                 })
-            })
-            .collect::<Result<_, _>>()?;
+                .collect::<Result<_, _>>()?;
         let keep = self.keep_scenarios;
-        let batch = self.views.map(|dims| {
+        let dims = dims_for(self.files.dataset);
+        let batch = self.views.then(|| {
             let layout = Layout::new(dims, decoded.len());
             let mut bytes = AlignedBytes::zeroed(layout.total_bytes);
             let mut batch =
@@ -151,10 +211,8 @@ impl ChunkReader {
             drop(scenes);
             bytes
         });
-        let scenes = decoded
-            .into_par_iter()
-            .map(|s| Prepared { truth: ScenarioTruth::of(&s), scenario: keep.then_some(s) })
-            .collect();
+        let scenes =
+            decoded.into_par_iter().map(|s| Prepared { truth: Truth::of(&s), scenario: keep.then_some(s) }).collect();
         Ok(Some(Chunk { first, scenes, batch }))
     }
 }

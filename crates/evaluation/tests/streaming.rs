@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::Device;
 use scenemotion_evaluation::forecast::{TrackModes, submission_entry};
+use scenemotion_evaluation::source::Truth;
 use scenemotion_evaluation::submission::{SubmissionFiles, SubmissionWriter};
 use scenemotion_evaluation::{Forecaster, Model, Options, ScenarioFiles, Scored};
 use scenemotion_formats::Scenario;
@@ -35,7 +36,8 @@ fn streamed(path: &Path, forecaster: &Forecaster, batch_scenes: usize) -> Vec<(S
     let mut out = Vec::new();
     let options = Options { batch_scenes, keep_scenarios: false };
     let timing = scenemotion_evaluation::run(files, forecaster, options, &mut |s: Scored| {
-        out.push((submission_entry(&s.truth.scenario_id, s.tracks, false), s.truth));
+        let Truth::Womd(truth) = s.truth else { panic!("a WOMD split") };
+        out.push((submission_entry(&truth.scenario_id, s.tracks, false), truth));
         Ok(())
     })
     .unwrap();
@@ -65,10 +67,10 @@ fn in_memory_model_submission(model: &Model, scenarios: &[Scenario], batch_scene
         collate(bytes.as_mut_slice(), dims, &mut source, &picks, None, 0, 0).unwrap();
         let scenes = model.forecast(&BatchRef::parse(bytes.as_slice()).unwrap()).unwrap();
         for (scene, &i) in scenes.iter().zip(chunk) {
-            let truth = ScenarioTruth::of(&scenarios[i]);
+            let truth = Truth::of(&scenarios[i]);
             let tracks: Vec<(i64, TrackModes)> =
                 scenemotion_evaluation::forecast::tracks_to_predict(scene, &truth).unwrap();
-            entries.push(submission_entry(&truth.scenario_id, tracks, false));
+            entries.push(submission_entry(truth.scenario_id(), tracks, false));
         }
     }
     Submission { submission_type: 1, scenarios: entries, ..Default::default() }
@@ -85,7 +87,10 @@ fn streaming_and_in_memory_evaluation_agree_exactly() {
     assert!(cv.iter().zip(&truths).all(|((_, a), b)| a == b), "the streamed truths are the scenarios'");
     let expected: Vec<ScenarioPredictions> = truths
         .iter()
-        .map(|t| submission_entry(&t.scenario_id, scenemotion_evaluation::forecast::constant_velocity(t), false))
+        .map(|t| {
+            let cv = scenemotion_evaluation::forecast::constant_velocity(&Truth::Womd(t.clone()));
+            submission_entry(&t.scenario_id, cv, false)
+        })
         .collect();
     assert!(cv.iter().map(|(p, _)| p).eq(expected.iter()));
     let submission = Submission { submission_type: 1, scenarios: expected, ..Default::default() };
@@ -167,7 +172,8 @@ fn an_entry_that_breaks_the_challenges_rules_is_refused_before_anything_is_writt
     let (path, _) = shard(dir.path(), 2);
     let entries = streamed(&path, &Forecaster::ConstantVelocity, 2);
     let (good, truth) = &entries[0];
-    let joint = submission_entry(&good.scenario_id, scenemotion_evaluation::forecast::constant_velocity(truth), true);
+    let cv = scenemotion_evaluation::forecast::constant_velocity(&Truth::Womd(truth.clone()));
+    let joint = submission_entry(&good.scenario_id, cv, true);
     let cases: Vec<(&str, ScenarioPredictions, &str)> = vec![
         (
             "seven modes",

@@ -522,6 +522,22 @@ fn read_map(path: &Path) -> Result<Av2Map, FormatError> {
     Ok(Av2Map { features, counts })
 }
 
+/// The scenario folders of `root`: `root` itself if it holds a scenario's parquet file, else
+/// every folder inside it, sorted (each of which must be a scenario: reading an incomplete one
+/// is an error naming the file that is missing).
+pub fn scenario_dirs(root: &Path) -> Result<Vec<PathBuf>, FormatError> {
+    if is_scenario_dir(root) {
+        return Ok(vec![root.to_owned()]);
+    }
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|e| FormatError::io(root, e))?
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    Ok(dirs)
+}
+
 /// All scenario folders directly inside `root` (or `root` itself if it is one), sorted.
 pub fn find_scenario_dirs(root: &Path) -> Result<Vec<PathBuf>, FormatError> {
     if is_scenario_dir(root) {

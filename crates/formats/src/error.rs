@@ -31,9 +31,10 @@ impl FormatError {
         FormatError::Io { path: path.to_owned(), source }
     }
 
-    /// True for errors confined to one record, after which the rest of a file can still be read.
+    /// True for errors confined to one record (or one AV2 scenario folder), after which the
+    /// rest of a split can still be read.
     pub fn is_record_error(&self) -> bool {
-        matches!(self, FormatError::Record { .. })
+        matches!(self, FormatError::Record { .. } | FormatError::Av2 { .. })
     }
 }
 

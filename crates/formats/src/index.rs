@@ -2,10 +2,12 @@
 //! (zstd-compressed buffers) so that readers can seek straight to any scenario, and pyarrow can
 //! read it too.
 //!
-//! Schema: `file` utf8, `record` uint64 (number within the file), `offset` uint64 (byte offset
-//! of the record's length header), `length` uint64 (data bytes), `scenario_id` utf8,
-//! `num_tracks` uint32, `num_tracks_to_predict` uint32, `num_map_features` uint32, `split` utf8
-//! (nullable).
+//! Schema: `file` utf8 (a WOMD shard, or an Argoverse 2 scenario folder), `record` uint64
+//! (number within the file), `offset` uint64 (byte offset of the record's length header),
+//! `length` uint64 (data bytes), `scenario_id` utf8, `num_tracks` uint32,
+//! `num_tracks_to_predict` uint32, `num_map_features` uint32, `split` utf8 (nullable),
+//! `dataset` utf8 (`womd` or `av2`; an index without the column is WOMD's). An AV2 row's
+//! record, offset and length are 0: the folder is the scenario.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -20,7 +22,7 @@ use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use arrow_schema::{DataType, Field, Schema};
 
 use crate::error::{FormatError, RecordErrorKind};
-use crate::scenario::Scenario;
+use crate::scenario::{Dataset, Scenario};
 use crate::tfrecord::{RecordReader, RecordSpan, read_record_at};
 use crate::womd::{decode_scenario, decode_summary};
 
@@ -35,6 +37,7 @@ pub struct IndexRow {
     pub num_tracks_to_predict: u32,
     pub num_map_features: u32,
     pub split: Option<String>,
+    pub dataset: Dataset,
 }
 
 impl IndexRow {
@@ -92,6 +95,7 @@ pub fn index_file(path: &Path, skip_corrupt: bool) -> Result<FileIndex, FormatEr
                 num_tracks_to_predict: summary.num_tracks_to_predict,
                 num_map_features: summary.num_map_features,
                 split: split.clone(),
+                dataset: Dataset::Womd,
             })
         });
         match result {
@@ -101,6 +105,37 @@ pub fn index_file(path: &Path, skip_corrupt: bool) -> Result<FileIndex, FormatEr
         }
     }
     Ok(out)
+}
+
+/// The index row of one Argoverse 2 scenario folder (read whole, so that an incomplete or
+/// corrupt folder is an error naming it here). The split is the parent folder's name when it
+/// is AV2's (`train`, `val`, `test`).
+pub fn index_av2_scenario(dir: &Path) -> Result<IndexRow, FormatError> {
+    let a = crate::av2::read_scenario_dir(dir)?;
+    let split = dir
+        .parent()
+        .and_then(|p| p.file_name())
+        .and_then(|n| n.to_str())
+        .filter(|n| ["train", "val", "test"].contains(n));
+    Ok(IndexRow {
+        file: dir.to_string_lossy().into_owned(),
+        record: 0,
+        offset: 0,
+        length: 0,
+        scenario_id: a.scenario.scenario_id.clone(),
+        num_tracks: a.scenario.tracks.len() as u32,
+        num_tracks_to_predict: a.scenario.tracks_to_predict.len() as u32,
+        num_map_features: a.scenario.map_features.len() as u32,
+        split: split.map(str::to_owned),
+        dataset: Dataset::Av2,
+    })
+}
+
+fn dataset_name(d: Dataset) -> &'static str {
+    match d {
+        Dataset::Womd => "womd",
+        Dataset::Av2 => "av2",
+    }
 }
 
 fn schema() -> Schema {
@@ -114,6 +149,7 @@ fn schema() -> Schema {
         Field::new("num_tracks_to_predict", DataType::UInt32, false),
         Field::new("num_map_features", DataType::UInt32, false),
         Field::new("split", DataType::Utf8, true),
+        Field::new("dataset", DataType::Utf8, false),
     ])
 }
 
@@ -134,6 +170,7 @@ pub fn write_index(path: &Path, rows: &[IndexRow]) -> Result<(), FormatError> {
         Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.num_tracks_to_predict))),
         Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.num_map_features))),
         Arc::new(StringArray::from_iter(rows.iter().map(|r| r.split.as_deref()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| dataset_name(r.dataset)))),
     ];
     let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| index_error(path, e))?;
     let options = IpcWriteOptions::default()
@@ -182,7 +219,16 @@ pub fn read_index(path: &Path) -> Result<Vec<IndexRow>, FormatError> {
             u32s("num_map_features")?,
             strings("split")?,
         );
+        let dataset = match batch.column_by_name("dataset") {
+            Some(_) => Some(strings("dataset")?),
+            None => None,
+        };
         for i in 0..batch.num_rows() {
+            let dataset = match dataset.as_ref().map(|d| d.value(i)) {
+                None | Some("womd") => Dataset::Womd,
+                Some("av2") => Dataset::Av2,
+                Some(other) => return Err(index_error(path, format!("row {i}: unknown dataset `{other}`"))),
+            };
             rows.push(IndexRow {
                 file: file.value(i).to_owned(),
                 record: record.value(i),
@@ -193,6 +239,7 @@ pub fn read_index(path: &Path) -> Result<Vec<IndexRow>, FormatError> {
                 num_tracks_to_predict: predict.value(i),
                 num_map_features: features.value(i),
                 split: arrow_array::Array::is_valid(&split, i).then(|| split.value(i).to_owned()),
+                dataset,
             });
         }
     }
@@ -226,6 +273,21 @@ impl IndexedScenarios {
         self.rows.is_empty()
     }
 
+    /// The one dataset of every row, or an error naming both when the rows mix datasets.
+    pub fn dataset(&self) -> Result<Dataset, String> {
+        let first = self.rows.first().map_or(Dataset::Womd, |r| r.dataset);
+        match self.rows.iter().find(|r| r.dataset != first) {
+            Some(other) => Err(format!(
+                "the scenarios mix datasets: {} is {} but {} is {}",
+                self.rows[0].file,
+                dataset_name(first),
+                other.file,
+                dataset_name(other.dataset)
+            )),
+            None => Ok(first),
+        }
+    }
+
     /// The raw record bytes of row `i`, CRCs verified.
     pub fn read_bytes(&mut self, i: usize) -> Result<Vec<u8>, FormatError> {
         let row = &self.rows[i];
@@ -238,8 +300,11 @@ impl IndexedScenarios {
         read_record_at(file, &path, row.record, row.span())
     }
 
-    /// The decoded scenario of row `i`.
+    /// The decoded scenario of row `i` (an AV2 row's folder is read whole).
     pub fn read(&mut self, i: usize) -> Result<Scenario, FormatError> {
+        if self.rows[i].dataset == Dataset::Av2 {
+            return crate::av2::read_scenario_dir(Path::new(&self.rows[i].file)).map(|a| a.scenario);
+        }
         let bytes = self.read_bytes(i)?;
         let row = &self.rows[i];
         decode_scenario(&bytes).map_err(|e| FormatError::Record {

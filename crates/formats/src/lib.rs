@@ -5,6 +5,7 @@
 //! [`FormatError`] that names the file, the record and the byte offset.
 
 pub mod av2;
+pub mod av2_writer;
 pub mod error;
 pub mod index;
 pub mod report;

@@ -9,6 +9,7 @@
 //! accumulation over scenarios held in memory.
 
 pub mod ap;
+pub mod av2;
 pub mod geometry;
 pub mod interactions;
 pub mod submission;

@@ -60,6 +60,9 @@ pub fn dims_for(dataset: Dataset) -> Dims {
 pub trait SceneSource {
     fn len(&self) -> usize;
 
+    /// The dimensions of the views this source builds (the dataset's horizon).
+    fn dims(&self) -> Dims;
+
     fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -81,6 +84,10 @@ impl SceneSource for MemoryScenes<'_> {
         self.scenarios.len()
     }
 
+    fn dims(&self) -> Dims {
+        self.dims
+    }
+
     fn fill(&mut self, index: usize, scene: &mut SceneMut<'_>) -> Result<bool> {
         Ok(build_scene(&self.scenarios[index], self.dims, self.ranking, scene))
     }
@@ -89,6 +96,10 @@ impl SceneSource for MemoryScenes<'_> {
 impl SceneSource for cache::SampleCache {
     fn len(&self) -> usize {
         cache::SampleCache::len(self)
+    }
+
+    fn dims(&self) -> Dims {
+        self.dims
     }
 
     fn fill(&mut self, index: usize, scene: &mut SceneMut<'_>) -> Result<bool> {

@@ -37,7 +37,11 @@ pub struct RunConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DataConfig {
-    /// Training scenarios: a dataset index (`.arrow`) or TFRecord shards (files, folders, globs).
+    /// `womd` or `av2`: which dataset the scenarios are, which fixes the horizon (80 or 60
+    /// future steps: `model.future` must match). Scenarios of another dataset are refused.
+    pub dataset: DatasetName,
+    /// Training scenarios: a dataset index (`.arrow`), WOMD TFRecord shards or AV2 scenario
+    /// folders (files, folders, globs).
     pub train: Vec<String>,
     /// Or a sample cache folder written by `scenemotion preprocess` (training ranking).
     pub train_cache: Option<String>,
@@ -58,6 +62,31 @@ pub struct DataConfig {
     pub workers: usize,
     /// Give up when no batch arrives for this long.
     pub stall_timeout_s: u64,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DatasetName {
+    #[default]
+    Womd,
+    Av2,
+}
+
+impl DatasetName {
+    /// The view dimensions of the dataset (the paper's, with its horizon).
+    pub fn dims(self) -> scenemotion_samples::Dims {
+        match self {
+            DatasetName::Womd => scenemotion_samples::Dims::WOMD,
+            DatasetName::Av2 => scenemotion_samples::Dims::AV2,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DatasetName::Womd => "womd",
+            DatasetName::Av2 => "av2",
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -173,6 +202,7 @@ impl Default for RunConfig {
 impl Default for DataConfig {
     fn default() -> Self {
         DataConfig {
+            dataset: DatasetName::Womd,
             train: Vec::new(),
             train_cache: None,
             val: Vec::new(),
@@ -252,6 +282,14 @@ impl TrainConfig {
         self.model.check().map_err(|e| TrainError::Config(e.to_string()))?;
         if self.data.batch_scenes == 0 || self.validation.batch_scenes == 0 {
             return bad("batch_scenes must be at least 1");
+        }
+        let future = self.data.dataset.dims().future;
+        if self.model.future != future {
+            return Err(TrainError::Config(format!(
+                "data.dataset = \"{}\" has {future} future steps but model.future = {}: set model.future = {future}",
+                self.data.dataset.name(),
+                self.model.future
+            )));
         }
         if self.data.train.is_empty() && self.data.train_cache.is_none() {
             return bad("give the training scenes: data.train or data.train_cache");

@@ -27,6 +27,10 @@ impl SceneSource for IndexedSource {
         self.scenarios.len()
     }
 
+    fn dims(&self) -> Dims {
+        self.dims
+    }
+
     fn fill(&mut self, index: usize, scene: &mut SceneMut<'_>) -> Result<bool, SampleError> {
         match self.scenarios.read(index) {
             Ok(scenario) => {

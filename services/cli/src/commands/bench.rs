@@ -103,8 +103,45 @@ fn decode(args: DecodeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Argoverse 2 scenes: each folder's parquet and map JSON read, then its views built.
+fn av2_samples(folders: &[PathBuf], seconds: f64) -> anyhow::Result<()> {
+    use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
+    let dims = Dims::AV2;
+    let mut buffer = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let (passes, elapsed) = repeat(seconds, || {
+        for dir in folders {
+            let a = scenemotion_formats::av2::read_scenario_dir(dir)?;
+            let scenarios = std::slice::from_ref(&a.scenario);
+            let mut source = MemoryScenes { scenarios, dims, ranking: Ranking::Training };
+            collate(buffer.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0)?;
+        }
+        Ok(())
+    })?;
+    let scenes = passes as f64 * folders.len() as f64;
+    let seconds = elapsed.as_secs_f64();
+    println!(
+        "{} AV2 scenario folders: {:.1} scenes/s on 1 core ({:.2} ms a scene: parquet and map JSON read, 8 views built)",
+        folders.len(),
+        scenes / seconds,
+        seconds * 1e3 / scenes
+    );
+    Ok(())
+}
+
 fn samples(args: DecodeArgs) -> anyhow::Result<()> {
     use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
+    let sources = crate::inputs::sources(&args.inputs)?;
+    let folders: Vec<PathBuf> = sources
+        .iter()
+        .filter_map(|s| match s {
+            crate::inputs::Source::Av2Scenario(p) => Some(p.clone()),
+            crate::inputs::Source::Shard(_) => None,
+        })
+        .collect();
+    if !folders.is_empty() {
+        anyhow::ensure!(folders.len() == sources.len(), "give WOMD shards or AV2 scenario folders, not both");
+        return av2_samples(&folders, args.seconds);
+    }
     let files: Vec<PathBuf> = expand(&args.inputs)?;
     let mut scenarios = Vec::new();
     for file in &files {

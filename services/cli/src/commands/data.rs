@@ -85,7 +85,8 @@ impl DataArgs {
             }
             (None, false) => {
                 let scenarios = open_scenarios(&self.data, self.skip_corrupt)?;
-                Ok(Box::new(IndexedSource::new(scenarios, Dims::WOMD, self.ranking, self.skip_corrupt)))
+                let dims = scenemotion_samples::dims_for(scenarios.dataset().map_err(anyhow::Error::msg)?);
+                Ok(Box::new(IndexedSource::new(scenarios, dims, self.ranking, self.skip_corrupt)))
             }
             (None, true) => bail!("give the scenes with --data or --cache"),
         }
@@ -93,7 +94,8 @@ impl DataArgs {
 }
 
 impl PlanArgs {
-    pub fn plan(&self, scenes: usize) -> anyhow::Result<Plan> {
+    /// The plan over `scenes` scenes with views of `dims`.
+    pub fn plan(&self, scenes: usize, dims: Dims) -> anyhow::Result<Plan> {
         anyhow::ensure!(self.world_size > 0 && self.rank < self.world_size, "--rank must be below --world-size");
         anyhow::ensure!(self.batch_scenes > 0, "--batch-scenes must be at least 1");
         anyhow::ensure!(scenes >= self.world_size, "{scenes} scenes cannot feed {} trainers", self.world_size);
@@ -102,7 +104,7 @@ impl PlanArgs {
             epochs: self.epochs,
             sampling: self.sampling,
             share: Share { rank: self.rank, world_size: self.world_size, batch_scenes: self.batch_scenes },
-            dims: Dims::WOMD,
+            dims,
             augmentation: (!self.no_augment).then_some(Augmentation::PAPER),
             scenes,
         })

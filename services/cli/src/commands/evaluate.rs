@@ -4,11 +4,15 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use scenemotion_evaluation::av2_submission::{Av2Entry, Av2SubmissionWriter, read_av2_submission};
 use scenemotion_evaluation::forecast::submission_entry;
 use scenemotion_evaluation::per_scenario::PerScenarioWriter;
+use scenemotion_evaluation::source::Truth;
 use scenemotion_evaluation::submission::{DEFAULT_SHARD_BYTES, SubmissionFiles, SubmissionWriter, check_entry};
 use scenemotion_evaluation::{EvalError, Forecaster, Model, Options, ScenarioFiles, Scored, Timing};
+use scenemotion_formats::Dataset;
 use scenemotion_formats::submission::Submission;
+use scenemotion_metrics::av2::{Av2Accumulator, Av2Report, Av2Truth};
 use scenemotion_metrics::interactions::{AgentForecast, SceneInteractions, analyse_scene, table};
 use scenemotion_metrics::submission::{missing_scenario, scenario_groups};
 use scenemotion_metrics::{Accumulator, Report};
@@ -16,7 +20,7 @@ use scenemotion_model::predict::ScenePrediction;
 
 use super::model_bench::peak_rss;
 use super::progress;
-use crate::inputs::expand;
+use crate::inputs::{Source, sources};
 
 #[derive(clap::Args)]
 pub struct MetricsArgs {
@@ -37,10 +41,13 @@ pub struct MetricsArgs {
 
 #[derive(clap::Args, Clone)]
 pub struct GroundTruth {
-    /// The ground-truth scenarios: a dataset index (`.arrow`) or TFRecord shards (files,
-    /// folders or globs).
+    /// The ground-truth scenarios: a dataset index (`.arrow`), WOMD TFRecord shards, or AV2
+    /// scenario folders (a split folder such as `val/`); files, folders or globs.
     #[arg(long, num_args = 1.., required = true)]
     pub data: Vec<String>,
+    /// `womd` or `av2`: which challenge; checked against the data (default: what the data is).
+    #[arg(long)]
+    pub dataset: Option<String>,
 }
 
 impl GroundTruth {
@@ -49,12 +56,29 @@ impl GroundTruth {
         let files = if let [single] = self.data.as_slice()
             && single.ends_with(".arrow")
         {
-            let rows = scenemotion_formats::index::read_index(Path::new(single))?;
-            ScenarioFiles::from_index(&rows)
+            ScenarioFiles::from_index(&scenemotion_formats::index::read_index(Path::new(single))?)?
         } else {
-            ScenarioFiles::from_shards(&expand(&self.data)?)?
+            let (mut shards, mut folders) = (Vec::new(), Vec::new());
+            for source in sources(&self.data)? {
+                match source {
+                    Source::Shard(p) => shards.push(p),
+                    Source::Av2Scenario(p) => folders.push(p),
+                }
+            }
+            match (shards.is_empty(), folders.is_empty()) {
+                (false, false) => anyhow::bail!("{:?} mixes WOMD shards and AV2 scenario folders", self.data),
+                (true, false) => ScenarioFiles::from_av2_folders(&folders),
+                _ => ScenarioFiles::from_shards(&shards)?,
+            }
         };
         anyhow::ensure!(!files.is_empty(), "no scenarios in {:?}", self.data);
+        let found = match files.dataset() {
+            Dataset::Womd => "womd",
+            Dataset::Av2 => "av2",
+        };
+        if let Some(asked) = &self.dataset {
+            anyhow::ensure!(asked == found, "--dataset {asked}, but {:?} holds {found} scenarios", self.data);
+        }
         Ok(files)
     }
 }
@@ -121,13 +145,18 @@ pub struct SubmitArgs {
     model: ModelChoice,
     #[command(flatten)]
     data: GroundTruth,
-    /// The submission to write: `F.tar.gz` (shards in a gzipped tar, what the challenge site
-    /// takes) or `F.bin` (one serialized MotionChallengeSubmission).
+    /// The submission to write: for WOMD `F.tar.gz` (shards in a gzipped tar, what the
+    /// challenge site takes) or `F.bin` (one serialized MotionChallengeSubmission); for AV2
+    /// `F.parquet`.
     #[arg(long)]
     out: PathBuf,
     /// Joint predictions of the tracks to predict (the interaction challenge).
     #[arg(long)]
     joint: bool,
+    /// AV2: every scored track in shared worlds (the multi-agent challenge), not the focal
+    /// track alone.
+    #[arg(long)]
+    multi_agent: bool,
     #[command(flatten)]
     metadata: Metadata,
 }
@@ -141,9 +170,12 @@ pub struct EvalArgs {
     /// Joint predictions and metrics (the interaction challenge).
     #[arg(long)]
     joint: bool,
-    /// Also keep the submission here (`.tar.gz` or `.bin`, as `submit` writes it).
+    /// Also keep the submission here (as `submit` writes it).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// AV2: the kept submission has every scored track in shared worlds.
+    #[arg(long)]
+    multi_agent: bool,
     #[arg(long)]
     json: bool,
     /// Also write per-object results (see `metrics --per-scenario`).
@@ -278,8 +310,44 @@ impl Scoring {
     }
 }
 
+fn womd(truth: &Truth) -> &scenemotion_metrics::ScenarioTruth {
+    match truth {
+        Truth::Womd(t) => t,
+        Truth::Av2(_) => unreachable!("the split's dataset decides the path"),
+    }
+}
+
+fn av2(truth: &Truth) -> &Av2Truth {
+    match truth {
+        Truth::Av2(t) => t,
+        Truth::Womd(_) => unreachable!("the split's dataset decides the path"),
+    }
+}
+
+fn print_av2(report: &Av2Report, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+        return Ok(());
+    }
+    println!("{} scenarios", report.scenarios);
+    println!("{:<14} {:>9} {:>9} {:>9} {:>13}", "", "minADE", "minFDE", "MR", "brier-minFDE");
+    for (name, m) in [("K = 1", report.k1), ("K = 6", report.k6)] {
+        println!("{name:<14} {:>9.4} {:>9.4} {:>9.4} {:>13.4}", m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde);
+    }
+    if let Some(m) = report.multi_agent {
+        println!(
+            "{:<14} {:>9.4} {:>9.4} {:>9.4} {:>13.4}  (worlds: average minADE, minFDE, actor MR, brier-minFDE)",
+            "multi-agent", m.avg_min_ade, m.avg_min_fde, m.actor_miss_rate, m.avg_brier_min_fde
+        );
+    }
+    Ok(())
+}
+
 pub fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     let files = args.data.files()?;
+    if files.dataset() == Dataset::Av2 {
+        return metrics_av2(args, files);
+    }
     let mut submission = SubmissionFiles::open(&args.submission)?;
     let mut scoring = Scoring::new(args.per_scenario.as_deref())?;
     let bar = progress(files.len() as u64, "scoring");
@@ -288,13 +356,14 @@ pub fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     let mut missing: Option<String> = None;
     scenemotion_evaluation::pipeline::read_truths(files, &mut |truth| {
         bar.inc(1);
+        let truth = womd(&truth);
         let Some((p, entry)) = submission.take(&truth.scenario_id)? else {
-            missing.get_or_insert(truth.scenario_id);
+            missing.get_or_insert(truth.scenario_id.clone());
             return Ok(());
         };
-        let (groups, ignored) = scenario_groups(&p, entry, &truth, 0)?;
+        let (groups, ignored) = scenario_groups(&p, entry, truth, 0)?;
         scoring.ignored += ignored;
-        scoring.add(&truth, &groups)
+        scoring.add(truth, &groups)
     })?;
     bar.finish_and_clear();
     submission.check_all_used()?;
@@ -304,9 +373,52 @@ pub fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     print(&scoring.finish()?, args.json)
 }
 
+/// AV2: the submission (one parquet file) held by scenario, the scenarios streamed past it.
+fn metrics_av2(args: MetricsArgs, files: ScenarioFiles) -> anyhow::Result<()> {
+    let [file] = args.submission.as_slice() else { anyhow::bail!("an AV2 submission is one parquet file") };
+    anyhow::ensure!(args.per_scenario.is_none(), "--per-scenario is for WOMD submissions");
+    let mut entries = read_av2_submission(file)?;
+    // A submission that predicts more than the focal track anywhere is a multi-agent one: then
+    // every scenario must predict every scored track.
+    let worlds = entries.values().any(|e| e.tracks.len() > 1);
+    let mut acc = Av2Accumulator::new();
+    let bar = progress(files.len() as u64, "scoring");
+    scenemotion_evaluation::pipeline::read_truths(files, &mut |truth| {
+        bar.inc(1);
+        let truth = av2(&truth);
+        let entry = entries.remove(&truth.scenario_id).ok_or_else(|| {
+            EvalError::Input(format!(
+                "scenario {}: in the ground truth but not in {}",
+                truth.scenario_id,
+                file.display()
+            ))
+        })?;
+        entry.score(truth, &mut acc, worlds)
+    })?;
+    bar.finish_and_clear();
+    if let Some(id) = entries.keys().min() {
+        anyhow::bail!("scenario {id}: in {} but not in the ground truth", file.display());
+    }
+    print_av2(&acc.report(), args.json)
+}
+
 pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
     let files = args.data.files()?;
     let forecaster = args.model.forecaster()?;
+    if files.dataset() == Dataset::Av2 {
+        let mut writer = Av2SubmissionWriter::create(&args.out)?;
+        let multi = args.multi_agent;
+        let timing = run(files, &forecaster, args.model.options(), "predicting", &mut |s| {
+            let truth = av2(&s.truth);
+            let entry = if multi { Av2Entry::worlds(truth, &s.tracks)? } else { Av2Entry::single(truth, &s.tracks)? };
+            writer.add(&entry, truth)
+        })?;
+        let scenarios = writer.entries;
+        writer.finish()?;
+        report_timing(&timing, &forecaster);
+        println!("wrote {} ({scenarios} scenarios)", args.out.display());
+        return Ok(());
+    }
     let mut writer = SubmissionWriter::create(
         &args.out,
         &args.metadata.submission(&forecaster, args.joint),
@@ -314,7 +426,7 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
     )?;
     let joint = args.joint;
     let timing = run(files, &forecaster, args.model.options(), "predicting", &mut |s| {
-        writer.add(&submission_entry(&s.truth.scenario_id, s.tracks, joint), &s.truth).map(drop)
+        writer.add(&submission_entry(s.truth.scenario_id(), s.tracks, joint), womd(&s.truth)).map(drop)
     })?;
     let scenarios = writer.entries();
     let shards = writer.finish()?;
@@ -330,6 +442,12 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let files = args.data.files()?;
     let forecaster = args.model.forecaster()?;
+    if files.dataset() == Dataset::Av2 {
+        let (report, timing) =
+            eval_av2(files, &forecaster, args.model.options(), args.out.as_deref(), args.multi_agent)?;
+        report_timing(&timing, &forecaster);
+        return print_av2(&report, args.json);
+    }
     let mut writer = match &args.out {
         Some(out) => Some(SubmissionWriter::create(
             out,
@@ -341,12 +459,13 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut scoring = Scoring::new(args.per_scenario.as_deref())?;
     let joint = args.joint;
     let timing = run(files, &forecaster, args.model.options(), "evaluating", &mut |s| {
-        let entry = submission_entry(&s.truth.scenario_id, s.tracks, joint);
+        let truth = womd(&s.truth);
+        let entry = submission_entry(&truth.scenario_id, s.tracks, joint);
         let groups = match &mut writer {
-            Some(w) => w.add(&entry, &s.truth)?,
-            None => check_entry(&entry, s.index, &s.truth)?,
+            Some(w) => w.add(&entry, truth)?,
+            None => check_entry(&entry, s.index, truth)?,
         };
-        scoring.add(&s.truth, &groups)
+        scoring.add(truth, &groups)
     })?;
     if let Some(w) = writer {
         w.finish()?;
@@ -355,20 +474,59 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     print(&scoring.finish()?, args.json)
 }
 
+/// AV2: single-agent metrics of the focal track's own modes and multi-agent metrics of the
+/// worlds, in one pass; the submission kept (if asked) is the one or the other.
+fn eval_av2(
+    files: ScenarioFiles,
+    forecaster: &Forecaster,
+    options: Options,
+    out: Option<&Path>,
+    multi_agent: bool,
+) -> anyhow::Result<(Av2Report, Timing)> {
+    let mut writer = out.map(Av2SubmissionWriter::create).transpose()?;
+    let (mut single, mut worlds) = (Av2Accumulator::new(), Av2Accumulator::new());
+    let timing = run(files, forecaster, options, "evaluating", &mut |s| {
+        let truth = av2(&s.truth);
+        let focal = Av2Entry::single(truth, &s.tracks)?;
+        let world = Av2Entry::worlds(truth, &s.tracks)?;
+        focal.score(truth, &mut single, false)?;
+        world.score(truth, &mut worlds, true)?;
+        if let Some(w) = &mut writer {
+            w.add(if multi_agent { &world } else { &focal }, truth)?;
+        }
+        Ok(())
+    })?;
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    Ok((Av2Report { multi_agent: worlds.report().multi_agent, ..single.report() }, timing))
+}
+
 /// Waymo's metrics (marginal) of a checkpoint, or of constant velocity without one, on a split.
 pub fn waymo_metrics(checkpoint: Option<&Path>, data: &GroundTruth) -> anyhow::Result<Report> {
-    let forecaster = match checkpoint {
-        Some(c) => Forecaster::Model(Box::new(load(c, "cpu")?)),
-        None => Forecaster::ConstantVelocity,
-    };
+    let forecaster = forecaster_of(checkpoint)?;
     let mut scoring = Scoring::new(None)?;
     let options = Options { batch_scenes: 8, keep_scenarios: false };
     run(data.files()?, &forecaster, options, "evaluating", &mut |s| {
-        let entry = submission_entry(&s.truth.scenario_id, s.tracks, false);
-        let groups = check_entry(&entry, s.index, &s.truth)?;
-        scoring.add(&s.truth, &groups)
+        let truth = womd(&s.truth);
+        let entry = submission_entry(&truth.scenario_id, s.tracks, false);
+        let groups = check_entry(&entry, s.index, truth)?;
+        scoring.add(truth, &groups)
     })?;
     scoring.finish()
+}
+
+/// The AV2 metrics of a checkpoint, or of constant velocity without one, on a split.
+pub fn av2_metrics(checkpoint: Option<&Path>, data: &GroundTruth) -> anyhow::Result<Av2Report> {
+    let forecaster = forecaster_of(checkpoint)?;
+    Ok(eval_av2(data.files()?, &forecaster, Options { batch_scenes: 8, keep_scenarios: false }, None, false)?.0)
+}
+
+fn forecaster_of(checkpoint: Option<&Path>) -> anyhow::Result<Forecaster> {
+    Ok(match checkpoint {
+        Some(c) => Forecaster::Model(Box::new(load(c, "cpu")?)),
+        None => Forecaster::ConstantVelocity,
+    })
 }
 
 #[derive(clap::Args)]

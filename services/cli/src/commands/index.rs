@@ -1,49 +1,34 @@
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::Context;
-use rayon::prelude::*;
-use scenemotion_formats::index::{index_file, write_index};
+use scenemotion_formats::index::write_index;
 
-use super::progress;
-use crate::inputs::expand;
+use crate::inputs::index_rows;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// TFRecord shards: files, folders of shards, or glob patterns (quote them).
+    /// WOMD TFRecord shards (files, folders of shards) or Argoverse 2 scenario folders (a
+    /// scenario's folder, or a split folder such as `train/` holding them), or glob patterns
+    /// (quote them); one dataset per index.
     #[arg(required = true)]
     inputs: Vec<String>,
     /// The Arrow IPC file to write.
     #[arg(long)]
     out: PathBuf,
-    /// Count and skip corrupt records instead of stopping at the first one.
+    /// Count and skip corrupt records (and incomplete or corrupt AV2 folders) instead of
+    /// stopping at the first one.
     #[arg(long)]
     skip_corrupt: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let files = expand(&args.inputs)?;
-    let bar = progress(files.len() as u64, "index shards");
-    let skipped = AtomicU64::new(0);
-    let per_file = files
-        .par_iter()
-        .map(|file| {
-            let found = index_file(file, args.skip_corrupt)?;
-            for err in &found.skipped {
-                tracing::warn!("skipped: {err}");
-            }
-            skipped.fetch_add(found.skipped.len() as u64, Ordering::Relaxed);
-            bar.inc(1);
-            Ok(found.rows)
-        })
-        .collect::<Result<Vec<_>, scenemotion_formats::FormatError>>()?;
-    bar.finish_and_clear();
-    let rows: Vec<_> = per_file.into_iter().flatten().collect();
+    let (rows, skipped) = index_rows(&args.inputs, args.skip_corrupt)?;
+    anyhow::ensure!(!rows.is_empty(), "no scenarios in {:?}", args.inputs);
+    scenemotion_formats::index::IndexedScenarios::new(rows.clone()).dataset().map_err(anyhow::Error::msg)?;
     write_index(&args.out, &rows).with_context(|| format!("writing {}", args.out.display()))?;
-    let skipped = skipped.into_inner();
     if skipped > 0 {
-        tracing::warn!("skipped {skipped} corrupt records");
+        tracing::warn!("skipped {skipped} corrupt records or scenario folders");
     }
-    tracing::info!(files = files.len(), scenarios = rows.len(), skipped, "wrote {}", args.out.display());
+    tracing::info!(scenarios = rows.len(), skipped, "wrote {}", args.out.display());
     Ok(())
 }

@@ -4,7 +4,7 @@ use std::time::Instant;
 use anyhow::Context;
 use rayon::prelude::*;
 use scenemotion_samples::cache::{ShardInfo, write_manifest, write_shard};
-use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, Ranking, collate};
+use scenemotion_samples::{AlignedBytes, BatchRef, Layout, Ranking, collate};
 use scenemotion_transport::IndexedSource;
 
 use super::data::parse_ranking;
@@ -35,7 +35,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let scenarios = open_scenarios(&args.data, args.skip_corrupt)?;
     let rows = scenarios.rows().to_vec();
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let dims = Dims::WOMD;
+    let dims = scenemotion_samples::dims_for(scenarios.dataset().map_err(anyhow::Error::msg)?);
     let shards: Vec<Vec<usize>> =
         (0..rows.len()).collect::<Vec<_>>().chunks(args.scenes_per_shard).map(<[usize]>::to_vec).collect();
     let bar = progress(rows.len() as u64, "preprocess scenes");

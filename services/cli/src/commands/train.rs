@@ -8,10 +8,10 @@ use anyhow::{Context, bail};
 use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::cache::SampleCache;
 use scenemotion_samples::order::Share;
-use scenemotion_samples::{Augmentation, Dims, Ranking, SceneSource};
+use scenemotion_samples::{Augmentation, Ranking, SceneSource};
 use scenemotion_telemetry::trainer::TrainerMetrics;
 use scenemotion_training::checkpoint::{self, Checkpoint};
-use scenemotion_training::config::DataSource;
+use scenemotion_training::config::{DataSource, DatasetName};
 use scenemotion_training::distributed::DataParallel;
 use scenemotion_training::trainer::RunEnd;
 use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
@@ -103,10 +103,37 @@ pub fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + 
         if cache.ranking != Ranking::Training {
             bail!("{dir} was built with the {:?} ranking; training needs the training ranking", cache.ranking);
         }
+        if cache.dims != config.data.dataset.dims() {
+            bail!(
+                "{dir} holds views of another horizon than data.dataset = \"{}\" ({:?})",
+                config.data.dataset.name(),
+                cache.dims
+            );
+        }
         return Ok(Box::new(cache));
     }
     let scenarios = open_scenarios(&config.data.train, config.data.skip_corrupt)?;
-    Ok(Box::new(IndexedSource::new(scenarios, Dims::WOMD, Ranking::Training, config.data.skip_corrupt)))
+    check_dataset(&scenarios, config, "data.train")?;
+    Ok(Box::new(IndexedSource::new(scenarios, config.data.dataset.dims(), Ranking::Training, config.data.skip_corrupt)))
+}
+
+/// Refuses scenarios of another dataset than the run config's (the horizon differs).
+pub fn check_dataset(
+    scenarios: &scenemotion_formats::index::IndexedScenarios,
+    config: &TrainConfig,
+    what: &str,
+) -> anyhow::Result<()> {
+    let found = match scenarios.dataset().map_err(anyhow::Error::msg)? {
+        scenemotion_formats::Dataset::Womd => DatasetName::Womd,
+        scenemotion_formats::Dataset::Av2 => DatasetName::Av2,
+    };
+    anyhow::ensure!(
+        found == config.data.dataset,
+        "{what} holds {} scenarios but data.dataset = \"{}\": one run trains on one dataset (for AV2 set data.dataset = \"av2\" and model.future = 60)",
+        found.name(),
+        config.data.dataset.name()
+    );
+    Ok(())
 }
 
 /// `host:port` with the port moved up by the local rank, so that trainers sharing a machine
@@ -151,7 +178,7 @@ pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize)
         epochs: config.epochs(),
         sampling: config.sampling()?,
         share: Share { rank, world_size, batch_scenes: config.data.batch_scenes },
-        dims: Dims::WOMD,
+        dims: config.data.dataset.dims(),
         augmentation: config.data.augment.then_some(Augmentation::PAPER),
         scenes,
     })
@@ -207,13 +234,10 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         None
     } else {
         let scenarios = open_scenarios(&config.data.val, config.data.skip_corrupt)?;
-        let source = IndexedSource::new(scenarios, Dims::WOMD, Ranking::Evaluation, config.data.skip_corrupt);
-        Some(ValidationSet::new(
-            Box::new(source),
-            Dims::WOMD,
-            config.validation.max_scenes,
-            config.validation.batch_scenes,
-        ))
+        check_dataset(&scenarios, &config, "data.val")?;
+        let dims = config.data.dataset.dims();
+        let source = IndexedSource::new(scenarios, dims, Ranking::Evaluation, config.data.skip_corrupt);
+        Some(ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes))
     };
 
     let total = plan.epochs * plan.batches_per_epoch();

@@ -32,6 +32,10 @@ impl SceneSource for Blank {
         self.0
     }
 
+    fn dims(&self) -> Dims {
+        Dims::WOMD
+    }
+
     fn fill(&mut self, _: usize, _: &mut SceneMut<'_>) -> Result<bool, SampleError> {
         Ok(true)
     }

@@ -63,7 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         None => {
             let source = args.data.open()?;
-            let plan = args.plan.plan(source.len())?;
+            let plan = args.plan.plan(source.len(), source.dims())?;
             let from: Position = args.from.parse().map_err(anyhow::Error::msg)?;
             (source, plan, args.job.clone(), from)
         }
