@@ -49,6 +49,10 @@ pub struct DataConfig {
     pub val: Vec<String>,
     /// Scenes per training batch (the paper: 28 per GPU).
     pub batch_scenes: usize,
+    /// Micro-batches per optimizer step: K batches of `batch_scenes` make the update of one
+    /// batch of K x `batch_scenes` (for cards without the memory for it). A step never spans
+    /// two epochs, so an epoch's last step may hold fewer.
+    pub accumulate: usize,
     /// `shuffle` (a shuffled pass per epoch) or `draws=F` (F of the split drawn with replacement).
     pub sampling: String,
     /// History dropout and the scene-frame shift.
@@ -207,6 +211,7 @@ impl Default for DataConfig {
             train_cache: None,
             val: Vec::new(),
             batch_scenes: 28,
+            accumulate: 1,
             sampling: "draws=0.25".into(),
             augment: true,
             skip_corrupt: false,
@@ -282,6 +287,9 @@ impl TrainConfig {
         self.model.check().map_err(|e| TrainError::Config(e.to_string()))?;
         if self.data.batch_scenes == 0 || self.validation.batch_scenes == 0 {
             return bad("batch_scenes must be at least 1");
+        }
+        if self.data.accumulate == 0 {
+            return bad("data.accumulate must be at least 1");
         }
         let future = self.data.dataset.dims().future;
         if self.model.future != future {

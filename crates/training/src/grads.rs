@@ -111,6 +111,34 @@ impl FlatGradients {
         Ok((FlatGradients { values, slots, device }, waiting.elapsed()))
     }
 
+    /// Adds another micro-batch's gradients (same model, so the same layout).
+    pub fn add(&mut self, other: &FlatGradients) {
+        self.values.iter_mut().zip(&other.values).for_each(|(a, b)| *a += *b);
+        for (slot, o) in self.slots.iter_mut().zip(&other.slots) {
+            slot.present |= o.present;
+        }
+        if self.device.is_none() {
+            self.device.clone_from(&other.device);
+        }
+    }
+
+    /// These gradients summed over all ranks of `collective`, in buckets that are reduced one
+    /// after another; also the time spent blocked on them.
+    pub fn summed_over(
+        self,
+        collective: &Collective,
+        bucket_elements: usize,
+    ) -> Result<(Self, std::time::Duration), CollectiveError> {
+        let pending: Vec<_> =
+            self.values.chunks(bucket_elements.max(1)).map(|b| collective.all_reduce_sum(b.to_vec())).collect();
+        let waiting = std::time::Instant::now();
+        let mut values = Vec::with_capacity(self.values.len());
+        for p in pending {
+            values.extend_from_slice(&p.wait()?);
+        }
+        Ok((FlatGradients { values, slots: self.slots, device: self.device }, waiting.elapsed()))
+    }
+
     /// The global L2 norm, in f64 so that millions of squares do not lose precision; not finite
     /// when any gradient is not.
     pub fn norm(&self) -> f64 {

@@ -203,34 +203,66 @@ impl Trainer {
         self.config.optim.lr * 0.5f64.powi(halvings.min(1000) as i32)
     }
 
-    /// One optimizer step on `batch`, which must be the batch at `self.next_position()`.
-    pub fn step(&mut self, batch: &scenemotion_samples::BatchRef<'_>) -> Result<StepReport, TrainError> {
+    /// One optimizer step on `batches`, the micro-batches of the step (one, or `data.accumulate`
+    /// of them), the first of which must be the batch at `self.next_position()`. With several,
+    /// the loss of each is normalised by the counts of all of them and their gradients are
+    /// summed, so the update is that of one batch holding them all.
+    pub fn step(&mut self, batches: &[scenemotion_samples::BatchRef<'_>]) -> Result<StepReport, TrainError> {
         let started = Instant::now();
-        let position = Position { epoch: batch.epoch, batch: batch.batch_index };
+        let first = batches.first().ok_or_else(|| TrainError::Config("a step needs a batch".into()))?;
+        let position = Position { epoch: first.epoch, batch: first.batch_index };
         let stage = stage_of(&self.config, position.epoch);
         let learning_rate = self.learning_rate(position.epoch);
-        self.device.seed(step_seed(self.state.seed ^ ((self.rank() as u64) << 48), self.state.step));
-        let x = Inputs::from_batch(batch, &self.device)?;
+        let inputs: Vec<Inputs> =
+            batches.iter().map(|b| Inputs::from_batch(b, &self.device)).collect::<Result<_, _>>()?;
         let mut communication = Duration::ZERO;
         let mut collective_wait = Duration::ZERO;
         let bytes_before = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent());
-        // With peers, the loss is normalised by the counts of every rank's batch, so that the
-        // summed gradients are those of the union of the batches.
-        let counts = match &self.dp {
-            Some(dp) => {
-                let local = LossCounts::of(&x.targets);
-                let t = Instant::now();
-                let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
-                communication += t.elapsed();
-                collective_wait += t.elapsed();
-                Some(LossCounts { steps: global[0], agents: global[1] })
+        // With peers or micro-batches, the loss is normalised by the counts of every rank's
+        // micro-batches, so that the summed gradients are those of the union of the batches.
+        let counts = if self.dp.is_some() || inputs.len() > 1 {
+            let local = inputs.iter().map(|x| LossCounts::of(&x.targets)).fold(
+                LossCounts { steps: 0.0, agents: 0.0 },
+                |a, b| LossCounts { steps: a.steps + b.steps, agents: a.agents + b.agents },
+            );
+            match &self.dp {
+                Some(dp) => {
+                    let t = Instant::now();
+                    let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
+                    communication += t.elapsed();
+                    collective_wait += t.elapsed();
+                    Some(LossCounts { steps: global[0], agents: global[1] })
+                }
+                None => Some(local),
             }
-            None => None,
+        } else {
+            None
         };
-        let out = self.model.forward(&x, &self.config.model);
-        let parts = loss_normalised(&out, &x.targets, stage, counts);
-        let (mut total, mut nll, mut ce) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
-        let grads = total.is_finite().then(|| GradientsParams::from_grads(parts.total.backward(), &self.model));
+        let (mut total, mut nll, mut ce) = (0.0, 0.0, 0.0);
+        let mut single = None;
+        let mut summed: Option<FlatGradients> = None;
+        for (k, x) in inputs.iter().enumerate() {
+            // Dropout of micro-batch k (k = 0 is a step's own seed).
+            let seed = self.state.seed ^ ((self.rank() as u64) << 48) ^ ((k as u64) << 40);
+            self.device.seed(step_seed(seed, self.state.step));
+            let out = self.model.forward(x, &self.config.model);
+            let parts = loss_normalised(&out, &x.targets, stage, counts);
+            let (t, n, c) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
+            (total, nll, ce) = (total + t, nll + n, ce + c);
+            if !t.is_finite() {
+                break;
+            }
+            let grads = GradientsParams::from_grads(parts.total.backward(), &self.model);
+            if inputs.len() == 1 {
+                single = Some(grads);
+            } else {
+                let flat = FlatGradients::collect(&self.model, &grads);
+                match &mut summed {
+                    Some(sum) => sum.add(&flat),
+                    None => summed = Some(flat),
+                }
+            }
+        }
         if let Some(dp) = &self.dp {
             // Every rank learns the job's loss and whether any rank's was not finite.
             let local = if total.is_finite() {
@@ -250,27 +282,38 @@ impl Trainer {
         }
         let mut gradient_norm = f64::NAN;
         let mut skipped = true;
-        if let (true, Some(grads)) = (total.is_finite(), grads) {
-            let mut flat = match &self.dp {
-                Some(dp) => {
+        if total.is_finite() {
+            let flat = match (&self.dp, single, summed) {
+                (Some(dp), Some(grads), _) => {
                     let t = Instant::now();
                     let (flat, waited) =
                         FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?;
                     communication += t.elapsed();
                     collective_wait += waited;
-                    flat
+                    Some(flat)
                 }
-                None => FlatGradients::collect(&self.model, &grads),
+                (Some(dp), None, Some(sum)) => {
+                    let t = Instant::now();
+                    let (flat, waited) = sum.summed_over(&dp.collective, dp.bucket_elements)?;
+                    communication += t.elapsed();
+                    collective_wait += waited;
+                    Some(flat)
+                }
+                (None, Some(grads), _) => Some(FlatGradients::collect(&self.model, &grads)),
+                (None, None, sum) => sum,
+                (Some(_), None, None) => None,
             };
-            drop(grads);
-            gradient_norm = flat.clip(self.config.optim.clip_norm);
-            skipped = !gradient_norm.is_finite();
-            if !skipped {
-                let model = self.model.clone();
-                self.model = self.optimizer.step(learning_rate, model, flat.into_params());
+            if let Some(mut flat) = flat {
+                gradient_norm = flat.clip(self.config.optim.clip_norm);
+                skipped = !gradient_norm.is_finite();
+                if !skipped {
+                    let model = self.model.clone();
+                    self.model = self.optimizer.step(learning_rate, model, flat.into_params());
+                }
             }
         }
         let bytes_sent = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent()) - bytes_before;
+        let scenes: usize = batches.iter().map(|b| b.scenes).sum();
         self.state.step += 1;
         if skipped {
             self.state.skipped_steps += 1;
@@ -278,8 +321,8 @@ impl Trainer {
             tracing::warn!(step = self.state.step, batch = %position, loss = total, gradient_norm, "non-finite loss or gradient: step skipped");
         } else {
             self.state.nonfinite_in_row = 0;
-            self.state.scenes_trained += batch.scenes as u64;
-            self.state.samples_trained += (batch.scenes * batch.dims.views) as u64;
+            self.state.scenes_trained += scenes as u64;
+            self.state.samples_trained += batches.iter().map(|b| (b.scenes * b.dims.views) as u64).sum::<u64>();
         }
         Ok(StepReport {
             step: self.state.step,
@@ -291,7 +334,7 @@ impl Trainer {
             learning_rate,
             gradient_norm,
             skipped,
-            scenes: batch.scenes,
+            scenes,
             data_wait: Duration::ZERO,
             communication,
             collective_wait,
@@ -319,16 +362,41 @@ impl Trainer {
                 break RunEnd::StepLimit;
             }
             let wait_started = Instant::now();
-            let Some(received) = source.next_batch()? else { break RunEnd::Finished };
-            let data_wait = wait_started.elapsed();
-            let batch = received.batch()?;
-            let got = Position { epoch: batch.epoch, batch: batch.batch_index };
-            if got != expected {
-                return Err(TrainError::OutOfOrder { expected: expected.to_string(), got: got.to_string() });
-            }
-            let mut report = self.step(&batch)?;
-            drop(received);
-            report.data_wait = data_wait;
+            let accumulate = self.config.data.accumulate.max(1);
+            let mut report = if accumulate == 1 {
+                let Some(received) = source.next_batch()? else { break RunEnd::Finished };
+                let batch = received.batch()?;
+                check_position(&batch, expected)?;
+                let data_wait = wait_started.elapsed();
+                let mut report = self.step(std::slice::from_ref(&batch))?;
+                report.data_wait = data_wait;
+                report
+            } else {
+                // The step's micro-batches, copied out of the source (its buffers are few and
+                // reused), never across the end of an epoch.
+                let mut micro = Vec::with_capacity(accumulate);
+                let mut next = Some(expected);
+                while let Some(at) = next.filter(|p| p.epoch == expected.epoch && micro.len() < accumulate) {
+                    let Some(received) = source.next_batch()? else { break };
+                    check_position(&received.batch()?, at)?;
+                    let mut copy = scenemotion_samples::AlignedBytes::zeroed(received.bytes().len());
+                    copy.as_mut_slice().copy_from_slice(received.bytes());
+                    micro.push(copy);
+                    next = source.position();
+                }
+                if micro.is_empty() {
+                    break RunEnd::Finished;
+                }
+                let data_wait = wait_started.elapsed();
+                let batches: Vec<_> = micro
+                    .iter()
+                    .map(|b| scenemotion_samples::BatchRef::parse(b.as_slice()))
+                    .collect::<Result<_, _>>()?;
+                let mut report = self.step(&batches)?;
+                report.data_wait = data_wait;
+                report
+            };
+            let data_wait = report.data_wait;
             report.duration += data_wait;
             let next = source.position();
             self.state.next = next.map(|p| p.to_string());
@@ -520,6 +588,15 @@ fn save_optimizer(optimizer: &ModuleOptimizer, path: &std::path::Path) -> Result
         writer = writer.with_metadata(key, value);
     }
     writer.write_to_file(path).map_err(|e| fail(&e))
+}
+
+/// The batch must be the one the plan says comes now.
+fn check_position(batch: &scenemotion_samples::BatchRef<'_>, expected: Position) -> Result<(), TrainError> {
+    let got = Position { epoch: batch.epoch, batch: batch.batch_index };
+    if got != expected {
+        return Err(TrainError::OutOfOrder { expected: expected.to_string(), got: got.to_string() });
+    }
+    Ok(())
 }
 
 /// The stage an epoch belongs to.

@@ -188,3 +188,37 @@ fn checkpoints_keep_the_newest_and_ignore_partial_ones() {
     let resumed = Trainer::resume(config.clone(), &device, &latest, None).unwrap();
     assert_eq!(resumed.next_position(), None, "the run was over");
 }
+
+/// Every weight, in module order.
+fn values(trainer: &Trainer) -> Vec<f32> {
+    weights(trainer).into_iter().map(f32::from_bits).collect()
+}
+
+#[test]
+fn accumulated_micro_batches_make_the_update_of_one_larger_batch() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(8);
+    let device = burn::prelude::Device::flex();
+    let run = |extra: &[&str]| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = config(dir.path(), extra);
+        // Without dropout: a micro-batch's masks are not those of its rows in the larger batch.
+        c.model.dropout = 0.0;
+        let mut trainer = Trainer::new(c.clone(), &device, None);
+        let seen = losses(&mut trainer, &mut source(&c, data, Position::default()));
+        (seen.len(), values(&trainer))
+    };
+    // 8 scenes an epoch: 2 steps of one batch of 4, or 2 steps of two micro-batches of 2.
+    let (steps, whole) = run(&["data.batch_scenes=4"]);
+    let (micro_steps, accumulated) = run(&["data.batch_scenes=2", "data.accumulate=2"]);
+    assert_eq!((steps, micro_steps), (6, 6), "3 epochs of 2 steps either way");
+    let scale = whole.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = whole.iter().zip(&accumulated).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    // Summation order only (each micro-batch pads to its own longest view): a few 1e-6.
+    assert!(worst / scale < 5e-5, "the accumulated run differs by {:.2e} of the weights' scale", worst / scale);
+    eprintln!("2 micro-batches of 2 against batches of 4: largest difference {:.2e} of the weights' scale", worst / scale);
+    // And not by accident: one micro-batch per step is another update.
+    let (_, halves) = run(&["data.batch_scenes=2"]);
+    let apart = whole.iter().zip(&halves).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(apart / scale > 1e-3, "batches of 2 should train differently: {:.2e}", apart / scale);
+}
