@@ -17,6 +17,8 @@ use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn_flex::FlexTensor;
 
 use crate::cpu_attention;
+#[cfg(feature = "wgpu")]
+use crate::gpu_attention;
 
 /// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
 /// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
@@ -29,14 +31,24 @@ pub trait AttentionBackend: Backend {
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
-        let out = Self::float_matmul(attention_weights::<Self>(q, k, Some(hidden.clone())), v);
-        Self::float_mul(out, seen_queries::<Self>(hidden))
+        composed_attention::<Self>(q, k, v, hidden)
     }
 
     /// The same with every key visible.
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
         Self::float_matmul(attention_weights::<Self>(q, k, None), v)
     }
+}
+
+/// Masked attention out of tensor operations.
+fn composed_attention<B: Backend>(
+    q: FloatTensor<B>,
+    k: FloatTensor<B>,
+    v: FloatTensor<B>,
+    hidden: BoolTensor<B>,
+) -> FloatTensor<B> {
+    let out = B::float_matmul(attention_weights::<B>(q, k, Some(hidden.clone())), v);
+    B::float_mul(out, seen_queries::<B>(hidden))
 }
 
 /// `softmax(q k^T)` with masked keys at a large negative value (a row with every key masked
@@ -99,8 +111,25 @@ fn hidden_keys(hidden: &FlexTensor) -> Option<Vec<u8>> {
 /// The callers scale q.
 const UNSCALED: AttentionModuleOptions = AttentionModuleOptions { scale: Some(1.0), softcap: None, is_causal: false };
 
+/// Our kernels (`gpu_attention`) where the mask is per key, tensor operations otherwise.
 #[cfg(feature = "wgpu")]
-impl AttentionBackend for burn::backend::Cube {}
+impl AttentionBackend for burn::backend::Cube {
+    fn masked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        hidden: BoolTensor<Self>,
+    ) -> FloatTensor<Self> {
+        match gpu_attention::key_validity(hidden.clone()) {
+            Some(valid) => gpu_attention::attention(q, k, v, Some(valid)),
+            None => composed_attention::<Self>(q, k, v, hidden),
+        }
+    }
+
+    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+        gpu_attention::attention(q, k, v, None)
+    }
+}
 
 /// The gradients of q, k and v of an attention given its inputs, output and the output's
 /// gradient; by default out of tensor operations.
@@ -164,7 +193,24 @@ impl AttentionGradients for Flex {
 }
 
 #[cfg(feature = "wgpu")]
-impl AttentionGradients for burn::backend::Cube {}
+impl AttentionGradients for burn::backend::Cube {
+    fn attention_gradients(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        out: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        hidden: Option<BoolTensor<Self>>,
+    ) -> [FloatTensor<Self>; 3] {
+        match hidden {
+            None => gpu_attention::gradients(q, k, v, out, grad_out, None),
+            Some(hidden) => match gpu_attention::key_validity(hidden.clone()) {
+                Some(valid) => gpu_attention::gradients(q, k, v, out, grad_out, Some(valid)),
+                None => composed_gradients::<Self>(q, k, v, out, grad_out, Some(hidden)),
+            },
+        }
+    }
+}
 
 #[derive(Debug)]
 struct AttentionGradient;

@@ -16,6 +16,8 @@ mod cpu_norm;
 pub mod dense;
 pub mod dropout;
 pub mod encoder;
+#[cfg(feature = "wgpu")]
+mod gpu_attention;
 pub mod input;
 pub mod layers;
 pub mod loss;

@@ -20,11 +20,7 @@ fn wgpu_and_cpu_give_the_same_outputs() {
     let mut on_gpu = SceneMotion::new(&config, &gpu);
     load_record(&mut on_gpu, &path).unwrap();
 
-    let scenario = scenemotion_synth::generate(4, 0);
-    let dims = Dims::WOMD;
-    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
-    let mut source = MemoryScenes { scenarios: std::slice::from_ref(&scenario), dims, ranking: Ranking::Evaluation };
-    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0).unwrap();
+    let bytes = batch_bytes(&scenemotion_synth::generate(4, 0));
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let a = model.forward(&Inputs::from_batch(&batch, &cpu).unwrap(), &config);
     let b = on_gpu.forward(&Inputs::from_batch(&batch, &gpu).unwrap(), &config);
@@ -34,40 +30,167 @@ fn wgpu_and_cpu_give_the_same_outputs() {
     assert!(worst < 1e-3, "largest relative difference {worst}");
 }
 
-/// Attention's own backward pass on wgpu (tensor operations) gives flex's kernel's gradients.
+/// The fused attention kernels on wgpu give the outputs and gradients of flex's kernel on the
+/// real scenario's key masks (its eight views' tokens, as the reduction decoder reads them, and
+/// a ninth view that sees no key), at the model's 4 heads of 64 and its 128 queries; and the
+/// same inputs unmasked.
 #[test]
-fn attention_gradients_on_wgpu_match_the_cpu() {
-    use burn::backend::Dispatch;
+fn attention_kernels_on_wgpu_match_the_cpu_on_the_real_scenario() {
     use burn::tensor::Distribution;
+
+    let cpu = Device::flex().autodiff();
+    let bytes = batch_bytes(&real_scenario());
+    let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &Device::flex()).unwrap();
+    let valid = Tensor::cat(vec![x.focal.valid, x.other.valid, x.light.valid, x.map.valid], 1);
+    let [views, lk] = valid.dims();
+    let valid = Tensor::cat(
+        vec![valid, Tensor::<2, Bool>::from_data(TensorData::new(vec![false; lk], [1, lk]), &Device::flex())],
+        0,
+    );
+    let hidden = Tensor::<4, Bool>::from_data(valid.bool_not().reshape([views + 1, 1, 1, lk]).into_data(), &cpu);
+
+    let (batch, heads, lq, d) = (views + 1, 4, 128, 64);
+    cpu.seed(3);
+    let random = |shape: [usize; 4], std: f64| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &cpu);
+    // Scores of a few units, as the model's scaled queries give.
+    let (q, k, v) =
+        (random([batch, heads, lq, d], 0.3), random([batch, heads, lk, d], 0.3), random([batch, heads, lk, d], 1.0));
+    let weights = random([batch, heads, lq, d], 1.0);
+    for masked in [true, false] {
+        let hidden = masked.then(|| hidden.clone());
+        let on_cpu = attention_and_gradients(&cpu, [&q, &k, &v], &weights, hidden.as_ref());
+        let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
+        let on_gpu = attention_and_gradients(&gpu, [&q, &k, &v], &weights, hidden.as_ref());
+        if masked {
+            // The view that sees no key: output 0 and no gradient to its queries.
+            let last = views * heads * lq * d;
+            assert!(on_gpu[0][last..].iter().all(|&x| x == 0.0), "output of queries without keys");
+            assert!(on_gpu[1][last..].iter().all(|&x| x == 0.0), "dq of queries without keys");
+        }
+        assert_same(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
+    }
+}
+
+/// Output and the gradients of q, k and v of `sum(attention * weights)` on `device`.
+fn attention_and_gradients(
+    device: &Device,
+    [q, k, v]: [&Tensor<4>; 3],
+    weights: &Tensor<4>,
+    hidden: Option<&Tensor<4, Bool>>,
+) -> [Vec<f32>; 4] {
+    use burn::backend::Dispatch;
     use scenemotion_model::attention::AttentionBackend;
 
-    let (batch, heads, lq, lk, d) = (2, 2, 5, 40, 8);
-    let cpu = Device::flex().autodiff();
-    cpu.seed(3);
-    let random = |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &cpu);
-    let (q, k, v) = (random([batch, heads, lq, d]), random([batch, heads, lk, d]), random([batch, heads, lk, d]));
-    let weights = random([batch, heads, lq, d]);
-    // Batch entry 0 sees no key; entry 1 every third key.
-    let hidden: Vec<bool> = (0..batch * lk).map(|i| i < lk || (i - lk) % 3 != 0).collect();
-    let hidden = Tensor::<4, Bool>::from_data(TensorData::new(hidden, [batch, 1, 1, lk]), &cpu);
+    let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).require_grad();
+    let (q, k, v) = (on(q), on(k), on(v));
+    let (qd, kd, vd) = (q.clone().into_dispatch(), k.clone().into_dispatch(), v.clone().into_dispatch());
+    let out = Tensor::<4>::from_dispatch(match hidden {
+        Some(hidden) => <Dispatch as AttentionBackend>::masked_attention(
+            qd,
+            kd,
+            vd,
+            Tensor::<4, Bool>::from_data(hidden.to_data(), device).into_dispatch(),
+        ),
+        None => <Dispatch as AttentionBackend>::unmasked_attention(qd, kd, vd),
+    });
+    let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+    let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+    [values(out), values(q.grad(&grads).unwrap()), values(k.grad(&grads).unwrap()), values(v.grad(&grads).unwrap())]
+}
 
-    let gradients = |device: &Device| {
-        let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).require_grad();
-        let (q, k, v) = (on(&q), on(&k), on(&v));
-        let hidden = Tensor::<4, Bool>::from_data(hidden.to_data(), device);
-        let out = Tensor::<4>::from_dispatch(<Dispatch as AttentionBackend>::masked_attention(
-            q.clone().into_dispatch(),
-            k.clone().into_dispatch(),
-            v.clone().into_dispatch(),
-            hidden.into_dispatch(),
-        ));
-        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
-        let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
-        [values(out), values(q.grad(&grads).unwrap()), values(k.grad(&grads).unwrap()), values(v.grad(&grads).unwrap())]
+/// The paper's model on the real scenario: the loss and trajectories on wgpu equal flex's to
+/// 1e-4, and every parameter's gradient to 1e-3 of its norm (each is a sum over thousands of
+/// tokens through 18 layers, added in another order on the GPU: 0.6 to 1.1e-4 measured). Its attention is masked over the
+/// views' tokens and unmasked in the decoder, with the kernels on both sides.
+#[test]
+fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
+    use scenemotion_model::loss::{Winner, loss};
+
+    let config = ModelConfig { dropout: 0.0, ..ModelConfig::default() };
+    let cpu = Device::flex().autodiff();
+    cpu.seed(4);
+    let model = SceneMotion::new(&config, &cpu);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("paper.bpk");
+    save_record(&model, &path).unwrap();
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
+    let mut on_gpu = SceneMotion::new(&config, &gpu);
+    load_record(&mut on_gpu, &path).unwrap();
+
+    let bytes = batch_bytes(&real_scenario());
+    let batch = BatchRef::parse(bytes.as_slice()).unwrap();
+    let run = |model: &SceneMotion, device: &Device| {
+        let x = Inputs::from_batch(&batch, device).unwrap();
+        let out = model.forward(&x, &config);
+        let trajectories = out.trajectories.clone().into_data().try_to_vec::<f32>().unwrap();
+        let total = loss(&out, &x.targets, Winner::Joint).total;
+        let value = total.clone().into_data().try_to_vec::<f32>().unwrap();
+        let grads = burn::optim::GradientsParams::from_grads(total.backward(), model);
+        ([value, trajectories], parameter_gradients(model, &grads))
     };
-    let on_cpu = gradients(&cpu);
-    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
+    let (outputs_cpu, gradients_cpu) = run(&model, &cpu);
+    let (outputs_gpu, gradients_gpu) = run(&on_gpu, &gpu);
+    assert_same(&["loss", "trajectories"], &outputs_cpu, &outputs_gpu);
+    assert_eq!(gradients_cpu.len(), gradients_gpu.len());
+    // Parameters the loss does not depend on (the keys' biases, which softmax cancels) get
+    // rounding noise on both sides: theirs is held to an absolute bound, 1e-6 of the whole
+    // gradient's norm, and every other parameter's to 1e-3 of its own.
+    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let noise = 1e-6 * norm(&gradients_cpu.concat());
+    let mut worst = 0.0f32;
+    for (i, (a, b)) in gradients_cpu.iter().zip(&gradients_gpu).enumerate() {
+        let error = norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>());
+        if norm(a) > noise {
+            worst = worst.max(error / norm(a));
+            assert!(error < 1e-3 * norm(a), "parameter {i}: gradient differs by {:.2e} of its norm", error / norm(a));
+        } else {
+            assert!(
+                error < noise,
+                "parameter {i}: a gradient of {:.2e} (rounding noise) differs by {error:.2e}",
+                norm(a)
+            );
+        }
+    }
+    eprintln!("largest gradient difference {worst:.2e} of a parameter's gradient norm");
+}
+
+/// The real WOMD scenario if the sample data is there, a generated one otherwise.
+fn real_scenario() -> scenemotion_formats::Scenario {
+    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    let path = dir.join("womd/motion_data_one_scenario.tfrecord");
+    match scenemotion_formats::ScenarioReader::open(&path) {
+        Ok(mut reader) => reader.next().expect("one record").expect("decodes").1,
+        Err(_) => {
+            eprintln!("sample data not found at {}: using a generated scene", path.display());
+            scenemotion_synth::generate(1, 0)
+        }
+    }
+}
+
+fn batch_bytes(scenario: &scenemotion_formats::Scenario) -> AlignedBytes {
+    let dims = Dims::WOMD;
+    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
+    let mut source = MemoryScenes { scenarios: std::slice::from_ref(scenario), dims, ranking: Ranking::Evaluation };
+    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0).unwrap();
+    bytes
+}
+
+/// Every float parameter's gradient in module order (zeros where a parameter has none).
+fn parameter_gradients(model: &SceneMotion, grads: &burn::optim::GradientsParams) -> Vec<Vec<f32>> {
+    struct Collect<'a>(&'a burn::optim::GradientsParams, Vec<Vec<f32>>);
+    impl burn::module::ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.1.push(match self.0.get::<D>(param.id) {
+                Some(grad) => grad.into_data().try_to_vec::<f32>().unwrap(),
+                None => vec![0.0; param.val().shape().num_elements()],
+            });
+        }
+    }
+    let mut collect = Collect(grads, Vec::new());
+    model.visit(&mut collect);
+    collect.1
 }
 
 /// The dense operation's output and gradients on wgpu (burn's linear and ReLU with their own
@@ -174,6 +297,7 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
 /// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
 fn assert_same(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>]) {
     for (name, (a, b)) in names.iter().zip(on_cpu.iter().zip(on_gpu)) {
+        assert_eq!(a.len(), b.len(), "{name}: lengths");
         let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
     }

@@ -216,7 +216,10 @@ fn accumulated_micro_batches_make_the_update_of_one_larger_batch() {
     let worst = whole.iter().zip(&accumulated).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     // Summation order only (each micro-batch pads to its own longest view): a few 1e-6.
     assert!(worst / scale < 5e-5, "the accumulated run differs by {:.2e} of the weights' scale", worst / scale);
-    eprintln!("2 micro-batches of 2 against batches of 4: largest difference {:.2e} of the weights' scale", worst / scale);
+    eprintln!(
+        "2 micro-batches of 2 against batches of 4: largest difference {:.2e} of the weights' scale",
+        worst / scale
+    );
     // And not by accident: one micro-batch per step is another update.
     let (_, halves) = run(&["data.batch_scenes=2"]);
     let apart = whole.iter().zip(&halves).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
