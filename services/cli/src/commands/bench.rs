@@ -12,7 +12,7 @@ pub enum Bench {
     Decode(DecodeArgs),
     /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes.
     Samples(DecodeArgs),
-    /// The model on the CPU: forward latency by focal agents, training-step time and peak memory.
+    /// The model: forward latency by focal agents, training-step time, scenes/s and memory (device memory on a GPU).
     Model(super::model_bench::Args),
     /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
     Transport(super::transport_bench::Args),

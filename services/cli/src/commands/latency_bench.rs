@@ -29,6 +29,9 @@ pub struct Args {
     /// `cpu` or `wgpu`.
     #[arg(long, default_value = "cpu")]
     backend: String,
+    /// Also write every figure to this file as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -36,6 +39,10 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.iterations >= 1,
+        "--iterations must be at least 1: the figures are medians of timed iterations"
+    );
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
             let m = super::evaluate::load(c, &args.backend)?;
@@ -57,6 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.backend,
         args.iterations
     );
+    let mut figures = Vec::new();
     for &focal in &args.focal {
         let dims = Dims { views: focal, ..Dims::WOMD };
         let mut buffer = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
@@ -75,11 +83,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         times.sort_by(f64::total_cmp);
-        println!(
-            "{focal:>3} focal agents: mean {mean:9.1} ms, p50 {:9.1} ms, p99 {:9.1} ms",
-            percentile(&times, 0.5),
-            percentile(&times, 0.99)
-        );
+        let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
+        println!("{focal:>3} focal agents: mean {mean:9.1} ms, p50 {p50:9.1} ms, p99 {p99:9.1} ms");
+        figures.push(serde_json::json!({ "focal_agents": focal, "mean_ms": mean, "p50_ms": p50, "p99_ms": p99 }));
+    }
+    if let Some(path) = &args.json {
+        let report = serde_json::json!({
+            "backend": args.backend,
+            "scenario": s.scenario_id,
+            "iterations": args.iterations,
+            "predict_step": figures,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
     }
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! Forward latency for one scene with 2, 8 and 64 focal agents, and training-step time
-//! (forward, backward, AdamW) with peak memory for 1 and 4 scenes, on the CPU backend.
+//! (forward, backward, AdamW) with its memory for 1 and 4 scenes (or any list), on the CPU or
+//! a GPU: peak resident memory on the CPU, the device allocator's peak reservation on a GPU.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -36,6 +37,9 @@ pub struct Args {
     /// GPU index for `wgpu`.
     #[arg(long, default_value_t = 0)]
     device_index: usize,
+    /// Also write every figure to this file as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 pub fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
@@ -63,12 +67,23 @@ pub fn peak_rss() -> Option<u64> {
     Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
 }
 
+/// The device allocator's reservation now, in bytes; None on the CPU backend. burn's GPU
+/// allocator keeps the pages it needed until a cleanup, so read after each phase of a step,
+/// its largest value is the step's peak.
+fn device_reserved(device: &burn::prelude::Device) -> Option<u64> {
+    device.memory_pool_usage().map(|usage| usage.bytes_reserved)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.iterations >= 1,
+        "--iterations must be at least 1: the figures are medians of timed iterations"
+    );
     let config = load_config(args.config.as_ref())?;
     let s = scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
@@ -76,6 +91,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let device = crate::backend::device_for(&args.backend, args.device_index)?;
     device.seed(0);
     let model = SceneMotion::new(&config, &device);
+    let mut forward_figures = Vec::new();
     for &focal in &args.focal {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
@@ -89,37 +105,78 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
         let mean = times.iter().sum::<f64>() / times.len() as f64;
-        println!("forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {:8.1} ms", median(times));
+        let median = median(times);
+        println!("forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms");
+        forward_figures.push(serde_json::json!({ "focal_agents": focal, "mean_ms": mean, "median_ms": median }));
     }
+    drop(model);
+    let mut step_figures = Vec::new();
     let train_device = device.clone().autodiff();
     train_device.seed(0);
     for &scenes in &args.train_scenes {
+        // Each size starts from what the last one left: its model and moments freed, its pages
+        // returned, so the reservation measured is this size's own.
+        train_device.memory_cleanup();
         let mut model = SceneMotion::new(&config, &train_device);
         let mut optimizer = FusedAdamW::new(0.01).init();
         let scenarios = vec![s.clone(); scenes];
         let bytes = batch(&scenarios, config.views_per_scene)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
         let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
+        let mut reserved = device_reserved(&train_device);
+        let sample = |reserved: &mut Option<u64>| *reserved = (*reserved).max(device_reserved(&train_device));
         for i in 0..=args.iterations {
             let started = Instant::now();
             let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
+            // Waiting for the forward pass here costs a GPU a little overlap, and tells the
+            // reservation with every activation alive.
+            if reserved.is_some() {
+                parts.total.clone().into_data();
+                sample(&mut reserved);
+            }
             let grads = GradientsParams::from_grads(parts.total.backward(), &model);
+            sample(&mut reserved);
             let stepping = Instant::now();
             model = optimizer.step(2e-4, model, grads);
-            let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
             parts.total.into_data();
+            let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
+            sample(&mut reserved);
             if i > 0 {
                 times.push(started.elapsed().as_secs_f64() * 1e3);
                 optimizer_times.push(optimizer_ms);
             }
         }
+        let (step_ms, adamw_ms) = (median(times), median(optimizer_times));
+        let scenes_per_second = scenes as f64 / (step_ms / 1e3);
+        let memory = match reserved {
+            Some(bytes) => format!("device memory reserved at peak {:.2} GB", bytes as f64 / 1e9),
+            None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
+        };
         println!(
-            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {:8.1} ms (AdamW {:.1} ms), peak RSS so far {:.2} GB",
+            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms), {scenes_per_second:.2} scenes/s, {memory}",
             config.views_per_scene,
-            median(times),
-            median(optimizer_times),
-            peak_rss().unwrap_or(0) as f64 / 1e9
         );
+        step_figures.push(serde_json::json!({
+            "scenes": scenes,
+            "views": scenes * config.views_per_scene,
+            "median_ms": step_ms,
+            "adamw_median_ms": adamw_ms,
+            "scenes_per_second": scenes_per_second,
+            "device_reserved_peak_bytes": reserved,
+            "peak_rss_bytes": peak_rss(),
+        }));
+    }
+    if let Some(path) = &args.json {
+        let figures = serde_json::json!({
+            "backend": args.backend,
+            "scenario": s.scenario_id,
+            "tracks": s.tracks.len(),
+            "iterations": args.iterations,
+            "forward": forward_figures,
+            "training_step": step_figures,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&figures)?)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
     }
     Ok(())
 }
