@@ -65,6 +65,8 @@ enum Command {
     /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
+    /// The compute devices this build can use: CPU threads, and the adapters wgpu finds.
+    Devices(commands::devices::Args),
     /// Measure throughput and latency.
     #[command(subcommand)]
     Bench(commands::bench::Bench),
@@ -96,6 +98,7 @@ fn main() -> ExitCode {
         Command::Interactions(args) => commands::evaluate::interactions(args),
         Command::Render(args) => commands::evaluate::render(args),
         Command::Model(command) => commands::model::run(command),
+        Command::Devices(args) => commands::devices::run(args),
         Command::Bench(bench) => commands::bench::run(bench),
     };
     match result {

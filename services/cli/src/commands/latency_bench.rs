@@ -39,10 +39,6 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.iterations >= 1,
-        "--iterations must be at least 1: the figures are medians of timed iterations"
-    );
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
             let m = super::evaluate::load(c, &args.backend)?;

@@ -1,6 +1,7 @@
 pub mod allreduce_bench;
 pub mod bench;
 pub mod data;
+pub mod devices;
 pub mod evaluate;
 pub mod index;
 pub mod inspect;

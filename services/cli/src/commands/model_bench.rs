@@ -22,11 +22,11 @@ pub struct Args {
     /// A model config (TOML); the paper's configuration if absent.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Focal agents of the forward-latency runs.
-    #[arg(long, value_delimiter = ',', default_value = "2,8,64")]
+    /// Focal agents of the forward-latency runs (the flag alone: none).
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "2,8,64")]
     focal: Vec<usize>,
-    /// Scenes of the training-step runs.
-    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    /// Scenes of the training-step runs (the flag alone: none).
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,4")]
     train_scenes: Vec<usize>,
     /// Timed iterations after one warm-up.
     #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
@@ -80,10 +80,6 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.iterations >= 1,
-        "--iterations must be at least 1: the figures are medians of timed iterations"
-    );
     let config = load_config(args.config.as_ref())?;
     let s = scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());

@@ -36,6 +36,10 @@ pub struct Args {
     /// GPU index for `wgpu` on a machine with several (shorthand for `backend.device_index=...`).
     #[arg(long)]
     device_index: Option<usize>,
+    /// Also write the run's figures (steps, scenes, seconds, scenes/s, losses, checkpoint) to
+    /// this file as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
     /// Overrides of the config: `section.key=value`, e.g. `optim.lr=1e-4 run.out=runs/x`.
     overrides: Vec<String>,
 }
@@ -79,8 +83,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             v.scenes, v.agents, v.loss, v.min_ade, v.min_fde, v.constant_velocity_ade, v.constant_velocity_fde
         );
     }
-    if let Some(c) = checkpoint::latest(t.checkpoint_root())? {
+    let latest = checkpoint::latest(t.checkpoint_root())?;
+    if let Some(c) = &latest {
         println!("checkpoint: {}", c.dir.display());
+    }
+    if let Some(path) = &args.json {
+        let report = serde_json::json!({
+            "end": end,
+            "steps": outcome.steps,
+            "scenes": outcome.scenes,
+            "seconds": outcome.seconds,
+            "scenes_per_second": outcome.scenes as f64 / outcome.seconds.max(1e-9),
+            "first_loss": outcome.first_loss,
+            "last_loss": mean(&outcome.last_losses),
+            "skipped_steps": t.state.skipped_steps,
+            "checkpoint": latest.as_ref().map(|c| c.dir.display().to_string()),
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
