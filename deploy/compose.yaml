@@ -3,7 +3,40 @@
 # then open http://127.0.0.1:3000 (admin / admin). Host networking lets Prometheus scrape the
 # trainers and workers on 127.0.0.1. RUN_OUT is the run folder (`run.out`) whose targets
 # `scenemotion launch` writes: RUN_OUT=runs/paper docker compose -f deploy/compose.yaml up -d
+# The `train` profile adds the job itself from the image (deploy/container/Dockerfile) on this
+# machine's GPUs, one trainer and its workers per GPU, with the repository's configs and
+# DATA (the folder holding womd/training and womd/validation) mounted:
+#   DATA=/path/to/data GPUS=4 docker compose -f deploy/compose.yaml --profile train up -d
 services:
+  scenemotion:
+    image: ghcr.io/scenemotion/scenemotion:0.1.0
+    profiles: [train]
+    network_mode: host
+    ipc: host                  # iceoryx2's shared memory between workers and trainers
+    working_dir: /work
+    command:
+      - launch
+      - --config
+      - /work/configs/train-paper.toml
+      - --trainers
+      - ${GPUS:-1}
+      - --workers
+      - "4"
+      - data.train=["/data/womd/training"]
+      - data.val=["/data/womd/validation"]
+      - data.source="workers"
+      - run.out="/work/${RUN_OUT:-runs/default}"
+    volumes:
+      - ../configs:/work/configs:ro
+      - ../runs:/work/runs
+      - ${DATA:-../data}:/data:ro
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: all
+              capabilities: [gpu, compute, utility, graphics]
   prometheus:
     image: prom/prometheus:v2.53.0
     network_mode: host

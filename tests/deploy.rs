@@ -95,3 +95,32 @@ fn promtool_accepts_the_prometheus_config_and_rules() {
         );
     }
 }
+
+/// The image every deployment file runs is the one the container definition builds and the
+/// README documents: ghcr.io/scenemotion/scenemotion tagged with the workspace version.
+#[test]
+fn the_deployment_files_run_the_one_image_the_container_definition_builds() {
+    let root = workspace_root();
+    let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let package = &manifest[manifest.find("[workspace.package]").expect("a [workspace.package] table")..];
+    let version = package
+        .lines()
+        .find_map(|line| line.strip_prefix("version = \""))
+        .and_then(|rest| rest.strip_suffix('"'))
+        .expect("a workspace version");
+    let image = format!("ghcr.io/scenemotion/scenemotion:{version}");
+    for file in ["deploy/container/Dockerfile", "deploy/k8s/scenemotion.yaml", "deploy/compose.yaml", "README.md"] {
+        let text = std::fs::read_to_string(root.join(file)).unwrap();
+        let uses: Vec<&str> = text
+            .match_indices("ghcr.io/scenemotion/scenemotion")
+            .map(|(at, _)| text[at..].split(|c: char| c.is_whitespace() || c == '`').next().unwrap())
+            .collect();
+        assert!(!uses.is_empty(), "{file} does not name the image {image}");
+        assert!(uses.iter().all(|u| *u == image), "{file} names {uses:?}, not only {image}");
+    }
+    // The build stage is the script CI runs, and the runtime stage installs the listed packages.
+    let dockerfile = std::fs::read_to_string(root.join("deploy/container/Dockerfile")).unwrap();
+    assert!(dockerfile.contains("RUN deploy/container/build.sh /stage"));
+    assert!(dockerfile.contains("runtime-packages.txt"));
+    assert!(dockerfile.contains("NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics"));
+}

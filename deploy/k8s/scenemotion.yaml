@@ -59,7 +59,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: trainer
-          image: ghcr.io/scenemotion/scenemotion:latest
+          image: ghcr.io/scenemotion/scenemotion:0.1.0   # built by deploy/container/Dockerfile
           command: ["/bin/sh", "-c"]
           args:
             - |
