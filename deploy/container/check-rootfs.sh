@@ -12,7 +12,9 @@ set -euo pipefail
 stage=$(realpath "${1:?usage: check-rootfs.sh STAGE [--software-vulkan]}")
 software_vulkan=${2:-}
 here=$(cd "$(dirname "$0")" && pwd)
-mirror=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
+# The mirror this machine's apt uses, where it names one; Debian's own otherwise.
+mirror=${DEBIAN_MIRROR:-$(sed -n 's|^URIs: *\([^ ]*/debian\)$|\1|p' /etc/apt/sources.list.d/debian.sources 2>/dev/null | head -n 1)}
+mirror=${mirror:-http://deb.debian.org/debian}
 cache=${SCENEMOTION_ROOTFS_CACHE:-$HOME/.cache/scenemotion/rootfs}
 [ -x "$stage/usr/local/bin/scenemotion" ] || { echo "no binary in $stage: run deploy/container/build.sh $stage first" >&2; exit 2; }
 [ "$(id -u)" -eq 0 ] || { echo "check-rootfs.sh needs root (debootstrap, chroot)" >&2; exit 2; }
