@@ -1,7 +1,8 @@
 //! AdamW with each parameter's update as one backend operation. burn's AdamW takes a dozen
 //! tensor operations per parameter, each a pass over it on one thread (about 85 ms a step for
 //! the default model on the CPU); the CPU backend here reads the parameter, its gradient and
-//! both moments once and writes the three results once, on every thread. The arithmetic and
+//! both moments once and writes the three results once, on every thread, and the GPU backend
+//! runs two kernels (`gpu_adamw`). The arithmetic and
 //! the optimizer state are burn's (`AdamWState`), so its records load and save unchanged.
 
 use burn::backend::TensorMetadata;
@@ -84,8 +85,23 @@ fn composed_update<B: Backend>(
     (param, moment_1, moment_2)
 }
 
+/// Two kernels (`gpu_adamw`) where the tensors allow, burn's operations otherwise.
 #[cfg(feature = "wgpu")]
-impl AdamWBackend for burn::backend::Cube {}
+impl AdamWBackend for burn::backend::Cube {
+    fn adamw_update(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        step: AdamWStep,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        if crate::gpu_adamw::supports([&param, &grad, &moment_1, &moment_2]) {
+            crate::gpu_adamw::update(param, grad, moment_1, moment_2, step)
+        } else {
+            composed_update::<Self>(param, grad, moment_1, moment_2, step)
+        }
+    }
+}
 
 /// Parameters per task.
 const CHUNK: usize = 1 << 15;

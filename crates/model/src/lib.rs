@@ -17,6 +17,8 @@ pub mod dense;
 pub mod dropout;
 pub mod encoder;
 #[cfg(feature = "wgpu")]
+mod gpu_adamw;
+#[cfg(feature = "wgpu")]
 mod gpu_attention;
 pub mod input;
 pub mod layers;

@@ -263,7 +263,9 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
     assert_same(&["output", "dx", "dgamma", "dbeta"], &on_cpu, &on_gpu);
 }
 
-/// The AdamW update on wgpu (tensor operations) gives flex's kernel's results.
+/// The AdamW update on wgpu (its two kernels) gives flex's kernel's results, for a gradient of
+/// its own, one that starts inside a larger buffer, and a strided one (the slices of stacked
+/// weights give both).
 #[test]
 fn adamw_updates_on_wgpu_match_the_cpu() {
     use burn::backend::Dispatch;
@@ -272,8 +274,9 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
 
     let cpu = Device::flex();
     cpu.seed(6);
-    let random = |low: f64| Tensor::<2>::random([33, 70], Distribution::Uniform(low, 1.0), &cpu);
-    let (param, grad, moment_1, moment_2) = (random(-1.0), random(-1.0), random(-0.1), random(0.0));
+    let random = |shape: [usize; 2], low: f64| Tensor::<2>::random(shape, Distribution::Uniform(low, 1.0), &cpu);
+    let (param, moment_1, moment_2) = (random([33, 70], -1.0), random([33, 70], -0.1), random([33, 70], 0.0));
+    let (rows_around, columns_around) = (random([50, 70], -1.0), random([33, 80], -1.0));
     let step = AdamWStep {
         beta_1: 0.9,
         beta_2: 0.999,
@@ -284,14 +287,29 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
         correction_1: 1.0 - 0.9f32.powi(3),
         correction_2: 1.0 - 0.999f32.powi(3),
     };
-    let update = |device: &Device| {
-        let on = |t: &Tensor<2>| Tensor::<2>::from_data(t.to_data(), device).into_dispatch();
-        let (p, m, v) =
-            <Dispatch as AdamWBackend>::adamw_update(on(&param), on(&grad), on(&moment_1), on(&moment_2), step);
-        [p, m, v].map(|t| Tensor::<2>::from_dispatch(t).into_data().try_to_vec::<f32>().unwrap())
+    // The gradient on a device: a tensor of its own, or a slice of a larger one there.
+    let gradient = |form: &str, device: &Device| match form {
+        "own" => Tensor::<2>::from_data(rows_around.clone().slice([0..33, 0..70]).to_data(), device),
+        "offset" => Tensor::<2>::from_data(rows_around.to_data(), device).slice([10..43, 0..70]),
+        _ => Tensor::<2>::from_data(columns_around.to_data(), device).slice([0..33, 5..75]),
     };
-    let (on_cpu, on_gpu) = (update(&cpu), update(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)));
-    assert_same(&["parameter", "first moment", "second moment"], &on_cpu, &on_gpu);
+    for form in ["own", "offset", "strided"] {
+        let update = |device: &Device| {
+            let on = |t: &Tensor<2>| Tensor::<2>::from_data(t.to_data(), device).into_dispatch();
+            let grad = gradient(form, device).into_dispatch();
+            // A moment something else still holds must come back unchanged there (the kernels
+            // update in place only what nothing else holds).
+            let held = on(&moment_1);
+            let (p, m, v) =
+                <Dispatch as AdamWBackend>::adamw_update(on(&param), grad, held.clone(), on(&moment_2), step);
+            let held = Tensor::<2>::from_dispatch(held).into_data().try_to_vec::<f32>().unwrap();
+            assert_eq!(held, moment_1.to_data().try_to_vec::<f32>().unwrap(), "a held moment was overwritten");
+            [p, m, v].map(|t| Tensor::<2>::from_dispatch(t).into_data().try_to_vec::<f32>().unwrap())
+        };
+        let (on_cpu, on_gpu) = (update(&cpu), update(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)));
+        let names = ["parameter", "first moment", "second moment"].map(|n| format!("{n} ({form} gradient)"));
+        assert_same(&names.each_ref().map(String::as_str), &on_cpu, &on_gpu);
+    }
 }
 
 /// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
