@@ -13,11 +13,11 @@ services:
     profiles: [train]
     network_mode: host
     ipc: host                  # iceoryx2's shared memory between workers and trainers
-    working_dir: /work
+    working_dir: /scenemotion      # the image's working directory
     command:
       - launch
       - --config
-      - /work/configs/train-paper.toml
+      - configs/train-paper.toml
       - --trainers
       - ${GPUS:-1}
       - --workers
@@ -25,10 +25,10 @@ services:
       - data.train=["/data/womd/training"]
       - data.val=["/data/womd/validation"]
       - data.source="workers"
-      - run.out="/work/${RUN_OUT:-runs/default}"
+      - run.out="${RUN_OUT:-runs/default}"
     volumes:
-      - ../configs:/work/configs:ro
-      - ../runs:/work/runs
+      - ../configs:/scenemotion/configs:ro
+      - ../runs:/scenemotion/runs
       - ${DATA:-../data}:/data:ro
     deploy:
       resources:

@@ -22,6 +22,6 @@ RUN apt-get update \
 COPY --from=build /stage/ /
 ENV NVIDIA_VISIBLE_DEVICES=all \
     NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics
-WORKDIR /work
+WORKDIR /scenemotion
 ENTRYPOINT ["scenemotion"]
 CMD ["--help"]

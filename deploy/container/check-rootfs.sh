@@ -39,7 +39,7 @@ root=$(mktemp -d)
 trap 'rm -rf "$root"' EXIT
 cp -a "$base/." "$root/"
 cp -a "$stage/." "$root/"
-mkdir -p "$root/work" "$root/tmp/xdg"
+mkdir -p "$root/scenemotion" "$root/tmp/xdg"
 echo "root file system: $(du -sh --exclude=proc --exclude=dev "$root" | cut -f1), binary $(stat -c %s "$root/usr/local/bin/scenemotion") bytes"
 
 # A private mount namespace: the mounts go when the check ends, whatever happens.
@@ -48,18 +48,18 @@ unshare --mount --fork /bin/sh -eu -c '
   mount -t proc proc "$root/proc"
   mount --rbind /dev "$root/dev"
   mount -t tmpfs tmpfs "$root/dev/shm"
-  run() { chroot "$root" /usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin HOME=/work XDG_RUNTIME_DIR=/tmp/xdg /bin/sh -c "cd /work && $1"; }
+  run() { chroot "$root" /usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin HOME=/scenemotion XDG_RUNTIME_DIR=/tmp/xdg /bin/sh -c "cd /scenemotion && $1"; }
   run "scenemotion --help" > /dev/null
   echo "in the clean root: scenemotion --help: ok"
-  run "scenemotion devices --json /work/devices.json"
+  run "scenemotion devices --json devices.json"
   if [ "$2" = --software-vulkan ]; then
-    grep -q "\"name\"" "$root/work/devices.json" || { echo "no wgpu adapter through the image loader" >&2; exit 1; }
+    grep -q "\"name\"" "$root/scenemotion/devices.json" || { echo "no wgpu adapter through the image loader" >&2; exit 1; }
     echo "in the clean root: wgpu finds an adapter through the image loader: ok"
   fi
-  if ! run "scenemotion smoke --out /work/smoke" > "$root/work/smoke.log" 2>&1; then
-    tail -n 30 "$root/work/smoke.log"
+  if ! run "scenemotion smoke --out smoke" > "$root/scenemotion/smoke.log" 2>&1; then
+    tail -n 30 "$root/scenemotion/smoke.log"
     exit 1
   fi
-  grep -E "^smoke run:|lead over|learned:" "$root/work/smoke.log"
+  grep -E "^smoke run:|lead over|learned:" "$root/scenemotion/smoke.log"
   echo "in the clean root: the CPU smoke run: ok"
 ' check "$root" "$software_vulkan"
