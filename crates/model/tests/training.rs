@@ -3,37 +3,15 @@
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
-use scenemotion_formats::Scenario;
 use scenemotion_model::loss::{Winner, loss};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
-use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
+use scenemotion_samples::BatchRef;
 
 mod common;
+mod scenes;
 
 use common::{assert_close, values};
-
-/// The real WOMD scenario if the sample data is there, a generated one otherwise.
-fn scenario() -> Scenario {
-    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    let path = dir.join("womd/motion_data_one_scenario.tfrecord");
-    match scenemotion_formats::ScenarioReader::open(&path) {
-        Ok(mut reader) => reader.next().expect("one record").expect("decodes").1,
-        Err(_) => {
-            eprintln!("sample data not found at {}: using a generated scene", path.display());
-            scenemotion_synth::generate(1, 0)
-        }
-    }
-}
-
-fn batch_bytes(s: &Scenario) -> AlignedBytes {
-    let dims = Dims::WOMD;
-    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
-    let mut source = MemoryScenes { scenarios: std::slice::from_ref(s), dims, ranking: Ranking::Evaluation };
-    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0).unwrap();
-    bytes
-}
+use scenes::{batch_bytes, real_scenario};
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().unwrap()[0]
@@ -75,7 +53,7 @@ fn assert_compacted(
 #[test]
 fn inputs_keep_each_valid_token_once_and_leave_the_invalid_ones_out() {
     use scenemotion_samples::Array;
-    let bytes = batch_bytes(&scenario());
+    let bytes = batch_bytes(&real_scenario());
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let x = Inputs::from_batch(&batch, &Device::flex()).unwrap();
     let d = batch.dims;
@@ -102,7 +80,7 @@ fn padding_rows_change_no_output() {
     let device = Device::flex();
     device.seed(9);
     let model = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&scenario());
+    let bytes = batch_bytes(&real_scenario());
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     let valid = x.map.valid.clone().into_data().try_to_vec::<bool>().unwrap();
     assert!(valid.contains(&false), "the real scene's views have map padding");
@@ -142,7 +120,7 @@ fn model_gradients_match_finite_differences_on_a_tiny_model() {
     let device = Device::flex().autodiff();
     device.seed(7);
     let model = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&scenario());
+    let bytes = batch_bytes(&real_scenario());
     let base = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     // A fixed random linear read-out of every output keeps the value near 1, where f32 central
     // differences resolve small gradients (the loss itself is in the hundreds at initialisation).
@@ -182,7 +160,7 @@ fn model_gradients_match_finite_differences_on_a_tiny_model() {
 #[test]
 fn loss_gradients_match_finite_differences() {
     let device = Device::flex().autodiff();
-    let x = Inputs::from_batch(&BatchRef::parse(batch_bytes(&scenario()).as_slice()).unwrap(), &device).unwrap();
+    let x = Inputs::from_batch(&BatchRef::parse(batch_bytes(&real_scenario()).as_slice()).unwrap(), &device).unwrap();
     let [n, f] = x.targets.target_valid.dims();
     let k = 6;
     // Outputs near the targets, sigmas about 1: a loss of a few units.
@@ -213,7 +191,7 @@ fn a_tiny_model_overfits_one_real_batch() {
     device.seed(3);
     let mut model = SceneMotion::new(&config, &device);
     let mut optimizer = AdamWConfig::new().with_weight_decay(0.01).init();
-    let bytes = batch_bytes(&scenario());
+    let bytes = batch_bytes(&real_scenario());
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     // The lowest loss possible: NLL with both sigmas at their floor of exp(-1.609) and no error,
     // cross-entropy 0. "Cut by 90 %" is measured against it, since the NLL can go below 0.
@@ -240,7 +218,7 @@ fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
     let device = Device::flex();
     device.seed(5);
     let model = SceneMotion::new(&config, &device);
-    let s = scenario();
+    let s = real_scenario();
     let bytes = batch_bytes(&s);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let x = Inputs::from_batch(&batch, &device).unwrap();
@@ -320,7 +298,7 @@ fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
     let device = Device::flex().autodiff();
     device.seed(4);
     let start = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&scenario());
+    let bytes = batch_bytes(&real_scenario());
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     let train = |mut optimizer: ModuleOptimizer, mut model: SceneMotion, steps: usize| {
         for _ in 0..steps {

@@ -5,7 +5,11 @@
 use burn::prelude::*;
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
-use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
+use scenemotion_samples::BatchRef;
+
+mod scenes;
+
+use scenes::{batch_bytes, real_scenario};
 
 #[test]
 fn wgpu_and_cpu_give_the_same_outputs() {
@@ -152,29 +156,6 @@ fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
         }
     }
     eprintln!("largest gradient difference {worst:.2e} of a parameter's gradient norm");
-}
-
-/// The real WOMD scenario if the sample data is there, a generated one otherwise.
-fn real_scenario() -> scenemotion_formats::Scenario {
-    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    let path = dir.join("womd/motion_data_one_scenario.tfrecord");
-    match scenemotion_formats::ScenarioReader::open(&path) {
-        Ok(mut reader) => reader.next().expect("one record").expect("decodes").1,
-        Err(_) => {
-            eprintln!("sample data not found at {}: using a generated scene", path.display());
-            scenemotion_synth::generate(1, 0)
-        }
-    }
-}
-
-fn batch_bytes(scenario: &scenemotion_formats::Scenario) -> AlignedBytes {
-    let dims = Dims::WOMD;
-    let mut bytes = AlignedBytes::zeroed(Layout::new(dims, 1).total_bytes);
-    let mut source = MemoryScenes { scenarios: std::slice::from_ref(scenario), dims, ranking: Ranking::Evaluation };
-    collate(bytes.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0).unwrap();
-    bytes
 }
 
 /// Every float parameter's gradient in module order (zeros where a parameter has none).
