@@ -1,7 +1,8 @@
-//! Attention on the GPU backend (cubecl: wgpu, and CUDA where it is built), fused: the scores
-//! are never written out. The forward pass keeps a running maximum and sum per query (an
-//! online softmax) while it sweeps the keys; the backward pass recomputes the weights from q, k,
-//! the per-query log-sum-exp and `D = rowsum(dO * O)`, in three kernels that need no atomics:
+//! Attention on the GPU backend (CubeCL on wgpu), fused: the scores are never written out. The
+//! forward pass keeps a running maximum and sum per query (an online softmax) while it sweeps
+//! the keys; the backward pass gets the per-query log-sum-exp from the same kernel run without
+//! its output, then recomputes the weights from q, k, that and `D = rowsum(dO * O)`, in three
+//! kernels that need no atomics:
 //! dQ with a thread per query, dK and dV with a thread per key (wgpu allows 8 storage buffers a
 //! kernel, metadata included, so dK and dV are apart).
 //!
@@ -35,6 +36,7 @@ fn forward_kernel<E: Float>(
     #[comptime] head_dim: usize,
     #[comptime] val_dim: usize,
     #[comptime] masked: bool,
+    #[comptime] with_output: bool,
     #[define(E)] _dtype: ElemType,
 ) {
     let row = ABSOLUTE_POS;
@@ -72,74 +74,33 @@ fn forward_kernel<E: Float>(
             let rescale = (max - top).exp();
             let p = (s - top).exp();
             sum = sum * rescale + p;
-            let v_base = (bh * seq_k + j) * val_dim;
-            #[unroll]
-            for t in 0..val_dim {
-                acc[t] = acc[t] * rescale + p * v[v_base + t];
+            if with_output {
+                let v_base = (bh * seq_k + j) * val_dim;
+                #[unroll]
+                for t in 0..val_dim {
+                    acc[t] = acc[t] * rescale + p * v[v_base + t];
+                }
             }
             max = top;
         }
     }
     let o_base = row * val_dim;
     if sum > E::new(0.0_f32) {
-        let inv = E::new(1.0_f32) / sum;
-        #[unroll]
-        for t in 0..val_dim {
-            out[o_base + t] = acc[t] * inv;
-        }
-        lse[row] = max + sum.ln();
-    } else {
-        #[unroll]
-        for t in 0..val_dim {
-            out[o_base + t] = E::new(0.0_f32);
-        }
-        lse[row] = E::new(NO_KEY);
-    }
-}
-
-#[cube(launch, address_type = "dynamic")]
-fn lse_kernel<E: Float>(
-    q: &Tensor<E>,
-    k: &Tensor<E>,
-    valid: &Tensor<E>,
-    lse: &mut Tensor<E>,
-    #[comptime] head_dim: usize,
-    #[comptime] masked: bool,
-    #[define(E)] _dtype: ElemType,
-) {
-    let row = ABSOLUTE_POS;
-    if row >= lse.len() {
-        terminate!();
-    }
-    let seq_q = q.shape(2);
-    let seq_k = k.shape(2);
-    let bh = row / seq_q;
-    let b = bh / q.shape(1);
-    let q_base = row * head_dim;
-    let mut query = Array::new(head_dim);
-    #[unroll]
-    for t in 0..head_dim {
-        query[t] = q[q_base + t];
-    }
-    let mut max = E::new(-1.0e30_f32);
-    let mut sum = E::new(0.0_f32);
-    for j in 0..seq_k {
-        let seen = !masked || valid[b * seq_k + j] > E::new(0.5_f32);
-        if seen {
-            let k_base = (bh * seq_k + j) * head_dim;
-            let mut s = E::new(0.0_f32);
+        if with_output {
+            let inv = E::new(1.0_f32) / sum;
             #[unroll]
-            for t in 0..head_dim {
-                s += query[t] * k[k_base + t];
+            for t in 0..val_dim {
+                out[o_base + t] = acc[t] * inv;
             }
-            let top = max.max(s);
-            sum = sum * (max - top).exp() + (s - top).exp();
-            max = top;
         }
-    }
-    if sum > E::new(0.0_f32) {
         lse[row] = max + sum.ln();
     } else {
+        if with_output {
+            #[unroll]
+            for t in 0..val_dim {
+                out[o_base + t] = E::new(0.0_f32);
+            }
+        }
         lse[row] = E::new(NO_KEY);
     }
 }
@@ -395,6 +356,7 @@ pub fn attention(
         p.head_dim,
         p.val_dim,
         p.masked,
+        true,
         f32::elem_type_native(),
     );
     out
@@ -414,17 +376,23 @@ pub fn gradients(
     let grad_out = into_contiguous(grad_out);
     let lse = empty(&p.q, [b, h, lq, 1]);
     let (count, dim) = p.launch_size(p.rows(&p.q));
-    lse_kernel::launch(
+    // The forward kernel again, writing only each query's log-sum-exp (v and the output are
+    // bound but not read or written).
+    forward_kernel::launch(
         &p.q.client,
         count.clone(),
         dim,
         p.address(&[&p.q, &p.k]),
         p.q.clone().into_tensor_arg(),
         p.k.clone().into_tensor_arg(),
+        p.v.clone().into_tensor_arg(),
         p.valid.clone().into_tensor_arg(),
+        empty(&p.q, [1]).into_tensor_arg(),
         lse.clone().into_tensor_arg(),
         p.head_dim,
+        p.val_dim,
         p.masked,
+        false,
         f32::elem_type_native(),
     );
     let d = Cube::float_sum_dim(Cube::float_mul(grad_out.clone(), out), 3);
