@@ -7,7 +7,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, free_port, generated_splits, read_safetensors, run_ok, scenemotion_bin, workspace_root,
+    TINY_MODEL, Weights, free_port, generated_splits, largest_difference_from_the_union, read_safetensors, run_ok,
+    scenemotion_bin, workspace_root,
 };
 
 /// The tiny model without dropout (dropout masks differ between ranks), batches of
@@ -53,7 +54,7 @@ fn finished(child: Child) -> Output {
     child.wait_with_output().expect("waits")
 }
 
-fn export(checkpoint: &Path, out: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+fn export(checkpoint: &Path, out: &Path) -> Weights {
     run_ok(&["model", "export", "--checkpoint", checkpoint.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     read_safetensors(out)
 }
@@ -68,8 +69,6 @@ fn latest(run: &Path) -> PathBuf {
     steps.sort();
     steps.pop().expect("a checkpoint")
 }
-
-type Weights = std::collections::BTreeMap<String, Vec<f32>>;
 
 fn check_union(world_size: usize, transport: &str) -> Weights {
     let dir = tempfile::tempdir().unwrap();
@@ -92,37 +91,10 @@ fn check_union(world_size: usize, transport: &str) -> Weights {
     let job_weights = export(&a, &dir.path().join("job.safetensors"));
     let single_weights = export(&b, &dir.path().join("single.safetensors"));
     assert_eq!(job_weights.len(), single_weights.len());
-    let mut worst = (0.0f64, String::new());
-    for (name, x) in &job_weights {
-        // Biases that shift every logit of a softmax alike have a zero gradient: attention key
-        // biases (every key's score moves by the same q.b) and the confidence head's output bias.
-        // Their gradient is rounding noise, which AdamW scales up to full steps: nothing to compare.
-        if name == "conf.fc3.bias" || name.ends_with(".key.bias") {
-            continue;
-        }
-        let y = &single_weights[name];
-        let scale = y.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-        let diff = x.iter().zip(y).fold(0.0f32, |m, (p, q)| m.max((p - q).abs()));
-        if f64::from(diff / scale) > worst.0 {
-            worst = (f64::from(diff / scale), name.clone());
-        }
-    }
-    // The rest differ by summation order only; AdamW divides each element's step by the size of
-    // its gradient, so elements whose gradient is nearly cancelled (a layer norm bias's share
-    // through the keys, positions few tokens reach) turn that rounding into up to a few 1e-5 of
-    // their tensor's scale. Inputs pad each token set to the longest view of their own batch, so
-    // a rank's rows and the union's rows fall into different blocks of the gradient sums (with
-    // every view padded to the same length they lined up, and the gap was a few 1e-6).
-    // A wrong reduction or normalisation shows as 1e-2 or more.
-    assert!(
-        worst.0 <= 5e-5,
-        "{world_size} ranks over {transport}: {} differs by {:.2e} of its scale",
-        worst.1,
-        worst.0
-    );
+    let (worst, name) = largest_difference_from_the_union(&job_weights, &single_weights);
+    assert!(worst <= 2e-4, "{world_size} ranks over {transport}: {name} differs by {worst:.2e} of its norm");
     eprintln!(
-        "{world_size} ranks over {transport} against one process on the union: largest relative difference {:.2e} ({})",
-        worst.0, worst.1
+        "{world_size} ranks over {transport} against one process on the union: largest difference {worst:.2e} of a tensor's norm ({name})"
     );
     job_weights
 }

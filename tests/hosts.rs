@@ -13,7 +13,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use scenemotion_e2e::{TINY_MODEL, generated_splits, read_safetensors, run_ok, scenemotion_bin, workspace_root};
+use scenemotion_e2e::{
+    TINY_MODEL, generated_splits, largest_difference_from_the_union, read_safetensors, run_ok, scenemotion_bin,
+    workspace_root,
+};
 
 /// Two test hosts on a network of their own.
 struct Hosts {
@@ -233,19 +236,11 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
         read_safetensors(&out)
     };
     let (x, y) = (export(&a, "job.safetensors"), export(&b, "single.safetensors"));
-    let mut worst = 0.0f32;
-    for (name, p) in &x {
-        // As in the one-host test: gradients that are rounding noise by construction.
-        if name == "conf.fc3.bias" || name.ends_with(".key.bias") {
-            continue;
-        }
-        let q = &y[name];
-        let scale = q.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
-        let diff = p.iter().zip(q).fold(0.0f32, |m, (s, t)| m.max((s - t).abs()));
-        assert!(diff / scale <= 5e-5, "{name} differs by {:.2e} of its scale", diff / scale);
-        worst = worst.max(diff / scale);
-    }
-    eprintln!("two hosts, four ranks against one process on the union: largest relative difference {worst:.2e}");
+    let (worst, name) = largest_difference_from_the_union(&x, &y);
+    assert!(worst <= 2e-4, "{name} differs by {worst:.2e} of its norm");
+    eprintln!(
+        "two hosts, four ranks against one process on the union: largest difference {worst:.2e} of a tensor's norm ({name})"
+    );
 
     // A longer job; host 1's leader dies after a few checkpoints.
     let long = dir.path().join("long");

@@ -150,7 +150,7 @@ pub fn generated_splits(dir: &Path, train: u64, val: u64) -> (String, String) {
 }
 
 /// The tensors of a safetensors file (F32 only), by name.
-pub fn read_safetensors(path: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+pub fn read_safetensors(path: &Path) -> Weights {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
     let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).expect("JSON header");
@@ -168,6 +168,33 @@ pub fn read_safetensors(path: &Path) -> std::collections::BTreeMap<String, Vec<f
             (name.clone(), values)
         })
         .collect()
+}
+
+/// Named tensors, as `read_safetensors` gives them.
+pub type Weights = std::collections::BTreeMap<String, Vec<f32>>;
+
+/// The largest difference of a data-parallel job's weights from one process trained on the
+/// union of its batches, per tensor relative to its norm (||x - y|| / ||y||), with that
+/// tensor's name. The two differ by summation order: a rank's rows and the union's fall into
+/// different blocks of the gradient sums. AdamW divides each element's step by the size of its
+/// gradient, so an element whose gradient nearly cancels turns that rounding into a step of its
+/// own; element by element that reaches 4e-4 of a tensor's largest value with AVX2's products
+/// (2e-5 with AVX-512's), while each tensor's norm moves by at most 3e-5. A lost or doubled
+/// rank's gradient moves every element of a tensor. Left out: biases whose gradient is zero by
+/// construction, so only rounding noise, which AdamW scales up to full steps (attention key
+/// biases move every key's score by the same q.b, and the confidence head's output bias every
+/// logit of its softmax).
+pub fn largest_difference_from_the_union(job: &Weights, union: &Weights) -> (f64, String) {
+    assert_eq!(job.len(), union.len(), "the same tensors");
+    let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>().sqrt();
+    job.iter()
+        .filter(|(name, _)| *name != "conf.fc3.bias" && !name.ends_with(".key.bias"))
+        .map(|(name, x)| {
+            let y = &union[name];
+            let apart = norm(&mut x.iter().zip(y).map(|(a, b)| f64::from(a - b)));
+            (apart / norm(&mut y.iter().map(|&b| f64::from(b))).max(1e-12), name.clone())
+        })
+        .fold((0.0, String::new()), |worst, this| if this.0 > worst.0 { this } else { worst })
 }
 
 /// A free TCP port on loopback (free when asked; good enough for tests).
