@@ -54,7 +54,21 @@ impl DenseBackend for Flex {
 }
 
 #[cfg(feature = "wgpu")]
-impl DenseBackend for burn::backend::Cube {}
+impl DenseBackend for burn::backend::Cube {
+    fn dense(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        if crate::gpu_dense::supports(&x, &weight, &bias) {
+            let product = <Self as burn::backend::ops::ModuleOps<Self>>::linear(x, weight, None);
+            crate::gpu_dense::add_bias(product, bias, relu)
+        } else {
+            composed_dense::<Self>(x, weight, bias, relu)
+        }
+    }
+}
 
 /// The gradients of x (when `want_x`), W and b of a dense layer given x, W, the output when a
 /// ReLU followed, and the output's gradient; by default out of burn's linear backward passes.

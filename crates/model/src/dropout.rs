@@ -20,14 +20,27 @@ use crate::cpu_dense::filled_in_blocks;
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
 pub trait DropoutBackend: Backend {
     fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
-        let keep = 1.0 - probability;
-        let drawn = Self::float_random(x.shape(), Distribution::Bernoulli(keep), &x.device(), x.dtype().into());
-        Self::float_mul_scalar(drawn, (1.0 / keep).into())
+        bernoulli_mask::<Self>(x, probability)
     }
 }
 
+/// burn's way: a Bernoulli tensor from the backend's generator, then scaled.
+fn bernoulli_mask<B: Backend>(x: FloatTensor<B>, probability: f64) -> FloatTensor<B> {
+    let keep = 1.0 - probability;
+    let drawn = B::float_random(x.shape(), Distribution::Bernoulli(keep), &x.device(), x.dtype().into());
+    B::float_mul_scalar(drawn, (1.0 / keep).into())
+}
+
 #[cfg(feature = "wgpu")]
-impl DropoutBackend for burn::backend::Cube {}
+impl DropoutBackend for burn::backend::Cube {
+    fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
+        if x.dtype == burn::tensor::DType::F32 {
+            crate::gpu_dropout::mask(&x, probability)
+        } else {
+            bernoulli_mask::<Self>(x, probability)
+        }
+    }
+}
 
 /// Elements per task of the mask fill.
 const CHUNK: usize = 1 << 16;
@@ -38,8 +51,7 @@ impl DropoutBackend for Flex {
         let seed = mask_seed(&x);
         let keep = 1.0 - probability;
         let scale = (1.0 / keep) as f32;
-        // An element is kept when its 32-bit hash falls below keep * 2^32.
-        let threshold = (keep * 4_294_967_296.0).min(4_294_967_295.0) as u32;
+        let threshold = keep_threshold(keep);
         let mask = filled_in_blocks(shape.num_elements(), 1, CHUNK, |first, values| {
             for (i, value) in (first as u32..).zip(values.iter_mut()) {
                 value.write(if element_hash(seed, i) < threshold { scale } else { 0.0 });
@@ -47,6 +59,11 @@ impl DropoutBackend for Flex {
         });
         burn_flex::FlexTensor::from_data(TensorData::new(mask, shape))
     }
+}
+
+/// An element is kept when its 32-bit hash falls below keep * 2^32.
+pub(crate) fn keep_threshold(keep: f64) -> u32 {
+    (keep * 4_294_967_296.0).min(4_294_967_295.0) as u32
 }
 
 /// 64 bits for one mask, drawn from flex's generator on x's device.

@@ -20,6 +20,12 @@ pub mod encoder;
 mod gpu_adamw;
 #[cfg(feature = "wgpu")]
 mod gpu_attention;
+#[cfg(feature = "wgpu")]
+mod gpu_dense;
+#[cfg(feature = "wgpu")]
+mod gpu_dropout;
+#[cfg(feature = "wgpu")]
+mod gpu_norm;
 pub mod input;
 pub mod layers;
 pub mod loss;

@@ -1,7 +1,8 @@
 //! Layer normalisation as one backend operation with its own backward pass. The forward pass is
-//! the backend's own fused kernel; burn's autodiff would instead record it as nine tensor
-//! operations and keep each of their outputs, which for the reduction decoder's context is
-//! nine [views, 3363, 256] tensors. The backward pass keeps only the input and gamma.
+//! flex's fused kernel on the CPU and ours on the GPU (`gpu_norm`); burn's autodiff would
+//! instead record it as nine tensor operations and keep each of their outputs, which for the
+//! reduction decoder's context is nine [views, 3363, 256] tensors. The backward pass keeps only
+//! the input and gamma.
 
 use burn::backend::TensorMetadata;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -15,6 +16,8 @@ use burn::prelude::*;
 
 use crate::cpu_dense::contiguous;
 use crate::cpu_norm;
+#[cfg(feature = "wgpu")]
+use crate::gpu_norm;
 
 /// `gamma (x - mean) / sqrt(var + epsilon) + beta` over x's last dimension.
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
@@ -32,7 +35,20 @@ pub trait NormBackend: Backend {
 impl NormBackend for Flex {}
 
 #[cfg(feature = "wgpu")]
-impl NormBackend for burn::backend::Cube {}
+impl NormBackend for burn::backend::Cube {
+    fn normalise(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        if gpu_norm::supports(&x, &gamma) {
+            gpu_norm::normalise(x, gamma, beta, epsilon)
+        } else {
+            <Self as ModuleOps<Self>>::layer_norm(x, gamma, Some(beta), epsilon)
+        }
+    }
+}
 
 /// The gradients of x, gamma and beta of `normalise` given x, gamma and the output's gradient;
 /// by default out of tensor operations.
@@ -97,7 +113,20 @@ impl NormGradients for Flex {
 }
 
 #[cfg(feature = "wgpu")]
-impl NormGradients for burn::backend::Cube {}
+impl NormGradients for burn::backend::Cube {
+    fn normalise_gradients(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> [FloatTensor<Self>; 3] {
+        if gpu_norm::supports(&x, &gamma) {
+            gpu_norm::gradients(x, gamma, grad_out, epsilon)
+        } else {
+            composed_gradients::<Self>(x, gamma, grad_out, epsilon)
+        }
+    }
+}
 
 #[derive(Debug)]
 struct NormGradient {

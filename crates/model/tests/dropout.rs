@@ -7,11 +7,18 @@ fn values(t: Tensor<3>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().unwrap()
 }
 
+/// On flex, and with the `wgpu` feature on wgpu too (its own kernel), one after the other.
 #[test]
 fn dropout_keeps_its_share_scaled_repeats_under_a_seed_and_passes_the_mask_back() {
+    check_dropout(Device::flex());
+    #[cfg(feature = "wgpu")]
+    check_dropout(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice));
+}
+
+fn check_dropout(plain_device: Device) {
     use burn::nn::DropoutConfig;
     use scenemotion_model::dropout::dropout;
-    let device = Device::flex().autodiff();
+    let device = plain_device.clone().autodiff();
     let layer = DropoutConfig::new(0.15).init();
     let x = Tensor::<3>::ones([4, 300, 256], &device).require_grad();
     device.seed(11);
@@ -30,6 +37,6 @@ fn dropout_keeps_its_share_scaled_repeats_under_a_seed_and_passes_the_mask_back(
     }
     let grads = out.sum().backward();
     assert!(values(x.grad(&grads).expect("a gradient")) == first, "the gradient of x is the mask");
-    let plain = Tensor::<3>::ones([2, 3, 4], &Device::flex());
+    let plain = Tensor::<3>::ones([2, 3, 4], &plain_device);
     assert!(values(dropout(&layer, plain.clone())) == values(plain), "no dropout outside training");
 }

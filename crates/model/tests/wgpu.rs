@@ -174,8 +174,9 @@ fn parameter_gradients(model: &SceneMotion, grads: &burn::optim::GradientsParams
     collect.1
 }
 
-/// The dense operation's output and gradients on wgpu (burn's linear and ReLU with their own
-/// backward passes) equal those of the CPU kernel.
+/// The dense operation's output and gradients on wgpu (burn's matrix product, then our bias and
+/// ReLU kernel; burn's linear backward passes) equal those of the CPU kernel, with and without
+/// the ReLU.
 #[test]
 fn dense_gradients_on_wgpu_match_the_cpu() {
     use burn::tensor::Distribution;
@@ -188,29 +189,33 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
     let b = Tensor::<1>::random([20], Distribution::Normal(0.0, 0.5), &cpu);
     let weights = Tensor::<3>::random([2, 30, 20], Distribution::Normal(0.0, 1.0), &cpu);
 
-    let gradients = |device: &Device| {
-        let (x, w, b) = (
-            Tensor::<3>::from_data(x.to_data(), device).require_grad(),
-            Tensor::<2>::from_data(w.to_data(), device).require_grad(),
-            Tensor::<1>::from_data(b.to_data(), device).require_grad(),
-        );
-        let out = with_weights(x.clone(), w.clone(), b.clone(), true);
-        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
-        let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
-        [
-            values(out.into_data()),
-            values(x.grad(&grads).unwrap().into_data()),
-            values(w.grad(&grads).unwrap().into_data()),
-            values(b.grad(&grads).unwrap().into_data()),
-        ]
-    };
-    let on_cpu = gradients(&cpu);
-    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(&["output", "dx", "dW", "db"], &on_cpu, &on_gpu);
+    for relu in [true, false] {
+        let gradients = |device: &Device| {
+            let (x, w, b) = (
+                Tensor::<3>::from_data(x.to_data(), device).require_grad(),
+                Tensor::<2>::from_data(w.to_data(), device).require_grad(),
+                Tensor::<1>::from_data(b.to_data(), device).require_grad(),
+            );
+            let out = with_weights(x.clone(), w.clone(), b.clone(), relu);
+            let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+            let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
+            [
+                values(out.into_data()),
+                values(x.grad(&grads).unwrap().into_data()),
+                values(w.grad(&grads).unwrap().into_data()),
+                values(b.grad(&grads).unwrap().into_data()),
+            ]
+        };
+        let on_cpu = gradients(&cpu);
+        let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
+        let names = ["output", "dx", "dW", "db"].map(|n| format!("{n} (ReLU: {relu})"));
+        assert_same(&names.each_ref().map(String::as_str), &on_cpu, &on_gpu);
+    }
 }
 
-/// Layer normalisation's output and gradients on wgpu (its tensor-operation backward) equal
-/// those of the CPU kernel.
+/// Layer normalisation's output and gradients on wgpu (its kernels) equal those of the CPU
+/// kernel: a row narrower than a cube's threads, and the model's width of 256 over more rows
+/// than one block of the column sums, read through a transposed (strided) view.
 #[test]
 fn layer_norm_gradients_on_wgpu_match_the_cpu() {
     use burn::tensor::Distribution;
@@ -218,30 +223,38 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
 
     let cpu = Device::flex().autodiff();
     cpu.seed(9);
-    let x = Tensor::<3>::random([2, 30, 16], Distribution::Normal(1.0, 2.0), &cpu);
-    let gamma = Tensor::<1>::random([16], Distribution::Normal(1.0, 0.5), &cpu);
-    let beta = Tensor::<1>::random([16], Distribution::Normal(0.0, 0.5), &cpu);
-    let weights = Tensor::<3>::random([2, 30, 16], Distribution::Normal(0.0, 1.0), &cpu);
+    for (shape, transposed) in [([2, 30, 16], false), ([3, 700, 256], true)] {
+        let width = shape[2];
+        let x = Tensor::<3>::random(shape, Distribution::Normal(1.0, 2.0), &cpu);
+        let gamma = Tensor::<1>::random([width], Distribution::Normal(1.0, 0.5), &cpu);
+        let beta = Tensor::<1>::random([width], Distribution::Normal(0.0, 0.5), &cpu);
+        let weights = Tensor::<3>::random(shape, Distribution::Normal(0.0, 1.0), &cpu);
 
-    let gradients = |device: &Device| {
-        let (x, gamma, beta) = (
-            Tensor::<3>::from_data(x.to_data(), device).require_grad(),
-            Tensor::<1>::from_data(gamma.to_data(), device).require_grad(),
-            Tensor::<1>::from_data(beta.to_data(), device).require_grad(),
-        );
-        let out = normalise(x.clone(), gamma.clone(), beta.clone(), 1e-5);
-        let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
-        let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
-        [
-            values(out.into_data()),
-            values(x.grad(&grads).unwrap().into_data()),
-            values(gamma.grad(&grads).unwrap().into_data()),
-            values(beta.grad(&grads).unwrap().into_data()),
-        ]
-    };
-    let on_cpu = gradients(&cpu);
-    let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
-    assert_same(&["output", "dx", "dgamma", "dbeta"], &on_cpu, &on_gpu);
+        let gradients = |device: &Device| {
+            // x's values, or the same values as a transposed view of a tensor holding their
+            // transpose.
+            let leaf = if transposed { x.clone().swap_dims(0, 1) } else { x.clone() };
+            let (leaf, gamma, beta) = (
+                Tensor::<3>::from_data(leaf.to_data(), device).require_grad(),
+                Tensor::<1>::from_data(gamma.to_data(), device).require_grad(),
+                Tensor::<1>::from_data(beta.to_data(), device).require_grad(),
+            );
+            let view = |t: Tensor<3>| if transposed { t.swap_dims(0, 1) } else { t };
+            let out = normalise(view(leaf.clone()), gamma.clone(), beta.clone(), 1e-5);
+            let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
+            let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
+            [
+                values(out.into_data()),
+                values(view(leaf.grad(&grads).unwrap()).into_data()),
+                values(gamma.grad(&grads).unwrap().into_data()),
+                values(beta.grad(&grads).unwrap().into_data()),
+            ]
+        };
+        let on_cpu = gradients(&cpu);
+        let on_gpu = gradients(&Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff());
+        let names = ["output", "dx", "dgamma", "dbeta"].map(|n| format!("{n} ({width} wide)"));
+        assert_same(&names.each_ref().map(String::as_str), &on_cpu, &on_gpu);
+    }
 }
 
 /// The AdamW update on wgpu (its two kernels) gives flex's kernel's results, for a gradient of
