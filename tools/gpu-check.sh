@@ -7,8 +7,8 @@
 # them end within 8 minutes.
 #
 # Usage, from the repository root: tools/gpu-check.sh [--quick] [--allow-software] [--scenario FILE]
-#   --quick            the smallest sizes (2 focal agents; 1-scene steps and a 2-step run of a
-#                      tiny model), for a software Vulkan
+#   --quick            the smallest sizes (the tiny model: 2 focal agents, 1-scene steps and a
+#                      2-step run), for a software Vulkan
 #   --allow-software   accept a software adapter (Mesa's lavapipe) when no GPU is found
 #   --scenario FILE    a WOMD file whose first scenario the benches use (default: a generated one)
 # Environment: SCENEMOTION_BIN (default target/dist/scenemotion, else scenemotion on PATH),
@@ -142,9 +142,9 @@ else
   tiny=() tiny_overrides=()
 fi
 
-stage forward 60 bench-forward.json "$bin" bench model "${scenario[@]}" --backend wgpu --focal "$focal" --train-scenes \
+stage forward 60 bench-forward.json "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu --focal "$focal" --train-scenes \
   --iterations "$iterations" --json "$out/bench-forward.json"
-stage latency 50 bench-latency.json "$bin" bench latency "${scenario[@]}" --backend wgpu --focal "$focal" \
+stage latency 50 bench-latency.json "$bin" bench latency "${scenario[@]}" "${tiny[@]}" --backend wgpu --focal "$focal" \
   --iterations $((iterations * 3)) --json "$out/bench-latency.json"
 for scenes in "${steps_sizes[@]}"; do
   limit=40; [ "$scenes" -ge 4 ] && limit=50; [ "$scenes" -ge 28 ] && limit=110
