@@ -87,6 +87,23 @@ impl Launch {
         line.split("pid=").nth(1).and_then(|s| s.split_whitespace().next()).unwrap().parse().unwrap()
     }
 
+    /// Waits until `path` exists, keeping the launcher's log to show if it never does.
+    fn wait_for_file(&mut self, path: &Path, within: Duration) {
+        let deadline = Instant::now() + within;
+        while !path.exists() {
+            while let Ok(line) = self.lines.try_recv() {
+                self.log.push(line);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} did not appear; the launcher's log:\n{}",
+                path.display(),
+                self.log.join("\n")
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// Waits for the launcher to exit; returns success and the whole log.
     fn finish(mut self, within: Duration) -> (bool, String) {
         let deadline = Instant::now() + within;
@@ -119,14 +136,6 @@ fn alive(pid: i32) -> bool {
     std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.contains(") Z "))
 }
 
-fn wait_for_file(path: &Path, within: Duration) {
-    let deadline = Instant::now() + within;
-    while !path.exists() {
-        assert!(Instant::now() < deadline, "{} did not appear", path.display());
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn a_dead_worker_is_restarted_where_its_trainer_needs_it() {
     let dir = tempfile::tempdir().unwrap();
@@ -134,7 +143,7 @@ fn a_dead_worker_is_restarted_where_its_trainer_needs_it() {
     let out = dir.path().join("run");
     let mut job = launch(&out, &train, 1, 2, &["schedule.joint_epochs=3", "schedule.marginal_epochs=1"]);
     let worker = job.pid_of("worker 0.1");
-    wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
+    job.wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
     kill(worker, "-KILL");
     // 4 epochs of 12 batches; the trainer errs on any lost or repeated batch.
     let (ok, log) = job.finish(Duration::from_secs(300));
@@ -151,7 +160,7 @@ fn a_dead_trainer_restarts_the_job_from_its_last_checkpoint() {
     let out = dir.path().join("run");
     let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=3", "schedule.marginal_epochs=1"]);
     let trainer = job.pid_of("trainer 1");
-    wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
+    job.wait_for_file(&out.join("checkpoints/step-00000004"), Duration::from_secs(120));
     kill(trainer, "-KILL");
     let (ok, log) = job.finish(Duration::from_secs(300));
     assert!(ok, "{log}");
@@ -168,7 +177,7 @@ fn ctrl_c_stops_the_launcher_and_every_process_it_started() {
     let out = dir.path().join("run");
     let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=200"]);
     let pids: Vec<i32> = ["trainer 0", "worker 0.0", "trainer 1", "worker 1.0"].iter().map(|r| job.pid_of(r)).collect();
-    wait_for_file(&out.join("checkpoints/step-00000002"), Duration::from_secs(120));
+    job.wait_for_file(&out.join("checkpoints/step-00000002"), Duration::from_secs(120));
     kill(job.child.id() as i32, "-INT");
     let started = Instant::now();
     let (ok, log) = job.finish(Duration::from_secs(30));
