@@ -8,10 +8,10 @@
 use burn::backend::Cube;
 use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
 
 use crate::adamw::AdamWStep;
+use crate::gpu_tensors::{address_type, owned};
 
 #[derive(CubeLaunch, CubeType)]
 struct StepScalars {
@@ -65,21 +65,13 @@ pub fn update(
     // A gradient may be a strided slice of a larger one: every input is made contiguous. The
     // parameter and the moments are updated in place, as burn's operations would be; one that
     // something else still holds is copied first.
-    let owned = |t: CubeTensor| {
-        let t = into_contiguous(t);
-        if t.can_mut() && t.is_contiguous_buffer() { t } else { t.copy() }
-    };
     let (param, moment_1, moment_2) = (owned(param), owned(moment_1), owned(moment_2));
     let grad = into_contiguous(grad);
     let client = param.client.clone();
     let len = param.meta.shape().num_elements();
     let dim = CubeDim::new(&client, len);
     let count = calculate_cube_count_elemwise(&client, len, dim);
-    let address = [&param, &grad, &moment_1, &moment_2]
-        .iter()
-        .map(|t| (*t).clone().binding().required_address_type(4))
-        .max()
-        .unwrap_or_default();
+    let address = address_type(&[&param, &grad, &moment_1, &moment_2]);
     update_kernel::launch(
         &client,
         count,

@@ -18,9 +18,10 @@ use burn::backend::Cube;
 use burn::backend::ops::{BoolTensorOps, FloatTensorOps};
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+
+use crate::gpu_tensors::{address_type, empty_f32};
 
 /// The log-sum-exp of a query with no visible key: exp(s - NO_KEY) is 0 for every score.
 const NO_KEY: f32 = 3.0e38;
@@ -305,7 +306,7 @@ impl Problem {
         let head_dim = q.meta.shape()[3];
         let val_dim = v.meta.shape()[3];
         let masked = valid.is_some();
-        let valid = valid.unwrap_or_else(|| empty(&q, [1]));
+        let valid = valid.unwrap_or_else(|| empty_f32(&q, [1]));
         Problem { q, k, v, valid, masked, head_dim, val_dim }
     }
 
@@ -319,14 +320,6 @@ impl Problem {
         let dim = CubeDim::new(client, rows);
         (calculate_cube_count_elemwise(client, rows, dim), dim)
     }
-
-    fn address(&self, tensors: &[&CubeTensor]) -> AddressType {
-        tensors.iter().map(|t| (*t).clone().binding().required_address_type(4)).max().unwrap_or_default()
-    }
-}
-
-fn empty<const D: usize>(like: &CubeTensor, shape: [usize; D]) -> CubeTensor {
-    empty_device_dtype(like.client.clone(), like.device.clone(), shape.into(), burn::tensor::DType::F32)
 }
 
 /// `softmax(q k^T) v` with keys hidden where `valid` is 0 (see the module documentation).
@@ -338,10 +331,10 @@ pub fn attention(
 ) -> FloatTensor<Cube> {
     let p = Problem::new(q, k, v, valid);
     let [b, h, lq, _] = p.q.meta.shape().dims();
-    let out = empty(&p.q, [b, h, lq, p.val_dim]);
-    let lse = empty(&p.q, [b, h, lq]);
+    let out = empty_f32(&p.q, [b, h, lq, p.val_dim]);
+    let lse = empty_f32(&p.q, [b, h, lq]);
     let (count, dim) = p.launch_size(p.rows(&p.q));
-    let address = p.address(&[&p.q, &p.k, &p.v, &out]);
+    let address = address_type(&[&p.q, &p.k, &p.v, &out]);
     forward_kernel::launch(
         &p.q.client,
         count,
@@ -374,7 +367,7 @@ pub fn gradients(
     let p = Problem::new(q, k, v, valid);
     let [b, h, lq, _] = p.q.meta.shape().dims();
     let grad_out = into_contiguous(grad_out);
-    let lse = empty(&p.q, [b, h, lq, 1]);
+    let lse = empty_f32(&p.q, [b, h, lq, 1]);
     let (count, dim) = p.launch_size(p.rows(&p.q));
     // The forward kernel again, writing only each query's log-sum-exp (v and the output are
     // bound but not read or written).
@@ -382,12 +375,12 @@ pub fn gradients(
         &p.q.client,
         count.clone(),
         dim,
-        p.address(&[&p.q, &p.k]),
+        address_type(&[&p.q, &p.k]),
         p.q.clone().into_tensor_arg(),
         p.k.clone().into_tensor_arg(),
         p.v.clone().into_tensor_arg(),
         p.valid.clone().into_tensor_arg(),
-        empty(&p.q, [1]).into_tensor_arg(),
+        empty_f32(&p.q, [1]).into_tensor_arg(),
         lse.clone().into_tensor_arg(),
         p.head_dim,
         p.val_dim,
@@ -397,8 +390,8 @@ pub fn gradients(
     );
     let d = Cube::float_sum_dim(Cube::float_mul(grad_out.clone(), out), 3);
     let stats = into_contiguous(Cube::float_cat(vec![lse, d], 3));
-    let dq = empty(&p.q, [b, h, lq, p.head_dim]);
-    let address = p.address(&[&p.q, &p.k, &p.v, &grad_out]);
+    let dq = empty_f32(&p.q, [b, h, lq, p.head_dim]);
+    let address = address_type(&[&p.q, &p.k, &p.v, &grad_out]);
     dq_kernel::launch(
         &p.q.client,
         count,
@@ -417,8 +410,8 @@ pub fn gradients(
         f32::elem_type_native(),
     );
     let lk = p.k.meta.shape()[2];
-    let dk = empty(&p.q, [b, h, lk, p.head_dim]);
-    let dv = empty(&p.q, [b, h, lk, p.val_dim]);
+    let dk = empty_f32(&p.q, [b, h, lk, p.head_dim]);
+    let dv = empty_f32(&p.q, [b, h, lk, p.val_dim]);
     let (count, dim) = p.launch_size(p.rows(&p.k));
     dk_kernel::launch(
         &p.q.client,

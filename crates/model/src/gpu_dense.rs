@@ -8,6 +8,8 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
 
+use crate::gpu_tensors::{address_type, owned};
+
 #[cube(launch, address_type = "dynamic")]
 fn bias_kernel(out: &mut Tensor<f32>, bias: &Tensor<f32>, #[comptime] relu: bool) {
     let i = ABSOLUTE_POS;
@@ -32,13 +34,12 @@ pub fn supports(x: &FloatTensor<Cube>, weight: &FloatTensor<Cube>, bias: &FloatT
 /// `product + bias`, then ReLU when `relu`, written over the product (a product something else
 /// still holds is copied first).
 pub fn add_bias(product: FloatTensor<Cube>, bias: FloatTensor<Cube>, relu: bool) -> FloatTensor<Cube> {
-    let product = into_contiguous(product);
-    let product = if product.can_mut() && product.is_contiguous_buffer() { product } else { product.copy() };
+    let product = owned(product);
     let bias = into_contiguous(bias);
     let client = product.client.clone();
     let len = product.meta.shape().num_elements();
     let dim = CubeDim::new(&client, len);
-    let address = product.clone().binding().required_address_type(4);
+    let address = address_type(&[&product]);
     bias_kernel::launch(
         &client,
         calculate_cube_count_elemwise(&client, len, dim),

@@ -5,12 +5,12 @@
 //! pass.
 
 use crate::dropout::keep_threshold;
+use crate::gpu_tensors::{address_type, empty_f32};
 use burn::backend::Cube;
 use burn::backend::TensorMetadata;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::tensor::{Distribution, FloatDType};
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
 
 /// The "lowbias32" finaliser of `dropout::mix`.
@@ -46,10 +46,10 @@ pub fn mask(x: &FloatTensor<Cube>, probability: f64) -> FloatTensor<Cube> {
     let keep = 1.0 - probability;
     let drawn = Cube::float_random([4].into(), Distribution::Default, &x.device(), FloatDType::F32);
     let client = x.client.clone();
-    let mask = empty_device_dtype(client.clone(), x.device.clone(), x.shape(), burn::tensor::DType::F32);
+    let mask = empty_f32(x, x.shape());
     let len = mask.meta.shape().num_elements();
     let dim = CubeDim::new(&client, len);
-    let address = mask.clone().binding().required_address_type(4);
+    let address = address_type(&[&mask]);
     mask_kernel::launch(
         &client,
         calculate_cube_count_elemwise(&client, len, dim),

@@ -10,9 +10,10 @@ use burn::backend::Cube;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+
+use crate::gpu_tensors::{address_type, empty_f32};
 
 /// Threads of a cube, which share a row's columns.
 const THREADS: u32 = 64;
@@ -200,14 +201,6 @@ pub fn supports(x: &FloatTensor<Cube>, gamma: &FloatTensor<Cube>) -> bool {
         && gamma_shape[0] == shape[shape.num_dims() - 1]
 }
 
-fn empty(like: &CubeTensor, shape: Vec<usize>) -> CubeTensor {
-    empty_device_dtype(like.client.clone(), like.device.clone(), shape.into(), burn::tensor::DType::F32)
-}
-
-fn address(tensors: &[&CubeTensor]) -> AddressType {
-    tensors.iter().map(|t| (*t).clone().binding().required_address_type(4)).max().unwrap_or_default()
-}
-
 /// A cube per row, at most `MAX_CUBES` of them.
 fn row_launch(rows: usize) -> (CubeCount, CubeDim) {
     (CubeCount::Static(rows.clamp(1, MAX_CUBES) as u32, 1, 1), CubeDim::new_1d(THREADS))
@@ -224,13 +217,13 @@ pub fn normalise(
     let (x, gamma, beta) = (into_contiguous(x), into_contiguous(gamma), into_contiguous(beta));
     let shape = x.meta.shape().clone();
     let rows = shape.num_elements() / gamma.meta.shape()[0];
-    let out = empty(&x, shape.to_vec());
+    let out = empty_f32(&x, shape.clone());
     let (count, dim) = row_launch(rows);
     forward_kernel::launch(
         &x.client,
         count,
         dim,
-        address(&[&x, &out]),
+        address_type(&[&x, &out]),
         x.clone().into_tensor_arg(),
         gamma.into_tensor_arg(),
         beta.into_tensor_arg(),
@@ -253,10 +246,10 @@ pub fn gradients(
     let shape = x.meta.shape().clone();
     let width = gamma.meta.shape()[0];
     let rows = shape.num_elements() / width;
-    let grad_x = empty(&x, shape.to_vec());
-    let stats = empty(&x, vec![rows.max(1), 2]);
+    let grad_x = empty_f32(&x, shape.clone());
+    let stats = empty_f32(&x, [rows.max(1), 2]);
     let (count, dim) = row_launch(rows);
-    let rows_address = address(&[&x, &grad_out, &grad_x]);
+    let rows_address = address_type(&[&x, &grad_out, &grad_x]);
     grad_x_kernel::launch(
         &client,
         count,
@@ -270,7 +263,7 @@ pub fn gradients(
         epsilon as f32,
     );
     let blocks = rows.div_ceil(BLOCK_ROWS as usize).max(1);
-    let (partial_gamma, partial_beta) = (empty(&x, vec![blocks, width]), empty(&x, vec![blocks, width]));
+    let (partial_gamma, partial_beta) = (empty_f32(&x, [blocks, width]), empty_f32(&x, [blocks, width]));
     let threads = blocks * width;
     let dim = CubeDim::new(&client, threads);
     column_sums_kernel::launch(

@@ -26,6 +26,8 @@ mod gpu_dense;
 mod gpu_dropout;
 #[cfg(feature = "wgpu")]
 mod gpu_norm;
+#[cfg(feature = "wgpu")]
+mod gpu_tensors;
 pub mod input;
 pub mod layers;
 pub mod loss;
