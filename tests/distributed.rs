@@ -2,13 +2,13 @@
 //! shared memory: the job's update equals one process trained on the union of the ranks'
 //! batches (and is the same bits on both transports), and a dead peer stops the others.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, Weights, free_port, generated_splits, largest_difference_from_the_union, read_safetensors, run_ok,
-    scenemotion_bin, workspace_root,
+    TINY_MODEL, Weights, free_port, generated_splits, largest_difference_from_the_union, newest_checkpoint,
+    read_safetensors, run_ok, scenemotion_bin, workspace_root,
 };
 
 /// The tiny model without dropout (dropout masks differ between ranks), batches of
@@ -59,17 +59,6 @@ fn export(checkpoint: &Path, out: &Path) -> Weights {
     read_safetensors(out)
 }
 
-fn latest(run: &Path) -> PathBuf {
-    let mut steps: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("step-"))
-        .collect();
-    steps.sort();
-    steps.pop().expect("a checkpoint")
-}
-
 fn check_union(world_size: usize, transport: &str) -> Weights {
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 12, 2);
@@ -86,7 +75,7 @@ fn check_union(world_size: usize, transport: &str) -> Weights {
     let out = finished(spawn_rank(&args(&single, &train, 2 * world_size, &[]), 0, 1, free_port()));
     assert!(out.status.success(), "the single process failed:\n{}", String::from_utf8_lossy(&out.stderr));
 
-    let (a, b) = (latest(&job), latest(&single));
+    let (a, b) = (newest_checkpoint(&job).expect("a checkpoint"), newest_checkpoint(&single).expect("a checkpoint"));
     assert_eq!(a.file_name(), b.file_name(), "both took the same number of steps");
     let job_weights = export(&a, &dir.path().join("job.safetensors"));
     let single_weights = export(&b, &dir.path().join("single.safetensors"));

@@ -9,13 +9,13 @@
 //! Needs root and `ip` (iproute2) and `unshare` (util-linux); skips without them.
 
 use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, generated_splits, largest_difference_from_the_union, read_safetensors, run_ok, scenemotion_bin,
-    workspace_root,
+    TINY_MODEL, generated_splits, largest_difference_from_the_union, newest_checkpoint, read_safetensors, run_ok,
+    scenemotion_bin, workspace_root,
 };
 
 /// Two test hosts on a network of their own.
@@ -137,17 +137,6 @@ fn finished(mut child: Child) -> Output {
     Output { status, stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap() }
 }
 
-fn latest(run: &Path) -> Option<PathBuf> {
-    let mut steps: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
-        .ok()?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("step-"))
-        .collect();
-    steps.sort();
-    steps.pop()
-}
-
 fn overrides(out: &Path, train: &str, extra: &[&str]) -> Vec<String> {
     let mut o: Vec<String> = vec![
         format!("run.out={:?}", out.display().to_string()),
@@ -228,7 +217,7 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
     args.extend(overrides(&single, &train, &["data.batch_scenes=8", "metrics.addr=\"\""]));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     run_ok(&args);
-    let (a, b) = (latest(&job).unwrap(), latest(&single).unwrap());
+    let (a, b) = (newest_checkpoint(&job).unwrap(), newest_checkpoint(&single).unwrap());
     assert_eq!(a.file_name(), b.file_name(), "both took the same number of steps");
     let export = |c: &Path, name: &str| {
         let out = dir.path().join(name);
@@ -265,7 +254,7 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
     eprintln!("the other ranks stopped {:?} after rank 2 was killed", killed.elapsed());
 
     // Relaunched, the job resumes from its newest checkpoint and goes on.
-    let resumed_from = latest(&long).unwrap();
+    let resumed_from = newest_checkpoint(&long).unwrap();
     let step: u64 = resumed_from.file_name().unwrap().to_string_lossy()["step-".len()..].parse().unwrap();
     let o = overrides(
         &long,

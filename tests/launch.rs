@@ -253,14 +253,7 @@ fn which(program: &str) -> Result<std::path::PathBuf, ()> {
 
 /// The weights of a run folder's newest checkpoint, as exported safetensors bytes' tensors.
 fn final_weights(out: &Path, scratch: &Path) -> (String, std::collections::BTreeMap<String, Vec<f32>>) {
-    let mut steps: Vec<_> = std::fs::read_dir(out.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("step-"))
-        .collect();
-    steps.sort();
-    let newest = steps.pop().expect("a checkpoint");
+    let newest = scenemotion_e2e::newest_checkpoint(out).expect("a checkpoint");
     let file = scratch.join("weights.safetensors");
     scenemotion_e2e::run_ok(&[
         "model",

@@ -197,6 +197,18 @@ pub fn largest_difference_from_the_union(job: &Weights, union: &Weights) -> (f64
         .fold((0.0, String::new()), |worst, this| if this.0 > worst.0 { this } else { worst })
 }
 
+/// The newest checkpoint (`checkpoints/step-*`) of a run folder, if it has one.
+pub fn newest_checkpoint(run: &Path) -> Option<PathBuf> {
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step-")))
+        .collect();
+    steps.sort();
+    steps.pop()
+}
+
 /// A free TCP port on loopback (free when asked; good enough for tests).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
