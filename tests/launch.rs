@@ -44,7 +44,11 @@ fn launch(out: &Path, train: &str, trainers: usize, workers: usize, extra: &[&st
         "checkpoint.every_steps=2".into(),
         "checkpoint.keep_last=2".into(),
         "distributed.bind_host=\"127.0.0.1\"".into(),
+        // Every wait of the job ends well inside the tests' own waits, so that a hang shows in
+        // the log as the wait that timed out (and a restart), not as a silent test timeout.
         "distributed.timeout_s=10".into(),
+        "distributed.join_timeout_s=30".into(),
+        "data.stall_timeout_s=20".into(),
     ];
     args.extend(TINY_MODEL.iter().chain(extra).map(|s| s.to_string()));
     let mut child = Command::new(scenemotion_bin())
