@@ -11,8 +11,10 @@
 #                      2-step run), for a software Vulkan
 #   --allow-software   accept a software adapter (Mesa's lavapipe) when no GPU is found
 #   --scenario FILE    a WOMD file whose first scenario the benches use (default: a generated one)
-# Environment: SCENEMOTION_BIN (default target/dist/scenemotion, else scenemotion on PATH),
-#   OUT (default gpu-check-out).
+# Environment: SCENEMOTION_BIN (default target/dist/scenemotion, else scenemotion on PATH; a
+#   binary compressed with gzip, xz or zstd, named .gz, .xz or .zst, is unpacked first),
+#   OUT (default gpu-check-out). The training run's data and checkpoint go to a scratch folder
+#   that is removed at the end: $OUT holds figures and logs only.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -29,7 +31,18 @@ done
 out=${OUT:-gpu-check-out}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
+scratch=$(mktemp -d)
+trap 'rm -rf "$scratch"' EXIT
 bin=${SCENEMOTION_BIN:-target/dist/scenemotion}
+case $bin in
+  *.gz | *.xz | *.zst)
+    unpack=(gzip -dc); [ "${bin##*.}" = xz ] && unpack=(xz -dc); [ "${bin##*.}" = zst ] && unpack=(zstd -dcq)
+    "${unpack[@]}" "$bin" > "$scratch/scenemotion" && chmod +x "$scratch/scenemotion" \
+      || { echo "could not unpack $bin with ${unpack[0]}" >&2; exit 2; }
+    echo "unpacked $bin ($(stat -c %s "$bin") bytes) with ${unpack[0]}"
+    bin=$scratch/scenemotion
+    ;;
+esac
 [ -x "$bin" ] || bin=$(command -v scenemotion || true)
 [ -n "$bin" ] && [ -x "$bin" ] || { echo "no scenemotion binary: set SCENEMOTION_BIN or build with deploy/container/build.sh" >&2; exit 2; }
 export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-$(mktemp -d)}
@@ -152,12 +165,16 @@ for scenes in "${steps_sizes[@]}"; do
     --focal --train-scenes "$scenes" --iterations "$iterations" --json "$out/bench-train-$scenes.json"
 done
 # The training run: generated scenes (nothing to download), in-process data, a checkpoint at the end.
-stage synth 20 "" "$bin" synth --out "$out/data" --scenarios $((run_batch * 8)) --shards 2
+stage synth 20 "" "$bin" synth --out "$scratch/data" --scenarios $((run_batch * 8)) --shards 2
 stage train-run 120 train-run.json "$bin" train --config configs/train-paper.toml --resume none --json "$out/train-run.json" \
-  "run.out=\"$out/run\"" "data.train=[\"$out/data/training.tfrecord-*-of-00002\"]" "data.val=[]" \
+  "run.out=\"$scratch/run\"" "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" \
   "data.batch_scenes=$run_batch" "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" \
   "checkpoint.every_steps=$run_steps" "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" "${tiny_overrides[@]}"
-ls -d "$out"/run/checkpoints/step-* > /dev/null 2>&1 || { echo "no checkpoint was written"; failed=1; }
+if checkpoint=$(ls -d "$scratch"/run/checkpoints/step-* 2> /dev/null | tail -n 1); then
+  echo "checkpoint written: $(basename "$checkpoint"), $(du -sb "$checkpoint" | cut -f1) bytes"
+else
+  echo "no checkpoint was written"; failed=1
+fi
 
 total=$(( $(date +%s) - started ))
 printf '{"quick": %s, "seconds": %s, "ok": %s, "stages": [%s]}\n' \
