@@ -1,6 +1,7 @@
 //! Forward latency for one scene with 2, 8 and 64 focal agents, and training-step time
 //! (forward, backward, AdamW) with its memory for 1 and 4 scenes (or any list), on the CPU or
-//! a GPU: peak resident memory on the CPU, the device allocator's peak reservation on a GPU.
+//! a GPU: peak resident memory on the CPU, the device allocator's peak reservation (and the
+//! most its live tensors used when read) on a GPU.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -67,11 +68,25 @@ pub fn peak_rss() -> Option<u64> {
     Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
 }
 
-/// The device allocator's reservation now, in bytes; None on the CPU backend. burn's GPU
-/// allocator keeps the pages it needed until a cleanup, so read after each phase of a step,
-/// its largest value is the step's peak.
-fn device_reserved(device: &burn::prelude::Device) -> Option<u64> {
-    device.memory_pool_usage().map(|usage| usage.bytes_reserved)
+/// The device allocator's peaks over a step, in bytes: what its pool reserved, and what live
+/// tensors used (padding included) at the points read.
+#[derive(Clone, Copy, Default)]
+struct DevicePeaks {
+    reserved: u64,
+    in_use: u64,
+}
+
+impl DevicePeaks {
+    /// The peaks with the allocator's usage now; None on the CPU backend. burn's GPU allocator
+    /// keeps the pages it needed until a cleanup, so the reservation read after each phase of
+    /// a step has the step's peak; the bytes in use are read at the same points, with every
+    /// activation alive after the forward pass, so theirs is a lower bound of the true peak.
+    fn read(self, device: &burn::prelude::Device) -> Option<Self> {
+        device.memory_pool_usage().map(|usage| DevicePeaks {
+            reserved: self.reserved.max(usage.bytes_reserved),
+            in_use: self.in_use.max(usage.bytes_in_use + usage.bytes_padding),
+        })
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -119,24 +134,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let bytes = batch(&scenarios, config.views_per_scene)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
         let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
-        let mut reserved = device_reserved(&train_device);
-        let sample = |reserved: &mut Option<u64>| *reserved = (*reserved).max(device_reserved(&train_device));
+        let mut peaks = DevicePeaks::default().read(&train_device);
+        let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
         for i in 0..=args.iterations {
             let started = Instant::now();
             let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
             // Waiting for the forward pass here costs a GPU a little overlap, and tells the
             // reservation with every activation alive.
-            if reserved.is_some() {
+            if peaks.is_some() {
                 parts.total.clone().into_data();
-                sample(&mut reserved);
+                sample(&mut peaks);
             }
             let grads = GradientsParams::from_grads(parts.total.backward(), &model);
-            sample(&mut reserved);
+            sample(&mut peaks);
             let stepping = Instant::now();
             model = optimizer.step(2e-4, model, grads);
             parts.total.into_data();
             let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
-            sample(&mut reserved);
+            sample(&mut peaks);
             if i > 0 {
                 times.push(started.elapsed().as_secs_f64() * 1e3);
                 optimizer_times.push(optimizer_ms);
@@ -144,8 +159,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let (step_ms, adamw_ms) = (median(times), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
-        let memory = match reserved {
-            Some(bytes) => format!("device memory reserved at peak {:.2} GB", bytes as f64 / 1e9),
+        let memory = match peaks {
+            Some(p) => format!(
+                "device memory reserved at peak {:.2} GB (in use at most {:.2} GB when read)",
+                p.reserved as f64 / 1e9,
+                p.in_use as f64 / 1e9
+            ),
             None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
         };
         println!(
@@ -158,7 +177,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "median_ms": step_ms,
             "adamw_median_ms": adamw_ms,
             "scenes_per_second": scenes_per_second,
-            "device_reserved_peak_bytes": reserved,
+            "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
+            "device_in_use_peak_bytes": peaks.map(|p| p.in_use),
             "peak_rss_bytes": peak_rss(),
         }));
     }
