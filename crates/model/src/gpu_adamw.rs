@@ -8,10 +8,10 @@
 use burn::backend::Cube;
 use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
-use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+use cubecl::prelude::*;
 
 use crate::adamw::AdamWStep;
-use crate::gpu_tensors::{address_type, owned};
+use crate::gpu_tensors::{address_type, elementwise_launch, owned};
 
 #[derive(CubeLaunch, CubeType)]
 struct StepScalars {
@@ -69,8 +69,7 @@ pub fn update(
     let grad = into_contiguous(grad);
     let client = param.client.clone();
     let len = param.meta.shape().num_elements();
-    let dim = CubeDim::new(&client, len);
-    let count = calculate_cube_count_elemwise(&client, len, dim);
+    let (count, dim) = elementwise_launch(&param, len);
     let address = address_type(&[&param, &grad, &moment_1, &moment_2]);
     update_kernel::launch(
         &client,

@@ -19,9 +19,9 @@ use burn::backend::ops::{BoolTensorOps, FloatTensorOps};
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
-use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+use cubecl::{CubeDim, prelude::*};
 
-use crate::gpu_tensors::{address_type, empty_f32};
+use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 
 /// The log-sum-exp of a query with no visible key: exp(s - NO_KEY) is 0 for every score.
 const NO_KEY: f32 = 3.0e38;
@@ -316,9 +316,7 @@ impl Problem {
     }
 
     fn launch_size(&self, rows: usize) -> (CubeCount, CubeDim) {
-        let client = &self.q.client;
-        let dim = CubeDim::new(client, rows);
-        (calculate_cube_count_elemwise(client, rows, dim), dim)
+        elementwise_launch(&self.q, rows)
     }
 }
 

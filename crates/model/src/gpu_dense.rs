@@ -6,9 +6,9 @@ use burn::backend::Cube;
 use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
-use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+use cubecl::prelude::*;
 
-use crate::gpu_tensors::{address_type, owned};
+use crate::gpu_tensors::{address_type, elementwise_launch, owned};
 
 #[cube(launch, address_type = "dynamic")]
 fn bias_kernel(out: &mut Tensor<f32>, bias: &Tensor<f32>, #[comptime] relu: bool) {
@@ -38,16 +38,8 @@ pub fn add_bias(product: FloatTensor<Cube>, bias: FloatTensor<Cube>, relu: bool)
     let bias = into_contiguous(bias);
     let client = product.client.clone();
     let len = product.meta.shape().num_elements();
-    let dim = CubeDim::new(&client, len);
+    let (count, dim) = elementwise_launch(&product, len);
     let address = address_type(&[&product]);
-    bias_kernel::launch(
-        &client,
-        calculate_cube_count_elemwise(&client, len, dim),
-        dim,
-        address,
-        product.clone().into_tensor_arg(),
-        bias.into_tensor_arg(),
-        relu,
-    );
+    bias_kernel::launch(&client, count, dim, address, product.clone().into_tensor_arg(), bias.into_tensor_arg(), relu);
     product
 }

@@ -5,13 +5,13 @@
 //! pass.
 
 use crate::dropout::keep_threshold;
-use crate::gpu_tensors::{address_type, empty_f32};
+use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 use burn::backend::Cube;
 use burn::backend::TensorMetadata;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::tensor::{Distribution, FloatDType};
-use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+use cubecl::prelude::*;
 
 /// The "lowbias32" finaliser of `dropout::mix`.
 #[cube]
@@ -48,11 +48,11 @@ pub fn mask(x: &FloatTensor<Cube>, probability: f64) -> FloatTensor<Cube> {
     let client = x.client.clone();
     let mask = empty_f32(x, x.shape());
     let len = mask.meta.shape().num_elements();
-    let dim = CubeDim::new(&client, len);
+    let (count, dim) = elementwise_launch(&mask, len);
     let address = address_type(&[&mask]);
     mask_kernel::launch(
         &client,
-        calculate_cube_count_elemwise(&client, len, dim),
+        count,
         dim,
         address,
         drawn.into_tensor_arg(),

@@ -11,9 +11,9 @@ use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
-use cubecl::{CubeDim, calculate_cube_count_elemwise, prelude::*};
+use cubecl::{CubeDim, prelude::*};
 
-use crate::gpu_tensors::{address_type, empty_f32};
+use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 
 /// Threads of a cube, which share a row's columns.
 const THREADS: u32 = 64;
@@ -265,10 +265,10 @@ pub fn gradients(
     let blocks = rows.div_ceil(BLOCK_ROWS as usize).max(1);
     let (partial_gamma, partial_beta) = (empty_f32(&x, [blocks, width]), empty_f32(&x, [blocks, width]));
     let threads = blocks * width;
-    let dim = CubeDim::new(&client, threads);
+    let (count, dim) = elementwise_launch(&x, threads);
     column_sums_kernel::launch(
         &client,
-        calculate_cube_count_elemwise(&client, threads, dim),
+        count,
         dim,
         rows_address,
         x.into_tensor_arg(),
