@@ -8,7 +8,7 @@ use scenemotion_formats::submission::{
     JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Trajectory,
 };
 use scenemotion_metrics::PREDICTION_STEPS;
-use scenemotion_model::predict::ScenePrediction;
+use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
 use scenemotion_training::{Checkpoint, TrainConfig};
@@ -36,7 +36,7 @@ impl Model {
     /// Scene-wide forecasts of every focal agent of a batch, in the world frame.
     pub fn forecast(&self, batch: &BatchRef<'_>) -> Result<Vec<ScenePrediction>, EvalError> {
         let x = Inputs::from_batch(batch, &self.device)?;
-        Ok(scenemotion_model::predict::postprocess(&self.model.forward(&x, &self.config), batch)?)
+        Ok(scenemotion_model::network::predict::postprocess(&self.model.forward(&x, &self.config), batch)?)
     }
 }
 

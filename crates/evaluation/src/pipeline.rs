@@ -5,7 +5,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use scenemotion_formats::Scenario;
-use scenemotion_model::predict::ScenePrediction;
+use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_samples::BatchRef;
 
 use crate::EvalError;

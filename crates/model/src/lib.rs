@@ -1,45 +1,28 @@
-//! SceneMotion in burn: the model (`model`), its building blocks (`layers`, `encoder`,
-//! `attention`, `dense`, `dropout` and `norm`: fused operations with their own backward passes), inputs
-//! read from batches (`input`), the loss (`loss`), inference post-processing (`predict`),
-//! weights (`weights`) and the parameter summary (`summary`).
+//! SceneMotion in burn, in three levels that depend one way:
+//! - `network`: the model itself (the local encoder, the transformer layers, the reduction,
+//!   latent-context and motion decoders in `scene_motion`), its inputs read from batches, the
+//!   loss and inference post-processing;
+//! - `ops`: the fused operations the network is built from (attention, dense layers, layer
+//!   normalisation, dropout masks, the AdamW update), one folder each with its backend
+//!   extension and autodiff glue, its CPU kernel and its GPU kernel;
+//! - `kernels`: what the kernels of several operations share.
+//!
+//! Beside them: the model's dimensions (`config`), weights on disk (`weights`) and the
+//! parameter summary (`summary`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
 
-pub mod adamw;
-pub mod attention;
 pub mod config;
-mod cpu_attention;
-mod cpu_dense;
-mod cpu_gemm;
-mod cpu_norm;
-pub mod dense;
-pub mod dropout;
-pub mod encoder;
-#[cfg(feature = "wgpu")]
-mod gpu_adamw;
-#[cfg(feature = "wgpu")]
-mod gpu_attention;
-#[cfg(feature = "wgpu")]
-mod gpu_dense;
-#[cfg(feature = "wgpu")]
-mod gpu_dropout;
-#[cfg(feature = "wgpu")]
-mod gpu_norm;
-#[cfg(feature = "wgpu")]
-mod gpu_tensors;
-pub mod input;
-pub mod layers;
-pub mod loss;
-pub mod model;
-pub mod norm;
-pub mod predict;
+mod kernels;
+pub mod network;
+pub mod ops;
 pub mod summary;
 pub mod weights;
 
 pub use config::ModelConfig;
-pub use input::{Inputs, TokenSet};
-pub use model::{Output, SceneMotion};
+pub use network::input::{Inputs, TokenSet};
+pub use network::scene_motion::{Output, SceneMotion};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {

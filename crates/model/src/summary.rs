@@ -19,7 +19,8 @@ pub struct Summary {
 
 impl Summary {
     pub fn of(m: &SceneMotion) -> Self {
-        let count = |layers: &[crate::layers::DecoderLayer]| layers.iter().map(|l| l.num_params()).sum::<usize>();
+        let count =
+            |layers: &[crate::network::layers::DecoderLayer]| layers.iter().map(|l| l.num_params()).sum::<usize>();
         let reduction = count(&m.reduction) + m.red_tokens.num_params();
         let context: usize = m.context.iter().map(|l| l.num_params()).sum();
         let motion_layers = count(&m.motion) + m.anchors.num_params();

@@ -5,7 +5,7 @@
 use burn::module::Param;
 use burn::nn::Linear;
 use burn::prelude::*;
-use scenemotion_model::layers::{Attention, CrossLayer, DecoderLayer};
+use scenemotion_model::network::layers::{Attention, CrossLayer, DecoderLayer};
 use scenemotion_model::{ModelConfig, SceneMotion};
 
 /// The values of a group of tensors, pooled.

@@ -3,9 +3,9 @@
 use burn::module::Param;
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use scenemotion_model::input::Targets;
-use scenemotion_model::layers::{Attention, Context, CrossLayer};
-use scenemotion_model::loss::{Winner, loss, winners};
+use scenemotion_model::network::input::Targets;
+use scenemotion_model::network::layers::{Attention, Context, CrossLayer};
+use scenemotion_model::network::loss::{Winner, loss, winners};
 use scenemotion_model::summary::Summary;
 use scenemotion_model::{ModelConfig, Output, SceneMotion};
 
@@ -93,7 +93,7 @@ fn a_layer_reading_a_shared_context_equals_layer_norm_then_projection() {
 fn a_token_mlps_first_layer_adds_the_embedding_rows_of_its_indices() {
     let c = ModelConfig::tiny();
     let d = device();
-    let encoder = scenemotion_model::encoder::LocalEncoder::new(&c, &d);
+    let encoder = scenemotion_model::network::encoder::LocalEncoder::new(&c, &d);
     let mlp = &encoder.map;
     let (n, t, classes) = (2, 5, 11);
     let x = Tensor::<3>::random([n, t, 7], Distribution::Normal(0.0, 1.0), &d);

@@ -3,7 +3,7 @@
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
-use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::network::loss::{Winner, loss};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
 
@@ -224,7 +224,7 @@ fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
     let x = Inputs::from_batch(&batch, &device).unwrap();
     let out = model.forward(&x, &config);
     let local = out.trajectories.clone().into_data().try_to_vec::<f32>().unwrap();
-    let scenes = scenemotion_model::predict::postprocess(&out, &batch).unwrap();
+    let scenes = scenemotion_model::network::predict::postprocess(&out, &batch).unwrap();
     assert_eq!(scenes.len(), 1);
     assert_eq!(scenes[0].scenario_id, s.scenario_id);
     let poses = batch.f64s(scenemotion_samples::Array::WorldPose).unwrap();
@@ -293,7 +293,7 @@ fn parameters(model: &SceneMotion) -> Vec<f32> {
 #[test]
 fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
     use burn::optim::ModuleOptimizer;
-    use scenemotion_model::adamw::FusedAdamW;
+    use scenemotion_model::ops::adamw::FusedAdamW;
     let config = ModelConfig::tiny();
     let device = Device::flex().autodiff();
     device.seed(4);

@@ -83,7 +83,7 @@ fn attention_and_gradients(
     hidden: Option<&Tensor<4, Bool>>,
 ) -> [Vec<f32>; 4] {
     use burn::backend::Dispatch;
-    use scenemotion_model::attention::AttentionBackend;
+    use scenemotion_model::ops::attention::AttentionBackend;
 
     let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).require_grad();
     let (q, k, v) = (on(q), on(k), on(v));
@@ -108,7 +108,7 @@ fn attention_and_gradients(
 /// views' tokens and unmasked in the decoder, with the kernels on both sides.
 #[test]
 fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
-    use scenemotion_model::loss::{Winner, loss};
+    use scenemotion_model::network::loss::{Winner, loss};
 
     let config = ModelConfig { dropout: 0.0, ..ModelConfig::default() };
     let cpu = Device::flex().autodiff();
@@ -180,7 +180,7 @@ fn parameter_gradients(model: &SceneMotion, grads: &burn::optim::GradientsParams
 #[test]
 fn dense_gradients_on_wgpu_match_the_cpu() {
     use burn::tensor::Distribution;
-    use scenemotion_model::dense::with_weights;
+    use scenemotion_model::ops::dense::with_weights;
 
     let cpu = Device::flex().autodiff();
     cpu.seed(5);
@@ -219,7 +219,7 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
 #[test]
 fn layer_norm_gradients_on_wgpu_match_the_cpu() {
     use burn::tensor::Distribution;
-    use scenemotion_model::norm::normalise;
+    use scenemotion_model::ops::norm::normalise;
 
     let cpu = Device::flex().autodiff();
     cpu.seed(9);
@@ -264,7 +264,7 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
 fn adamw_updates_on_wgpu_match_the_cpu() {
     use burn::backend::Dispatch;
     use burn::tensor::Distribution;
-    use scenemotion_model::adamw::{AdamWBackend, AdamWStep};
+    use scenemotion_model::ops::adamw::{AdamWBackend, AdamWStep};
 
     let cpu = Device::flex();
     cpu.seed(6);

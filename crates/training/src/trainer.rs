@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use scenemotion_model::adamw::FusedAdamW;
-use scenemotion_model::loss::{LossCounts, Winner, loss_normalised};
+use scenemotion_model::network::loss::{LossCounts, Winner, loss_normalised};
+use scenemotion_model::ops::adamw::FusedAdamW;
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};

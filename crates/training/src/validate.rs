@@ -4,7 +4,7 @@
 //! crate's business.
 
 use burn::prelude::*;
-use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::network::loss::{Winner, loss};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::{AlignedBytes, Array, BatchRef, Dims, Layout, SceneSource, collate};
 

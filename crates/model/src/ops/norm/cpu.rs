@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use burn::tensor::Shape;
 use burn_flex::FlexTensor;
 
-use crate::cpu_dense::{Rows, sum_in_order, tensor, vector};
+use crate::kernels::cpu_tensors::{Rows, sum_in_order, tensor, vector};
 
 /// Rows per block.
 const BLOCK_ROWS: usize = 256;

@@ -5,8 +5,9 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
-use scenemotion_model::dense::with_weights;
+use scenemotion_model::ops::dense::with_weights;
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 use common::{assert_close, values};
 

@@ -21,7 +21,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, prelude::*};
 
-use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
+use crate::kernels::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 
 /// The log-sum-exp of a query with no visible key: exp(s - NO_KEY) is 0 for every score.
 const NO_KEY: f32 = 3.0e38;

@@ -10,8 +10,8 @@ use burn::backend::tensor::FloatTensor;
 use burn_cubecl::kernel::into_contiguous;
 use cubecl::prelude::*;
 
-use crate::adamw::AdamWStep;
-use crate::gpu_tensors::{address_type, elementwise_launch, owned};
+use super::step::AdamWStep;
+use crate::kernels::gpu_tensors::{address_type, elementwise_launch, owned};
 
 #[derive(CubeLaunch, CubeType)]
 struct StepScalars {

@@ -1,4 +1,4 @@
-//! Matrix products on the CPU through gemm, for the kernels of `cpu_attention` and `cpu_dense`.
+//! Matrix products on the CPU through gemm, for the CPU kernels of attention and dense layers.
 
 /// A matrix operand: its first element, row stride and column stride.
 pub type Operand = (*const f32, isize, isize);

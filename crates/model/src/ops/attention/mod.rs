@@ -16,9 +16,9 @@ use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn_flex::FlexTensor;
 
-use crate::cpu_attention;
+mod cpu;
 #[cfg(feature = "wgpu")]
-use crate::gpu_attention;
+mod gpu;
 
 /// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
 /// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
@@ -73,7 +73,7 @@ fn seen_queries<B: Backend>(hidden: BoolTensor<B>) -> FloatTensor<B> {
     B::bool_into_float(seen, dtype)
 }
 
-/// Our kernel (`cpu_attention`) where the mask is per key, flex's own otherwise.
+/// Our kernel (`cpu`) where the mask is per key, flex's own otherwise.
 impl AttentionBackend for Flex {
     fn masked_attention(
         q: FloatTensor<Self>,
@@ -82,14 +82,14 @@ impl AttentionBackend for Flex {
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
         let keys = hidden_keys(&hidden);
-        match keys.as_deref().and_then(|keys| cpu_attention::attention(&q, &k, &v, Some(keys))) {
+        match keys.as_deref().and_then(|keys| cpu::attention(&q, &k, &v, Some(keys))) {
             Some(out) => out,
             None => <Self as ModuleOps<Self>>::attention(q, k, v, Some(hidden), None, UNSCALED),
         }
     }
 
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        match cpu_attention::attention(&q, &k, &v, None) {
+        match cpu::attention(&q, &k, &v, None) {
             Some(out) => out,
             None => <Self as ModuleOps<Self>>::attention(q, k, v, None, None, UNSCALED),
         }
@@ -111,7 +111,7 @@ fn hidden_keys(hidden: &FlexTensor) -> Option<Vec<u8>> {
 /// The callers scale q.
 const UNSCALED: AttentionModuleOptions = AttentionModuleOptions { scale: Some(1.0), softcap: None, is_causal: false };
 
-/// Our kernels (`gpu_attention`) where the mask is per key, tensor operations otherwise.
+/// Our kernels (`gpu`) where the mask is per key, tensor operations otherwise.
 #[cfg(feature = "wgpu")]
 impl AttentionBackend for burn::backend::Cube {
     fn masked_attention(
@@ -120,14 +120,14 @@ impl AttentionBackend for burn::backend::Cube {
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
-        match gpu_attention::key_validity(hidden.clone()) {
-            Some(valid) => gpu_attention::attention(q, k, v, Some(valid)),
+        match gpu::key_validity(hidden.clone()) {
+            Some(valid) => gpu::attention(q, k, v, Some(valid)),
             None => composed_attention::<Self>(q, k, v, hidden),
         }
     }
 
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        gpu_attention::attention(q, k, v, None)
+        gpu::attention(q, k, v, None)
     }
 }
 
@@ -183,8 +183,7 @@ impl AttentionGradients for Flex {
             Some(hidden) => hidden_keys(hidden).map(Some),
             None => Some(None),
         };
-        let fused =
-            keys.and_then(|keys| cpu_attention::attention_gradients(&q, &k, &v, &out, &grad_out, keys.as_deref()));
+        let fused = keys.and_then(|keys| cpu::attention_gradients(&q, &k, &v, &out, &grad_out, keys.as_deref()));
         match fused {
             Some(grads) => grads,
             None => composed_gradients::<Self>(q, k, v, out, grad_out, hidden),
@@ -203,9 +202,9 @@ impl AttentionGradients for burn::backend::Cube {
         hidden: Option<BoolTensor<Self>>,
     ) -> [FloatTensor<Self>; 3] {
         match hidden {
-            None => gpu_attention::gradients(q, k, v, out, grad_out, None),
-            Some(hidden) => match gpu_attention::key_validity(hidden.clone()) {
-                Some(valid) => gpu_attention::gradients(q, k, v, out, grad_out, Some(valid)),
+            None => gpu::gradients(q, k, v, out, grad_out, None),
+            Some(hidden) => match gpu::key_validity(hidden.clone()) {
+                Some(valid) => gpu::gradients(q, k, v, out, grad_out, Some(valid)),
                 None => composed_gradients::<Self>(q, k, v, out, grad_out, Some(hidden)),
             },
         }

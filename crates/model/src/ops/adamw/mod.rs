@@ -2,48 +2,23 @@
 //! tensor operations per parameter, each a pass over it on one thread (about 85 ms a step for
 //! the default model on the CPU); the CPU backend here reads the parameter, its gradient and
 //! both moments once and writes the three results once, on every thread, and the GPU backend
-//! runs two kernels (`gpu_adamw`). The arithmetic and
+//! runs two kernels (`gpu`). The arithmetic and
 //! the optimizer state are burn's (`AdamWState`), so its records load and save unchanged.
 
-use burn::backend::TensorMetadata;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::optim::{AdamWState, AdaptiveMomentumState, ModuleOptimizer, Optimizer};
 use burn::prelude::*;
-use burn_flex::FlexTensor;
-use rayon::prelude::*;
 
-use crate::cpu_dense::{Rows, contiguous};
+use crate::kernels::cpu_tensors::contiguous;
 
-/// The scalars of one update, computed as burn's AdamW computes them.
-#[derive(Clone, Copy, Debug)]
-pub struct AdamWStep {
-    pub beta_1: f32,
-    pub beta_2: f32,
-    pub epsilon: f32,
-    /// 1 - lr * weight decay.
-    pub keep: f32,
-    pub learning_rate: f32,
-    /// 1 - beta^t for the step t being taken.
-    pub correction_1: f32,
-    pub correction_2: f32,
-}
+mod cpu;
+#[cfg(feature = "wgpu")]
+mod gpu;
+mod step;
 
-impl AdamWStep {
-    fn new(c: &FusedAdamW, learning_rate: f64, time: usize) -> Self {
-        let time = time as i32;
-        AdamWStep {
-            beta_1: c.beta_1,
-            beta_2: c.beta_2,
-            epsilon: c.epsilon,
-            keep: (1.0 - learning_rate * f64::from(c.weight_decay)) as f32,
-            learning_rate: learning_rate as f32,
-            correction_1: 1.0 - c.beta_1.powi(time),
-            correction_2: 1.0 - c.beta_2.powi(time),
-        }
-    }
-}
+pub use step::AdamWStep;
 
 /// `m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2; p = keep p - lr (m / c1) / (sqrt(v / c2) + eps)`;
 /// returns (p, m, v).
@@ -85,7 +60,7 @@ fn composed_update<B: Backend>(
     (param, moment_1, moment_2)
 }
 
-/// Two kernels (`gpu_adamw`) where the tensors allow, burn's operations otherwise.
+/// Two kernels (`gpu`) where the tensors allow, burn's operations otherwise.
 #[cfg(feature = "wgpu")]
 impl AdamWBackend for burn::backend::Cube {
     fn adamw_update(
@@ -95,16 +70,13 @@ impl AdamWBackend for burn::backend::Cube {
         moment_2: FloatTensor<Self>,
         step: AdamWStep,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        if crate::gpu_adamw::supports([&param, &grad, &moment_1, &moment_2]) {
-            crate::gpu_adamw::update(param, grad, moment_1, moment_2, step)
+        if gpu::supports([&param, &grad, &moment_1, &moment_2]) {
+            gpu::update(param, grad, moment_1, moment_2, step)
         } else {
             composed_update::<Self>(param, grad, moment_1, moment_2, step)
         }
     }
 }
-
-/// Parameters per task.
-const CHUNK: usize = 1 << 15;
 
 impl AdamWBackend for Flex {
     fn adamw_update(
@@ -112,44 +84,14 @@ impl AdamWBackend for Flex {
         grad: FloatTensor<Self>,
         moment_1: FloatTensor<Self>,
         moment_2: FloatTensor<Self>,
-        s: AdamWStep,
+        step: AdamWStep,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (param, grad, moment_1, moment_2) =
             (contiguous(param), contiguous(grad), contiguous(moment_1), contiguous(moment_2));
-        let shape = param.shape();
-        let inputs = [&param, &grad, &moment_1, &moment_2];
-        // `Rows` reads from the tensor's start offset: a gradient may be a slice of a larger one.
-        let [Some(p), Some(g), Some(m), Some(v)] = inputs.map(|t| Rows::of(t).filter(|_| t.shape() == shape)) else {
-            return composed_update::<Self>(param, grad, moment_1, moment_2, s);
-        };
-        let (p, g, m, v) = (p.values, g.values, m.values, v.values);
-        let len = shape.num_elements();
-        let mut outputs = [(); 3].map(|_| Vec::<f32>::with_capacity(len));
-        let [new_p, new_m, new_v] = &mut outputs;
-        let (f1, f2) = (1.0 - s.beta_1, 1.0 - s.beta_2);
-        new_p.spare_capacity_mut()[..len]
-            .par_chunks_mut(CHUNK)
-            .zip(new_m.spare_capacity_mut()[..len].par_chunks_mut(CHUNK))
-            .zip(new_v.spare_capacity_mut()[..len].par_chunks_mut(CHUNK))
-            .enumerate()
-            .for_each(|(chunk, ((out_p, out_m), out_v))| {
-                let first = chunk * CHUNK;
-                for i in 0..out_p.len() {
-                    let j = first + i;
-                    let m = m[j] * s.beta_1 + g[j] * f1;
-                    let v = v[j] * s.beta_2 + (g[j] * g[j]) * f2;
-                    let delta = (m / s.correction_1) / ((v / s.correction_2).sqrt() + s.epsilon);
-                    out_p[i].write(p[j] * s.keep - delta * s.learning_rate);
-                    out_m[i].write(m);
-                    out_v[i].write(v);
-                }
-            });
-        let [new_p, new_m, new_v] = outputs.map(|mut values| {
-            // SAFETY: the loop above wrote every one of the first `len` elements.
-            unsafe { values.set_len(len) };
-            FlexTensor::from_data(TensorData::new(values, shape.clone()))
-        });
-        (new_p, new_m, new_v)
+        match cpu::update(&param, &grad, &moment_1, &moment_2, step) {
+            Some(updated) => updated,
+            None => composed_update::<Self>(param, grad, moment_1, moment_2, step),
+        }
     }
 }
 
@@ -171,6 +113,20 @@ impl FusedAdamW {
     /// PyTorch's defaults (betas 0.9 and 0.999, epsilon 1e-8) with this weight decay.
     pub fn new(weight_decay: f32) -> Self {
         FusedAdamW { beta_1: 0.9, beta_2: 0.999, epsilon: 1e-8, weight_decay }
+    }
+
+    /// The scalars of step `time` at this learning rate, computed as burn's AdamW computes them.
+    fn step_scalars(&self, learning_rate: f64, time: usize) -> AdamWStep {
+        let time = time as i32;
+        AdamWStep {
+            beta_1: self.beta_1,
+            beta_2: self.beta_2,
+            epsilon: self.epsilon,
+            keep: (1.0 - learning_rate * f64::from(self.weight_decay)) as f32,
+            learning_rate: learning_rate as f32,
+            correction_1: 1.0 - self.beta_1.powi(time),
+            correction_2: 1.0 - self.beta_2.powi(time),
+        }
     }
 
     pub fn init(self) -> ModuleOptimizer {
@@ -198,7 +154,7 @@ impl Optimizer for FusedAdamW {
             grad.into_dispatch(),
             moment_1.into_dispatch(),
             moment_2.into_dispatch(),
-            AdamWStep::new(self, learning_rate, time),
+            self.step_scalars(learning_rate, time),
         );
         let momentum =
             AdaptiveMomentumState::new(time, Tensor::from_dispatch(moment_1), Tensor::from_dispatch(moment_2));

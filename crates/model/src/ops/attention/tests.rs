@@ -6,8 +6,9 @@ use burn::backend::Dispatch;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::activation::softmax;
-use scenemotion_model::attention::AttentionBackend;
+use scenemotion_model::ops::attention::AttentionBackend;
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 use common::{assert_close, values};
 

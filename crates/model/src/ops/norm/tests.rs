@@ -3,8 +3,9 @@
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use scenemotion_model::norm::normalise;
+use scenemotion_model::ops::norm::normalise;
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 use common::{assert_close, values};
 

@@ -8,7 +8,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
-use crate::gpu_tensors::{address_type, elementwise_launch, owned};
+use crate::kernels::gpu_tensors::{address_type, elementwise_launch, owned};
 
 #[cube(launch, address_type = "dynamic")]
 fn bias_kernel(out: &mut Tensor<f32>, bias: &Tensor<f32>, #[comptime] relu: bool) {

@@ -13,7 +13,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, prelude::*};
 
-use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
+use crate::kernels::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 
 /// Threads of a cube, which share a row's columns.
 const THREADS: u32 = 64;

@@ -6,9 +6,9 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 
+use super::input::Inputs;
 use crate::ModelConfig;
-use crate::dense::{dense, with_weights};
-use crate::input::Inputs;
+use crate::ops::dense::{dense, with_weights};
 
 /// input -> hidden -> hidden -> hidden with ReLU after every layer. The first layer is a
 /// linear map of the continuous features plus one embedding row per class of each index (a

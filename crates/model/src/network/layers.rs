@@ -6,10 +6,10 @@ use burn::backend::Dispatch;
 use burn::nn::{Dropout, DropoutConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use crate::attention::AttentionBackend;
-use crate::dense::{dense, with_weights};
-use crate::dropout::dropout;
-use crate::norm::normalise;
+use crate::ops::attention::AttentionBackend;
+use crate::ops::dense::{dense, with_weights};
+use crate::ops::dropout::dropout;
+use crate::ops::norm::normalise;
 
 use crate::ModelConfig;
 

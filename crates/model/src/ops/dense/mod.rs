@@ -1,5 +1,5 @@
 //! A dense layer, `x W + b` with an optional ReLU, as one backend operation with its own
-//! backward pass, so that the CPU backend writes each output once (`cpu_dense`) instead of a
+//! backward pass, so that the CPU backend writes each output once (`cpu`) instead of a
 //! product, a bias pass and a ReLU pass, and sums the bias gradient on every thread.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -12,7 +12,11 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation;
 
-use crate::cpu_dense;
+use crate::kernels::cpu_tensors::contiguous;
+
+mod cpu;
+#[cfg(feature = "wgpu")]
+mod gpu;
 
 /// `x W + b`, then ReLU when `relu`: x [..., in], W [in, out], b [out].
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
@@ -45,8 +49,8 @@ impl DenseBackend for Flex {
         bias: FloatTensor<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        let x = cpu_dense::contiguous(x);
-        match cpu_dense::dense(&x, &weight, &bias, relu) {
+        let x = contiguous(x);
+        match cpu::dense(&x, &weight, &bias, relu) {
             Some(out) => out,
             None => composed_dense::<Self>(x, weight, bias, relu),
         }
@@ -61,9 +65,9 @@ impl DenseBackend for burn::backend::Cube {
         bias: FloatTensor<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        if crate::gpu_dense::supports(&x, &weight, &bias) {
+        if gpu::supports(&x, &weight, &bias) {
             let product = <Self as burn::backend::ops::ModuleOps<Self>>::linear(x, weight, None);
-            crate::gpu_dense::add_bias(product, bias, relu)
+            gpu::add_bias(product, bias, relu)
         } else {
             composed_dense::<Self>(x, weight, bias, relu)
         }
@@ -108,8 +112,8 @@ impl DenseGradients for Flex {
         grad_out: FloatTensor<Self>,
         want_x: bool,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
-        let grad_out = cpu_dense::contiguous(grad_out);
-        match cpu_dense::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x) {
+        let grad_out = contiguous(grad_out);
+        match cpu::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x) {
             Some(grads) => grads,
             None => composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x),
         }

@@ -4,8 +4,8 @@
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 
-use crate::input::Targets;
-use crate::model::Output;
+use super::input::Targets;
+use super::scene_motion::Output;
 
 /// Joint: one winning mode per scene (modes are scene-wide); marginal: one per agent.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

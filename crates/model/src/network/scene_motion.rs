@@ -5,11 +5,11 @@ use burn::module::Param;
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 
+use super::encoder::LocalEncoder;
+use super::input::Inputs;
+use super::layers::{Context, CrossLayer, DecoderLayer};
 use crate::ModelConfig;
-use crate::dense::dense;
-use crate::encoder::LocalEncoder;
-use crate::input::Inputs;
-use crate::layers::{Context, CrossLayer, DecoderLayer};
+use crate::ops::dense::dense;
 
 /// An MLP head: hidden -> head_hidden -> head_hidden -> out, ReLU between layers.
 #[derive(Module, Debug)]

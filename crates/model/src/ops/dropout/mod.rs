@@ -6,14 +6,15 @@
 
 use burn::backend::TensorMetadata;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
-use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, AutodiffBackend, Backend, Dispatch, Flex, backend_extension};
 use burn::nn::Dropout;
 use burn::prelude::*;
-use burn::tensor::{Distribution, FloatDType};
+use burn::tensor::Distribution;
 
-use crate::cpu_dense::filled_in_blocks;
+mod cpu;
+#[cfg(feature = "wgpu")]
+mod gpu;
 
 /// A tensor of x's shape holding `1 / (1 - probability)` where an element is kept (with
 /// probability `1 - probability`) and 0 where it is dropped; x's values are not read.
@@ -35,59 +36,24 @@ fn bernoulli_mask<B: Backend>(x: FloatTensor<B>, probability: f64) -> FloatTenso
 impl DropoutBackend for burn::backend::Cube {
     fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
         if x.dtype == burn::tensor::DType::F32 {
-            crate::gpu_dropout::mask(&x, probability)
+            let keep = 1.0 - probability;
+            gpu::mask(&x, keep_threshold(keep), (1.0 / keep) as f32)
         } else {
             bernoulli_mask::<Self>(x, probability)
         }
     }
 }
 
-/// Elements per task of the mask fill.
-const CHUNK: usize = 1 << 16;
-
 impl DropoutBackend for Flex {
     fn dropout_mask(x: FloatTensor<Self>, probability: f64) -> FloatTensor<Self> {
-        let shape = x.shape();
-        let seed = mask_seed(&x);
         let keep = 1.0 - probability;
-        let scale = (1.0 / keep) as f32;
-        let threshold = keep_threshold(keep);
-        let mask = filled_in_blocks(shape.num_elements(), 1, CHUNK, |first, values| {
-            for (i, value) in (first as u32..).zip(values.iter_mut()) {
-                value.write(if element_hash(seed, i) < threshold { scale } else { 0.0 });
-            }
-        });
-        burn_flex::FlexTensor::from_data(TensorData::new(mask, shape))
+        cpu::mask(&x, keep_threshold(keep), (1.0 / keep) as f32)
     }
 }
 
 /// An element is kept when its 32-bit hash falls below keep * 2^32.
-pub(crate) fn keep_threshold(keep: f64) -> u32 {
+fn keep_threshold(keep: f64) -> u32 {
     (keep * 4_294_967_296.0).min(4_294_967_295.0) as u32
-}
-
-/// 64 bits for one mask, drawn from flex's generator on x's device.
-fn mask_seed(x: &burn_flex::FlexTensor) -> [u32; 2] {
-    let drawn = Flex::float_random([4].into(), Distribution::Default, &x.device(), FloatDType::F32);
-    let bits: Vec<u32> = drawn.storage::<f32>().iter().map(|v| v.to_bits()).collect();
-    [mix(bits[0] ^ mix(bits[1])), mix(bits[2] ^ mix(bits[3]))]
-}
-
-/// The mask's random bits for element `index`: two rounds of a 32-bit integer hash.
-#[inline(always)]
-fn element_hash([low, high]: [u32; 2], index: u32) -> u32 {
-    mix(mix(index ^ low) ^ high)
-}
-
-/// A bijective 32-bit finaliser with low bias (the "lowbias32" constants of Wellons' hash
-/// prospector).
-#[inline(always)]
-fn mix(mut x: u32) -> u32 {
-    x ^= x >> 16;
-    x = x.wrapping_mul(0x7feb_352d);
-    x ^= x >> 15;
-    x = x.wrapping_mul(0x846c_a68b);
-    x ^ (x >> 16)
 }
 
 /// The mask is a constant of the graph: x * mask's backward pass is g * mask.

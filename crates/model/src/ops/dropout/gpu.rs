@@ -1,11 +1,9 @@
 //! Dropout masks on the GPU backend in one kernel: the mask's seed is drawn on the device by
 //! its generator (so `device.seed` fixes every mask and nothing is read back to the host), and
 //! each element's value, already scaled, comes from the hash of (seed, element index) that the
-//! CPU backend uses (`dropout`), where burn draws a Bernoulli tensor and scales it in a second
+//! CPU kernel uses (`cpu`), where burn draws a Bernoulli tensor and scales it in a second
 //! pass.
 
-use crate::dropout::keep_threshold;
-use crate::gpu_tensors::{address_type, elementwise_launch, empty_f32};
 use burn::backend::Cube;
 use burn::backend::TensorMetadata;
 use burn::backend::ops::FloatTensorOps;
@@ -13,7 +11,9 @@ use burn::backend::tensor::FloatTensor;
 use burn::tensor::{Distribution, FloatDType};
 use cubecl::prelude::*;
 
-/// The "lowbias32" finaliser of `dropout::mix`.
+use crate::kernels::gpu_tensors::{address_type, elementwise_launch, empty_f32};
+
+/// The "lowbias32" finaliser of the CPU kernel's `mix`.
 #[cube]
 fn mix(value: u32) -> u32 {
     let mut x = value;
@@ -40,10 +40,9 @@ fn mask_kernel(drawn: &Tensor<f32>, mask: &mut Tensor<f32>, threshold: u32, scal
     }
 }
 
-/// A tensor of x's shape holding `1 / (1 - probability)` where an element is kept and 0 where
-/// it is dropped.
-pub fn mask(x: &FloatTensor<Cube>, probability: f64) -> FloatTensor<Cube> {
-    let keep = 1.0 - probability;
+/// A tensor of x's shape holding `scale` where an element's hash falls below `threshold` and 0
+/// elsewhere.
+pub fn mask(x: &FloatTensor<Cube>, threshold: u32, scale: f32) -> FloatTensor<Cube> {
     let drawn = Cube::float_random([4].into(), Distribution::Default, &x.device(), FloatDType::F32);
     let client = x.client.clone();
     let mask = empty_f32(x, x.shape());
@@ -57,8 +56,8 @@ pub fn mask(x: &FloatTensor<Cube>, probability: f64) -> FloatTensor<Cube> {
         address,
         drawn.into_tensor_arg(),
         mask.clone().into_tensor_arg(),
-        keep_threshold(keep),
-        (1.0 / keep) as f32,
+        threshold,
+        scale,
     );
     mask
 }

@@ -9,7 +9,7 @@ use burn::tensor::{DType, Shape, TensorData};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use crate::cpu_gemm::product;
+use crate::kernels::cpu_gemm::product;
 
 /// Scores of a block of queries, in floats (2 MB, a core's L2 cache on the machines measured).
 /// A block takes all 128 queries of a reduction layer (2,985 keys on the real scene): against

@@ -17,7 +17,7 @@ fn dropout_keeps_its_share_scaled_repeats_under_a_seed_and_passes_the_mask_back(
 
 fn check_dropout(plain_device: Device) {
     use burn::nn::DropoutConfig;
-    use scenemotion_model::dropout::dropout;
+    use scenemotion_model::ops::dropout::dropout;
     let device = plain_device.clone().autodiff();
     let layer = DropoutConfig::new(0.15).init();
     let x = Tensor::<3>::ones([4, 300, 256], &device).require_grad();

@@ -1,5 +1,5 @@
 //! Layer normalisation as one backend operation with its own backward pass. The forward pass is
-//! flex's fused kernel on the CPU and ours on the GPU (`gpu_norm`); burn's autodiff would
+//! flex's fused kernel on the CPU and ours on the GPU (`gpu`); burn's autodiff would
 //! instead record it as nine tensor operations and keep each of their outputs, which for the
 //! reduction decoder's context is nine [views, 3363, 256] tensors. The backward pass keeps only
 //! the input and gamma.
@@ -14,10 +14,11 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::prelude::*;
 
-use crate::cpu_dense::contiguous;
-use crate::cpu_norm;
+use crate::kernels::cpu_tensors::contiguous;
+
+mod cpu;
 #[cfg(feature = "wgpu")]
-use crate::gpu_norm;
+mod gpu;
 
 /// `gamma (x - mean) / sqrt(var + epsilon) + beta` over x's last dimension.
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
@@ -42,8 +43,8 @@ impl NormBackend for burn::backend::Cube {
         beta: FloatTensor<Self>,
         epsilon: f64,
     ) -> FloatTensor<Self> {
-        if gpu_norm::supports(&x, &gamma) {
-            gpu_norm::normalise(x, gamma, beta, epsilon)
+        if gpu::supports(&x, &gamma) {
+            gpu::normalise(x, gamma, beta, epsilon)
         } else {
             <Self as ModuleOps<Self>>::layer_norm(x, gamma, Some(beta), epsilon)
         }
@@ -105,7 +106,7 @@ impl NormGradients for Flex {
     ) -> [FloatTensor<Self>; 3] {
         let x = contiguous(x);
         let grad_out = contiguous(grad_out);
-        match cpu_norm::layer_norm_gradients(&x, &gamma, &grad_out, epsilon) {
+        match cpu::layer_norm_gradients(&x, &gamma, &grad_out, epsilon) {
             Some(grads) => grads,
             None => composed_gradients::<Self>(x, gamma, grad_out, epsilon),
         }
@@ -120,8 +121,8 @@ impl NormGradients for burn::backend::Cube {
         grad_out: FloatTensor<Self>,
         epsilon: f64,
     ) -> [FloatTensor<Self>; 3] {
-        if gpu_norm::supports(&x, &gamma) {
-            gpu_norm::gradients(x, gamma, grad_out, epsilon)
+        if gpu::supports(&x, &gamma) {
+            gpu::gradients(x, gamma, grad_out, epsilon)
         } else {
             composed_gradients::<Self>(x, gamma, grad_out, epsilon)
         }
