@@ -1,9 +1,8 @@
 //! `scenemotion`: the one user-facing binary. Each subcommand wires library crates together;
 //! no domain logic lives here.
 
-mod backend;
 mod commands;
-mod inputs;
+mod shared;
 
 use std::process::ExitCode;
 
@@ -53,15 +52,15 @@ enum Command {
     /// The whole pipeline in one process on the CPU: generated data, training, validation, a report.
     Smoke(commands::smoke::Args),
     /// Waymo's motion metrics of a submission against the ground-truth scenarios.
-    Metrics(commands::evaluate::MetricsArgs),
+    Metrics(commands::metrics::Args),
     /// Write a submission (Waymo's format) from a checkpoint or the constant-velocity baseline.
-    Submit(commands::evaluate::SubmitArgs),
+    Submit(commands::submit::Args),
     /// Submit then metrics in one go.
-    Eval(commands::evaluate::EvalArgs),
+    Eval(commands::eval::Args),
     /// The waypoint-cluster interaction analysis (the paper's Table III) of a checkpoint.
-    Interactions(commands::evaluate::InteractionsArgs),
+    Interactions(commands::interactions::Args),
     /// PNG pictures of scenes with a checkpoint's forecasts and the waypoint clusters.
-    Render(commands::evaluate::RenderArgs),
+    Render(commands::render::Args),
     /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
@@ -92,11 +91,11 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::run(args),
         Command::Smoke(args) => commands::smoke::run(args),
         Command::Launch(args) => commands::launch::run(args),
-        Command::Metrics(args) => commands::evaluate::metrics(args),
-        Command::Submit(args) => commands::evaluate::submit(args),
-        Command::Eval(args) => commands::evaluate::eval(args),
-        Command::Interactions(args) => commands::evaluate::interactions(args),
-        Command::Render(args) => commands::evaluate::render(args),
+        Command::Metrics(args) => commands::metrics::run(args),
+        Command::Submit(args) => commands::submit::run(args),
+        Command::Eval(args) => commands::eval::run(args),
+        Command::Interactions(args) => commands::interactions::run(args),
+        Command::Render(args) => commands::render::run(args),
         Command::Model(command) => commands::model::run(command),
         Command::Devices(args) => commands::devices::run(args),
         Command::Bench(bench) => commands::bench::run(bench),

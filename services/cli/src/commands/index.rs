@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use scenemotion_formats::index::write_index;
 
-use crate::inputs::index_rows;
+use crate::shared::inputs::index_rows;
 
 #[derive(clap::Args)]
 pub struct Args {

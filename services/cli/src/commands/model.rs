@@ -1,9 +1,10 @@
 use std::path::PathBuf;
 
-use anyhow::Context;
 use burn::prelude::Device;
+use scenemotion_model::SceneMotion;
 use scenemotion_model::summary::Summary;
-use scenemotion_model::{ModelConfig, SceneMotion};
+
+use crate::shared::device::{load_checkpoint, load_config};
 
 #[derive(clap::Subcommand)]
 pub enum Model {
@@ -15,7 +16,7 @@ pub enum Model {
         #[arg(long)]
         json: bool,
     },
-    /// Export a checkpoint's weights as safetensors in PyTorch's layout (names in README).
+    /// Export a checkpoint's weights as safetensors in PyTorch's layout (names in docs/model.md).
     Export {
         /// A checkpoint folder written by `scenemotion train`.
         #[arg(long)]
@@ -26,20 +27,10 @@ pub enum Model {
     },
 }
 
-pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
-    match path {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            Ok(ModelConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))?)
-        }
-        None => Ok(ModelConfig::default()),
-    }
-}
-
 pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
         Model::Export { checkpoint, out } => {
-            let model = super::evaluate::load(&checkpoint, "cpu")?.model;
+            let model = load_checkpoint(&checkpoint, "cpu")?.model;
             scenemotion_model::weights::export_safetensors(&model, &out)?;
             println!(
                 "wrote {} ({} parameters, from {})",

@@ -7,9 +7,9 @@ use scenemotion_samples::cache::{ShardInfo, write_manifest, write_shard};
 use scenemotion_samples::{AlignedBytes, BatchRef, Layout, Ranking, collate};
 use scenemotion_transport::IndexedSource;
 
-use super::data::parse_ranking;
-use super::progress;
-use crate::inputs::open_scenarios;
+use crate::shared::data::parse_ranking;
+use crate::shared::inputs::open_scenarios;
+use crate::shared::progress;
 
 #[derive(clap::Args)]
 pub struct Args {

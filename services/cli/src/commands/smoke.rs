@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use scenemotion_training::checkpoint;
 
-use super::synth::write_set;
-use super::train::{mean, train};
+use crate::shared::generated::{write_av2_set, write_set};
+use crate::shared::training::{mean, train};
 
 /// The smoke run's config, built into the binary so that the command needs no files.
 const SMOKE_CONFIG: &str = include_str!("../../../../configs/smoke.toml");
@@ -55,7 +55,7 @@ fn ensure_av2_set(dir: &Path, split: &str, scenarios: u64, seed: u64) -> anyhow:
             std::fs::remove_dir_all(&folder).with_context(|| format!("removing {}", folder.display()))?;
         }
         tracing::info!(scenarios, "generating the {split} set in {} (AV2 layout)", dir.display());
-        let (_, skipped) = super::synth::write_av2_set(dir, split, scenarios, seed)?;
+        let (_, skipped) = write_av2_set(dir, split, scenarios, seed)?;
         tracing::info!(skipped, "generated scenes without a fully observed track to predict were left out");
     }
     Ok(folder.display().to_string())
@@ -119,7 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let checkpoint = checkpoint::latest(t.checkpoint_root())?.context("the run wrote no checkpoint")?;
     // The official metrics of the final checkpoint and of constant velocity on the same scenes.
-    let held_out = super::evaluate::GroundTruth { data: vec![val_glob], dataset: None };
+    let held_out = crate::shared::evaluation::GroundTruth { data: vec![val_glob], dataset: None };
     let margins =
         if av2 { av2_margins(&checkpoint.dir, &held_out)? } else { womd_margins(&checkpoint.dir, &held_out)? };
     let lead: Vec<String> = margins.iter().map(|(name, by, unit)| format!("{name} {by:+.3}{unit}")).collect();
@@ -148,9 +148,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// The model's lead on each metric (higher is better for mAP, lower for the rest).
 type Margins = Vec<(&'static str, f64, &'static str)>;
 
-fn womd_margins(checkpoint: &Path, held_out: &super::evaluate::GroundTruth) -> anyhow::Result<Margins> {
-    let model = super::evaluate::waymo_metrics(Some(checkpoint), held_out)?["ALL"];
-    let cv = super::evaluate::waymo_metrics(None, held_out)?["ALL"];
+fn womd_margins(checkpoint: &Path, held_out: &crate::shared::evaluation::GroundTruth) -> anyhow::Result<Margins> {
+    let model = crate::shared::evaluation::waymo_metrics(Some(checkpoint), held_out)?["ALL"];
+    let cv = crate::shared::evaluation::waymo_metrics(None, held_out)?["ALL"];
     println!(
         "  Waymo metrics (all types and horizons): mAP {:.3}, minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, overlap rate {:.3}",
         model.mean_average_precision, model.min_ade, model.min_fde, model.miss_rate, model.overlap_rate
@@ -167,9 +167,9 @@ fn womd_margins(checkpoint: &Path, held_out: &super::evaluate::GroundTruth) -> a
     ])
 }
 
-fn av2_margins(checkpoint: &Path, held_out: &super::evaluate::GroundTruth) -> anyhow::Result<Margins> {
-    let model = super::evaluate::av2_metrics(Some(checkpoint), held_out)?;
-    let cv = super::evaluate::av2_metrics(None, held_out)?;
+fn av2_margins(checkpoint: &Path, held_out: &crate::shared::evaluation::GroundTruth) -> anyhow::Result<Margins> {
+    let model = crate::shared::evaluation::av2_metrics(Some(checkpoint), held_out)?;
+    let cv = crate::shared::evaluation::av2_metrics(None, held_out)?;
     for (name, r) in [("AV2 metrics (K = 6, focal tracks):", &model), ("  constant velocity:", &cv)] {
         println!(
             "  {name:<36} minADE {:.2} m, minFDE {:.2} m, miss rate {:.3}, brier-minFDE {:.2} m",

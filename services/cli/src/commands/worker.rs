@@ -9,7 +9,7 @@ use scenemotion_training::{TrainConfig, checkpoint};
 use scenemotion_transport::Position;
 use scenemotion_transport::shm::BatchPublisher;
 
-use super::data::{DataArgs, PlanArgs};
+use crate::shared::data::{DataArgs, PlanArgs};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,8 +53,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let config = TrainConfig::parse(&text, &args.overrides)?;
             let rv = Rendezvous::from_env()?;
             let (rank, world_size) = rv.map_or((args.plan.rank, args.plan.world_size), |r| (r.rank, r.world_size));
-            let source = super::train::open_train(&config)?;
-            let plan = super::train::plan(&config, source.len(), rank, world_size)?;
+            let source = crate::shared::training::open_train(&config)?;
+            let plan = crate::shared::training::plan(&config, source.len(), rank, world_size)?;
             let from = match args.from.as_str() {
                 "auto" => checkpoint::resume_position(&Path::new(&config.run.out).join("checkpoints"))?,
                 p => p.parse().map_err(anyhow::Error::msg)?,

@@ -8,7 +8,7 @@ use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Dims, Ranking, SceneSource};
 use scenemotion_transport::{IndexedSource, Plan};
 
-use crate::inputs::open_scenarios;
+use crate::shared::inputs::open_scenarios;
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct DataArgs {

@@ -1,6 +1,12 @@
-//! Choosing the burn device at run time.
+//! Choosing the burn device at run time, and what is loaded onto it: a model configuration and a
+//! checkpoint's model.
 
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
 use burn::prelude::Device;
+use scenemotion_evaluation::Model;
+use scenemotion_model::ModelConfig;
 
 /// The device a backend name stands for.
 pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
@@ -24,5 +30,22 @@ pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
             anyhow::bail!("this build has no wgpu backend: build with `--features wgpu`")
         }
         other => anyhow::bail!("unknown backend `{other}`: expected `cpu` or `wgpu`"),
+    }
+}
+
+/// The model of a checkpoint on a backend's device.
+pub fn load_checkpoint(checkpoint: &Path, backend: &str) -> anyhow::Result<Model> {
+    let device = device_for(backend, 0)?;
+    Model::load(checkpoint, device).with_context(|| format!("loading checkpoint {}", checkpoint.display()))
+}
+
+/// A model configuration from a TOML file, or the paper's without one.
+pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<ModelConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            Ok(ModelConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))?)
+        }
+        None => Ok(ModelConfig::default()),
     }
 }

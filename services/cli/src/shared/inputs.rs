@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
+use scenemotion_formats::Scenario;
 use scenemotion_formats::index::IndexRow;
 
 /// Expands each input: a glob pattern to its matches, a folder to the TFRecord shards in it,
@@ -128,7 +129,7 @@ pub fn index_rows(inputs: &[String], skip_corrupt: bool) -> anyhow::Result<(Vec<
     use rayon::prelude::*;
     use scenemotion_formats::index::{index_av2_scenario, index_file};
     let sources = sources(inputs)?;
-    let bar = crate::commands::progress(sources.len() as u64, "indexing");
+    let bar = crate::shared::progress(sources.len() as u64, "indexing");
     let found = sources
         .par_iter()
         .map(|source| {
@@ -155,4 +156,14 @@ pub fn index_rows(inputs: &[String], skip_corrupt: bool) -> anyhow::Result<(Vec<
         rows.extend(found);
     }
     Ok((rows, skipped))
+}
+
+/// The first scenario of the inputs, or a generated one where there are none.
+pub fn first_scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
+    if inputs.is_empty() {
+        return Ok(scenemotion_synth::generate(0, 0));
+    }
+    let file = expand(inputs)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("no input file"))?;
+    let mut reader = scenemotion_formats::ScenarioReader::open(&file)?;
+    Ok(reader.next().ok_or_else(|| anyhow::anyhow!("{} holds no scenario", file.display()))??.1)
 }

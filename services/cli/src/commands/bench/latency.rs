@@ -8,7 +8,7 @@ use std::time::Instant;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
-use super::model::load_config;
+use crate::shared::device::load_config;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -41,17 +41,17 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
-            let m = super::evaluate::load(c, &args.backend)?;
+            let m = crate::shared::device::load_checkpoint(c, &args.backend)?;
             (m.model, m.config, m.device)
         }
         None => {
             let config = load_config(args.config.as_ref())?;
-            let device = crate::backend::device_for(&args.backend, 0)?;
+            let device = crate::shared::device::device_for(&args.backend, 0)?;
             device.seed(0);
             (SceneMotion::new(&config, &device), config, device)
         }
     };
-    let s = super::model_bench::scenario(&args.inputs)?;
+    let s = crate::shared::inputs::first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     println!(
         "scenario {} ({} tracks), backend {}, {threads} CPU threads; views, forward and post-processing, {} iterations after 2 warm-up",
@@ -71,7 +71,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             collate(buffer.as_mut_slice(), dims, &mut source, &[(0, 0)], None, 0, 0)?;
             let batch = BatchRef::parse(buffer.as_slice())?;
             let x = Inputs::from_batch(&batch, &device)?;
-            let predictions = scenemotion_model::predict::postprocess(&model.forward(&x, &config), &batch)?;
+            let predictions = scenemotion_model::network::predict::postprocess(&model.forward(&x, &config), &batch)?;
             std::hint::black_box(predictions);
             if i >= 2 {
                 times.push(started.elapsed().as_secs_f64() * 1e3);

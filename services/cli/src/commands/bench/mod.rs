@@ -1,10 +1,18 @@
+//! `scenemotion bench`: decoding and sample building here, the model, the transport, latency
+//! and the all-reduce in their own modules.
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use scenemotion_formats::decode_scenario;
 use scenemotion_formats::tfrecord::RecordReader;
 
-use crate::inputs::expand;
+use crate::shared::inputs::expand;
+
+mod allreduce;
+mod latency;
+mod model;
+mod transport;
 
 #[derive(clap::Subcommand)]
 pub enum Bench {
@@ -13,13 +21,13 @@ pub enum Bench {
     /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes.
     Samples(DecodeArgs),
     /// The model: forward latency by focal agents, training-step time, scenes/s and memory (device memory on a GPU).
-    Model(super::model_bench::Args),
+    Model(model::Args),
     /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
-    Transport(super::transport_bench::Args),
+    Transport(transport::Args),
     /// The complete predict step of one scene (views, forward, post-processing) by focal agents.
-    Latency(super::latency_bench::Args),
+    Latency(latency::Args),
     /// The ring all-reduce of a gradient-sized buffer between ranks on this machine.
-    Allreduce(super::allreduce_bench::Args),
+    Allreduce(allreduce::Args),
 }
 
 #[derive(clap::Args)]
@@ -36,10 +44,10 @@ pub fn run(bench: Bench) -> anyhow::Result<()> {
     match bench {
         Bench::Decode(args) => decode(args),
         Bench::Samples(args) => samples(args),
-        Bench::Transport(args) => super::transport_bench::run(args),
-        Bench::Model(args) => super::model_bench::run(args),
-        Bench::Allreduce(args) => super::allreduce_bench::run(args),
-        Bench::Latency(args) => super::latency_bench::run(args),
+        Bench::Transport(args) => transport::run(args),
+        Bench::Model(args) => model::run(args),
+        Bench::Allreduce(args) => allreduce::run(args),
+        Bench::Latency(args) => latency::run(args),
     }
 }
 
@@ -130,12 +138,12 @@ fn av2_samples(folders: &[PathBuf], seconds: f64) -> anyhow::Result<()> {
 
 fn samples(args: DecodeArgs) -> anyhow::Result<()> {
     use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
-    let sources = crate::inputs::sources(&args.inputs)?;
+    let sources = crate::shared::inputs::sources(&args.inputs)?;
     let folders: Vec<PathBuf> = sources
         .iter()
         .filter_map(|s| match s {
-            crate::inputs::Source::Av2Scenario(p) => Some(p.clone()),
-            crate::inputs::Source::Shard(_) => None,
+            crate::shared::inputs::Source::Av2Scenario(p) => Some(p.clone()),
+            crate::shared::inputs::Source::Shard(_) => None,
         })
         .collect();
     if !folders.is_empty() {

@@ -8,13 +8,14 @@ use std::time::Instant;
 
 use burn::optim::GradientsParams;
 use scenemotion_formats::Scenario;
-use scenemotion_model::adamw::FusedAdamW;
-use scenemotion_model::loss::{Winner, loss};
+use scenemotion_model::network::loss::{Winner, loss};
+use scenemotion_model::ops::adamw::FusedAdamW;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
-use super::model::load_config;
-use crate::inputs::expand;
+use crate::shared::device::load_config;
+use crate::shared::inputs::first_scenario;
+use crate::shared::memory::peak_rss;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -43,15 +44,6 @@ pub struct Args {
     json: Option<PathBuf>,
 }
 
-pub fn scenario(inputs: &[String]) -> anyhow::Result<Scenario> {
-    if inputs.is_empty() {
-        return Ok(scenemotion_synth::generate(0, 0));
-    }
-    let file = expand(inputs)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("no input file"))?;
-    let mut reader = scenemotion_formats::ScenarioReader::open(&file)?;
-    Ok(reader.next().ok_or_else(|| anyhow::anyhow!("{} holds no scenario", file.display()))??.1)
-}
-
 fn batch(scenarios: &[Scenario], views: usize) -> anyhow::Result<AlignedBytes> {
     let dims = Dims { views, ..Dims::WOMD };
     let mut bytes = AlignedBytes::zeroed(Layout::new(dims, scenarios.len()).total_bytes);
@@ -59,13 +51,6 @@ fn batch(scenarios: &[Scenario], views: usize) -> anyhow::Result<AlignedBytes> {
     let picks: Vec<(u64, usize)> = (0..scenarios.len()).map(|i| (i as u64, i)).collect();
     collate(bytes.as_mut_slice(), dims, &mut source, &picks, None, 0, 0)?;
     Ok(bytes)
-}
-
-/// Peak resident memory of this process so far (VmHWM), in bytes.
-pub fn peak_rss() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
 }
 
 /// The device allocator's peaks over a step, in bytes: what its pool reserved, and what live
@@ -96,10 +81,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = load_config(args.config.as_ref())?;
-    let s = scenario(&args.inputs)?;
+    let s = first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     println!("scenario {} ({} tracks), backend {}, {threads} CPU threads", s.scenario_id, s.tracks.len(), args.backend);
-    let device = crate::backend::device_for(&args.backend, args.device_index)?;
+    let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
     device.seed(0);
     let model = SceneMotion::new(&config, &device);
     let mut forward_figures = Vec::new();

@@ -1,0 +1,236 @@
+//! A trainer rank's whole run, shared by `train` and `smoke`: the config resolved and checked,
+//! the data opened (in process, from a sample cache, or from workers, whose plan `worker` takes
+//! from here too), the job joined, resumed from its checkpoint and trained to the end.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use scenemotion_collective::{Collective, Options, Rendezvous};
+use scenemotion_samples::cache::SampleCache;
+use scenemotion_samples::order::Share;
+use scenemotion_samples::{Augmentation, Ranking, SceneSource};
+use scenemotion_telemetry::trainer::TrainerMetrics;
+use scenemotion_training::checkpoint::{self, Checkpoint};
+use scenemotion_training::config::{DataSource, DatasetName};
+use scenemotion_training::distributed::DataParallel;
+use scenemotion_training::trainer::RunEnd;
+use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
+use scenemotion_transport::shm::ShmSource;
+use scenemotion_transport::{BatchSource, InProcess, IndexedSource, Plan, Position};
+
+use super::inputs::open_scenarios;
+use super::progress;
+
+/// What a finished `train` call did.
+pub struct Outcome {
+    pub trainer: Trainer,
+    pub first_loss: Option<f64>,
+    pub last_losses: Vec<f64>,
+    pub steps: u64,
+    pub scenes: u64,
+    pub seconds: f64,
+    pub metrics_addr: Option<std::net::SocketAddr>,
+    pub end: RunEnd,
+}
+
+pub fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn find_checkpoint(config: &TrainConfig, resume: &str) -> anyhow::Result<Option<Checkpoint>> {
+    match resume {
+        "none" => Ok(None),
+        "auto" => Ok(checkpoint::latest(&Path::new(&config.run.out).join("checkpoints"))?),
+        path => Ok(Some(Checkpoint::open(Path::new(path))?)),
+    }
+}
+
+pub fn open_train(config: &TrainConfig) -> anyhow::Result<Box<dyn SceneSource + Send>> {
+    if let Some(dir) = &config.data.train_cache {
+        let cache = SampleCache::open(Path::new(dir))?;
+        if cache.ranking != Ranking::Training {
+            bail!("{dir} was built with the {:?} ranking; training needs the training ranking", cache.ranking);
+        }
+        if cache.dims != config.data.dataset.dims() {
+            bail!(
+                "{dir} holds views of another horizon than data.dataset = \"{}\" ({:?})",
+                config.data.dataset.name(),
+                cache.dims
+            );
+        }
+        return Ok(Box::new(cache));
+    }
+    let scenarios = open_scenarios(&config.data.train, config.data.skip_corrupt)?;
+    check_dataset(&scenarios, config, "data.train")?;
+    Ok(Box::new(IndexedSource::new(scenarios, config.data.dataset.dims(), Ranking::Training, config.data.skip_corrupt)))
+}
+
+/// Refuses scenarios of another dataset than the run config's (the horizon differs).
+pub fn check_dataset(
+    scenarios: &scenemotion_formats::index::IndexedScenarios,
+    config: &TrainConfig,
+    what: &str,
+) -> anyhow::Result<()> {
+    let found = match scenarios.dataset().map_err(anyhow::Error::msg)? {
+        scenemotion_formats::Dataset::Womd => DatasetName::Womd,
+        scenemotion_formats::Dataset::Av2 => DatasetName::Av2,
+    };
+    anyhow::ensure!(
+        found == config.data.dataset,
+        "{what} holds {} scenarios but data.dataset = \"{}\": one run trains on one dataset (for AV2 set data.dataset = \"av2\" and model.future = 60)",
+        found.name(),
+        config.data.dataset.name()
+    );
+    Ok(())
+}
+
+/// `host:port` with the port moved up by the local rank, so that trainers sharing a machine
+/// do not collide (port 0 stays 0: any free port).
+fn per_local_rank(addr: &str, local_rank: usize) -> anyhow::Result<String> {
+    let (host, port) = addr.rsplit_once(':').with_context(|| format!("metrics.addr {addr:?} is not host:port"))?;
+    let port: u16 = port.parse().with_context(|| format!("metrics.addr {addr:?}: bad port"))?;
+    let port = if port == 0 { 0 } else { port + local_rank as u16 };
+    Ok(format!("{host}:{port}"))
+}
+
+/// Joins the data-parallel job of the rendezvous; the job's token comes from
+/// `SCENEMOTION_JOB_TOKEN`.
+fn join_job(trainer: Trainer, rv: &Rendezvous, config: &TrainConfig) -> anyhow::Result<Trainer> {
+    let token = std::env::var("SCENEMOTION_JOB_TOKEN").context(
+        "SCENEMOTION_JOB_TOKEN is not set: every rank of a job needs the same secret token (the launcher sets it)",
+    )?;
+    let d = &config.distributed;
+    let options = Options {
+        token,
+        timeout: Duration::from_secs(d.timeout_s),
+        join_timeout: Duration::from_secs(d.join_timeout_s),
+        chunk_bytes: d.chunk_kb * 1024,
+        bind_host: d.bind_host.clone(),
+        transport: d.transport,
+        ..Options::new("")
+    };
+    tracing::info!(rank = rv.rank, world_size = rv.world_size, store = %format!("{}:{}", rv.master_addr, rv.master_port), origin = rv.origin, "joining the job");
+    let collective = Collective::connect(rv, options)?;
+    let dp = DataParallel {
+        collective,
+        bucket_elements: (d.bucket_mb * 1e6 / 4.0) as usize,
+        hash_every_steps: d.hash_every_steps,
+    };
+    Ok(trainer.with_data_parallel(dp)?)
+}
+
+pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize) -> anyhow::Result<Plan> {
+    anyhow::ensure!(scenes >= world_size, "{scenes} training scenes cannot feed {world_size} trainers");
+    Ok(Plan {
+        seed: config.run.seed,
+        epochs: config.epochs(),
+        sampling: config.sampling()?,
+        share: Share { rank, world_size, batch_scenes: config.data.batch_scenes },
+        dims: config.data.dataset.dims(),
+        augmentation: config.data.augment.then_some(Augmentation::PAPER),
+        scenes,
+    })
+}
+
+/// Runs (or resumes) a training run; relative data paths are read from the working folder.
+pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<Outcome> {
+    let mut config = TrainConfig::parse(text, overrides)?;
+    let found = find_checkpoint(&config, resume)?;
+    if let Some(c) = &found {
+        // The checkpoint's config is the run's; the command line's overrides still apply.
+        config = TrainConfig::parse(&c.config_text()?, overrides)?;
+    }
+    let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
+    let device =
+        crate::shared::device::device_for(&config.backend.name, config.backend.device_index.unwrap_or(rv.local_rank))?;
+    let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", rv.rank.to_string())])?;
+    let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;
+    let metrics_addr = match config.metrics.addr.as_str() {
+        "" => None,
+        addr => {
+            let addr = per_local_rank(addr, rv.local_rank)?;
+            let (bound, _) = scenemotion_telemetry::serve(registry.clone(), &addr)?;
+            tracing::info!(rank = rv.rank, "metrics on http://{bound}/metrics");
+            Some(bound)
+        }
+    };
+    let mut trainer = match &found {
+        Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
+        None => Trainer::new(config.clone(), &device, Some(metrics)),
+    };
+    if rv.world_size > 1 {
+        trainer = join_job(trainer, &rv, &config)?;
+    }
+    let scenes = open_train(&config)?;
+    let plan = plan(&config, scenes.len(), rv.rank, rv.world_size)?;
+    let from = trainer.next_position().unwrap_or(Position { epoch: plan.epochs, batch: 0 });
+    let mut source: Box<dyn BatchSource> = match config.data.source {
+        DataSource::InProcess => Box::new(InProcess::new(plan.clone(), scenes, from)),
+        DataSource::Workers => {
+            drop(scenes);
+            Box::new(ShmSource::new(
+                &config.run.job,
+                rv.rank,
+                config.data.workers,
+                plan.clone(),
+                from,
+                Duration::from_secs(config.data.stall_timeout_s),
+            )?)
+        }
+    };
+    let mut validation = if config.data.val.is_empty() {
+        None
+    } else {
+        let scenarios = open_scenarios(&config.data.val, config.data.skip_corrupt)?;
+        check_dataset(&scenarios, &config, "data.val")?;
+        let dims = config.data.dataset.dims();
+        let source = IndexedSource::new(scenarios, dims, Ranking::Evaluation, config.data.skip_corrupt);
+        Some(ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes))
+    };
+
+    let total = plan.epochs * plan.batches_per_epoch();
+    let limit = if config.schedule.max_steps > 0 { total.min(config.schedule.max_steps) } else { total };
+    let bar = progress(limit, "training");
+    bar.set_position(trainer.state.step.min(limit));
+    tracing::info!(
+        steps = limit,
+        done = trainer.state.step,
+        from = %from,
+        batches_per_epoch = plan.batches_per_epoch(),
+        epochs = plan.epochs,
+        "training on {} scenes, {} parameters",
+        plan.scenes,
+        burn::module::Module::num_params(trainer.model())
+    );
+    let started = Instant::now();
+    let (mut first_loss, mut last_losses, mut steps, mut trained) = (None, Vec::new(), 0u64, 0u64);
+    let end = trainer.run(source.as_mut(), validation.as_mut(), &mut |r: &StepReport| {
+        steps += 1;
+        if !r.skipped {
+            trained += r.scenes as u64;
+            first_loss.get_or_insert(r.loss);
+            last_losses.push(r.loss);
+            if last_losses.len() > 20 {
+                last_losses.remove(0);
+            }
+        }
+        bar.set_position(r.step);
+        bar.set_message(format!("training, loss {:.3}", r.loss));
+        if r.step.is_multiple_of(50) {
+            let waiting = r.collective_wait.as_secs_f64() / r.duration.as_secs_f64().max(1e-9);
+            tracing::info!(step = r.step, batch = %r.position, loss = r.loss, lr = r.learning_rate, grad_norm = r.gradient_norm, collective_wait_share = waiting, "step");
+        }
+    })?;
+    bar.finish_and_clear();
+    Ok(Outcome {
+        trainer,
+        first_loss,
+        last_losses,
+        steps,
+        scenes: trained,
+        seconds: started.elapsed().as_secs_f64(),
+        metrics_addr,
+        end,
+    })
+}
