@@ -97,7 +97,7 @@ fn promtool_accepts_the_prometheus_config_and_rules() {
 }
 
 /// The image every deployment file runs is the one the container definition builds and the
-/// README documents: ghcr.io/scenemotion/scenemotion tagged with the workspace version.
+/// docs document: ghcr.io/scenemotion/scenemotion tagged with the workspace version.
 #[test]
 fn the_deployment_files_run_the_one_image_the_container_definition_builds() {
     let root = workspace_root();
@@ -109,7 +109,9 @@ fn the_deployment_files_run_the_one_image_the_container_definition_builds() {
         .and_then(|rest| rest.strip_suffix('"'))
         .expect("a workspace version");
     let image = format!("ghcr.io/scenemotion/scenemotion:{version}");
-    for file in ["deploy/container/Dockerfile", "deploy/k8s/scenemotion.yaml", "deploy/compose.yaml", "README.md"] {
+    for file in
+        ["deploy/container/Dockerfile", "deploy/k8s/scenemotion.yaml", "deploy/compose.yaml", "docs/distributed.md"]
+    {
         let text = std::fs::read_to_string(root.join(file)).unwrap();
         let uses: Vec<&str> = text
             .match_indices("ghcr.io/scenemotion/scenemotion")

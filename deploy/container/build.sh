@@ -13,6 +13,6 @@ install -D -m 0755 "$target/dist/scenemotion" "$stage/usr/local/bin/scenemotion"
 install -d "$stage/usr/local/share/scenemotion/configs"
 install -m 0644 configs/*.toml "$stage/usr/local/share/scenemotion/configs/"
 # For headless nodes where the driver's GLX library will not start without a display: point
-# the Vulkan loader at the driver's EGL library instead (VK_DRIVER_FILES, see the README).
+# the Vulkan loader at the driver's EGL library instead (VK_DRIVER_FILES, see docs/gpu.md).
 install -D -m 0644 deploy/container/nvidia_icd_egl.json "$stage/usr/local/share/scenemotion/vulkan/nvidia_icd_egl.json"
 echo "dist binary: $(stat -c %s "$stage/usr/local/bin/scenemotion") bytes"
