@@ -59,7 +59,8 @@ fn checkpoint_files(run: &Path) -> Vec<(String, Vec<u8>)> {
     files.sort();
     files
         .into_iter()
-        .filter(|f| !f.ends_with("config.toml"))
+        // The runs' configs differ (where the data comes from), and with them their digests.
+        .filter(|f| !f.ends_with("config.toml") && !f.ends_with("SHA256SUMS"))
         .map(|f| (f.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&f).unwrap()))
         .collect()
 }

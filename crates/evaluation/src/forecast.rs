@@ -27,6 +27,7 @@ impl Model {
     /// The model of a checkpoint folder written by `scenemotion train`.
     pub fn load(checkpoint: &Path, device: Device) -> Result<Self, EvalError> {
         let checkpoint = Checkpoint::open(checkpoint)?;
+        checkpoint.verify()?;
         let config = TrainConfig::parse(&checkpoint.config_text()?, &[])?.model;
         let mut model = SceneMotion::new(&config, &device);
         scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;

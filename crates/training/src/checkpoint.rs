@@ -6,7 +6,12 @@
 //! Crash safety: a checkpoint is written under a temporary name (`.partial-step-<step>`), every
 //! file and the folder are synced, and only then is it renamed to its final name and the parent
 //! synced. A folder with a final name is therefore complete; a partial one is never loaded and
-//! is removed by the next save.
+//! is removed by the next save (or at once, when the save fails).
+//!
+//! Integrity: `SHA256SUMS` holds the SHA-256 of every other file, read back from disk once
+//! written (the format of `sha256sum`, so `sha256sum -c SHA256SUMS` checks a copy by hand).
+//! `verify` recomputes them; resuming takes the newest checkpoint that verifies and says why it
+//! passed over any newer one.
 
 use std::fs;
 use std::io::Write;
@@ -17,12 +22,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
 
-pub const FORMAT_VERSION: u32 = 1;
+/// Format 2 added `SHA256SUMS`; format 1 checkpoints still load, unverified (said in the log).
+pub const FORMAT_VERSION: u32 = 2;
+const UNVERIFIED_FORMAT: u32 = 1;
 const PARTIAL_PREFIX: &str = ".partial-";
 pub const MODEL_FILE: &str = "model.bpk";
 pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
 pub const STATE_FILE: &str = "state.json";
 pub const CONFIG_FILE: &str = "config.toml";
+pub const DIGEST_FILE: &str = "SHA256SUMS";
+/// The files a digest covers, in the order `SHA256SUMS` lists them.
+const DIGESTED: [&str; 4] = [CONFIG_FILE, MODEL_FILE, OPTIMIZER_FILE, STATE_FILE];
 
 /// Everything besides weights and optimizer state that a resumed run needs to continue exactly.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,11 +95,62 @@ impl Checkpoint {
         let path = dir.join(STATE_FILE);
         let text = fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
         let state: TrainState = serde_json::from_str(&text).map_err(|e| invalid(format!("{STATE_FILE}: {e}")))?;
-        if state.format != FORMAT_VERSION {
+        if state.format != FORMAT_VERSION && state.format != UNVERIFIED_FORMAT {
             return Err(invalid(format!("format {} (this build reads {FORMAT_VERSION})", state.format)));
+        }
+        if state.format == FORMAT_VERSION && !dir.join(DIGEST_FILE).is_file() {
+            return Err(invalid(format!("{DIGEST_FILE} is missing")));
         }
         Ok(Checkpoint { dir: dir.to_path_buf(), state })
     }
+
+    /// Recomputes every file's digest against `SHA256SUMS`; an error names the first file that
+    /// differs, is missing or is not listed. A format 1 checkpoint has no digests: Ok(false).
+    pub fn verify(&self) -> Result<bool, TrainError> {
+        if self.state.format == UNVERIFIED_FORMAT {
+            return Ok(false);
+        }
+        let invalid = |m: String| TrainError::Checkpoint { path: self.dir.display().to_string(), message: m };
+        let path = self.dir.join(DIGEST_FILE);
+        let text = fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+        let mut listed = Vec::new();
+        for line in text.lines() {
+            let Some((digest, file)) = line.split_once("  ") else {
+                return Err(invalid(format!("{DIGEST_FILE}: malformed line {line:?}")));
+            };
+            listed.push((file, digest));
+        }
+        let names: Vec<&str> = listed.iter().map(|(f, _)| *f).collect();
+        if names != DIGESTED {
+            return Err(invalid(format!("{DIGEST_FILE} lists {names:?}, not {DIGESTED:?}")));
+        }
+        for (file, digest) in listed {
+            let actual = sha256_of(&self.dir.join(file))?;
+            if actual != digest {
+                return Err(invalid(format!(
+                    "{file} is damaged: its SHA-256 is {actual}, {DIGEST_FILE} says {digest}"
+                )));
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// The SHA-256 of a file, in hex, read in blocks.
+fn sha256_of(path: &Path) -> Result<String, TrainError> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut file = fs::File::open(path).map_err(|e| TrainError::io(path, e))?;
+    let mut hasher = sha2::Sha256::new();
+    let mut block = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut block).map_err(|e| TrainError::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&block[..n]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 fn step_of(name: &str) -> Option<u64> {
@@ -118,15 +179,32 @@ pub fn list(root: &Path) -> Result<Vec<Checkpoint>, TrainError> {
     Ok(found.into_iter().map(|(_, c)| c).collect())
 }
 
-/// The newest complete checkpoint under `root`.
+/// The newest complete checkpoint under `root`, unverified (for reports; resume takes
+/// `newest_good`).
 pub fn latest(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
     Ok(list(root)?.pop())
 }
 
-/// Where a run whose checkpoints are under `root` resumes: the next batch of its newest
+/// The newest checkpoint under `root` whose files match their digests; each newer one that
+/// does not is logged with the reason and passed over.
+pub fn newest_good(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
+    for c in list(root)?.into_iter().rev() {
+        match c.verify() {
+            Ok(true) => return Ok(Some(c)),
+            Ok(false) => {
+                tracing::warn!("{}: written without digests (format 1), used unverified", c.dir.display());
+                return Ok(Some(c));
+            }
+            Err(e) => tracing::error!("passing over a damaged checkpoint: {e}"),
+        }
+    }
+    Ok(None)
+}
+
+/// Where a run whose checkpoints are under `root` resumes: the next batch of its newest good
 /// checkpoint, the start without one.
 pub fn resume_position(root: &Path) -> Result<Position, TrainError> {
-    Ok(latest(root)?.and_then(|c| c.state.next_position()).unwrap_or_default())
+    Ok(newest_good(root)?.and_then(|c| c.state.next_position()).unwrap_or_default())
 }
 
 fn sync_file(path: &Path) -> Result<(), TrainError> {
@@ -139,7 +217,9 @@ fn sync_dir(path: &Path) -> Result<(), TrainError> {
 
 /// Writes a checkpoint: `write_weights` fills the model and optimizer files into the partial
 /// folder it is given. Returns the checkpoint and its size in bytes. Then keeps the newest
-/// `keep_last` checkpoints (at least the new one).
+/// `keep_last` checkpoints (at least the new one). A failed save (a full disk, a read-only
+/// folder) removes its partial folder, leaves every earlier checkpoint as it was, and returns
+/// an error naming the folder.
 pub fn save(
     root: &Path,
     state: &TrainState,
@@ -147,36 +227,63 @@ pub fn save(
     keep_last: usize,
     write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
 ) -> Result<(Checkpoint, u64), TrainError> {
-    fs::create_dir_all(root).map_err(|e| TrainError::io(root, e))?;
-    remove_partials(root)?;
+    let failed =
+        |e: TrainError| TrainError::CheckpointNotWritten { folder: root.display().to_string(), cause: e.to_string() };
+    fs::create_dir_all(root).map_err(|e| failed(TrainError::io(root, e)))?;
+    remove_partials(root).map_err(failed)?;
     let name = format!("step-{:08}", state.step);
     let partial = root.join(format!("{PARTIAL_PREFIX}{name}"));
-    fs::create_dir(&partial).map_err(|e| TrainError::io(&partial, e))?;
-    write_weights(&partial)?;
-    for (file, text) in [
-        (STATE_FILE, serde_json::to_string_pretty(state).expect("state serialises")),
-        (CONFIG_FILE, config_toml.to_string()),
-    ] {
-        let path = partial.join(file);
-        let mut f = fs::File::create(&path).map_err(|e| TrainError::io(&path, e))?;
-        f.write_all(text.as_bytes()).map_err(|e| TrainError::io(&path, e))?;
-    }
-    let mut bytes = 0;
-    for file in [MODEL_FILE, OPTIMIZER_FILE, STATE_FILE, CONFIG_FILE] {
-        let path = partial.join(file);
-        sync_file(&path)?;
-        bytes += fs::metadata(&path).map_err(|e| TrainError::io(&path, e))?.len();
-    }
-    sync_dir(&partial)?;
+    fs::create_dir(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
+    let bytes = match write_partial(&partial, state, config_toml, write_weights) {
+        Ok(bytes) => bytes,
+        Err(e) => {
+            // Free what the attempt took (a full disk) before the error stops the run.
+            let _ = fs::remove_dir_all(&partial);
+            return Err(failed(e));
+        }
+    };
     let dir = root.join(&name);
     if dir.exists() {
         // A checkpoint of the same step from an earlier attempt of this run: replace it.
-        fs::remove_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+        fs::remove_dir_all(&dir).map_err(|e| failed(TrainError::io(&dir, e)))?;
     }
-    fs::rename(&partial, &dir).map_err(|e| TrainError::io(&dir, e))?;
-    sync_dir(root)?;
+    fs::rename(&partial, &dir).map_err(|e| failed(TrainError::io(&dir, e)))?;
+    sync_dir(root).map_err(failed)?;
     prune(root, keep_last.max(1))?;
-    Ok((Checkpoint { dir, state: state.clone() }, bytes))
+    Ok((Checkpoint { dir, state: TrainState { format: FORMAT_VERSION, ..state.clone() } }, bytes))
+}
+
+/// The checkpoint's files in `partial`, synced, with their digests read back from disk;
+/// returns their size in bytes.
+fn write_partial(
+    partial: &Path,
+    state: &TrainState,
+    config_toml: &str,
+    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<u64, TrainError> {
+    write_weights(partial)?;
+    let state = TrainState { format: FORMAT_VERSION, ..state.clone() };
+    let state_json = serde_json::to_string_pretty(&state).expect("state serialises");
+    write_file(&partial.join(STATE_FILE), state_json.as_bytes())?;
+    write_file(&partial.join(CONFIG_FILE), config_toml.as_bytes())?;
+    let mut bytes = 0;
+    let mut digests = String::new();
+    for file in DIGESTED {
+        let path = partial.join(file);
+        sync_file(&path)?;
+        bytes += fs::metadata(&path).map_err(|e| TrainError::io(&path, e))?.len();
+        digests.push_str(&format!("{}  {file}\n", sha256_of(&path)?));
+    }
+    let path = partial.join(DIGEST_FILE);
+    write_file(&path, digests.as_bytes())?;
+    sync_file(&path)?;
+    sync_dir(partial)?;
+    Ok(bytes)
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    let mut f = fs::File::create(path).map_err(|e| TrainError::io(path, e))?;
+    f.write_all(bytes).map_err(|e| TrainError::io(path, e))
 }
 
 fn remove_partials(root: &Path) -> Result<(), TrainError> {
@@ -189,7 +296,8 @@ fn remove_partials(root: &Path) -> Result<(), TrainError> {
     Ok(())
 }
 
-/// Deletes all but the newest `keep` complete checkpoints.
+/// Deletes all but the newest `keep` complete checkpoints. The newest is the one just written,
+/// whose digests were computed from what is on disk, so a good checkpoint always remains.
 fn prune(root: &Path, keep: usize) -> Result<(), TrainError> {
     let all = list(root)?;
     let excess = all.len().saturating_sub(keep);

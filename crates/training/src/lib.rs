@@ -28,6 +28,10 @@ pub enum TrainError {
     Io { path: String, source: std::io::Error },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: String, message: String },
+    #[error(
+        "no checkpoint could be written to {folder} ({cause}); the earlier checkpoints there are untouched, and the run stops rather than train on unsaved"
+    )]
+    CheckpointNotWritten { folder: String, cause: String },
     #[error(transparent)]
     Weights(#[from] scenemotion_model::weights::WeightsError),
     #[error(transparent)]

@@ -1,8 +1,10 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use burn::prelude::Device;
 use scenemotion_model::SceneMotion;
 use scenemotion_model::summary::Summary;
+use scenemotion_training::checkpoint::{self, Checkpoint};
 
 use crate::shared::device::{load_checkpoint, load_config};
 
@@ -25,10 +27,17 @@ pub enum Model {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Check checkpoints against their digests (SHA256SUMS): a checkpoint folder, or a run's
+    /// `checkpoints/` folder (each one in it). Fails if any is damaged or incomplete.
+    Verify {
+        /// A checkpoint folder, or a folder of them.
+        dir: PathBuf,
+    },
 }
 
 pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
+        Model::Verify { dir } => verify(&dir),
         Model::Export { checkpoint, out } => {
             let model = load_checkpoint(&checkpoint, "cpu")?.model;
             scenemotion_model::weights::export_safetensors(&model, &out)?;
@@ -63,6 +72,36 @@ pub fn run(command: Model) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// Verifies `dir`, or each checkpoint in it, printing a line each.
+fn verify(dir: &Path) -> anyhow::Result<()> {
+    let folders: Vec<PathBuf> = if dir.join(checkpoint::STATE_FILE).is_file() {
+        vec![dir.to_owned()]
+    } else {
+        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading {}", dir.display()))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step-")))
+            .collect();
+        found.sort();
+        found
+    };
+    anyhow::ensure!(!folders.is_empty(), "{} holds no checkpoint", dir.display());
+    let mut damaged = 0;
+    for folder in &folders {
+        match Checkpoint::open(folder).and_then(|c| c.verify()) {
+            Ok(true) => println!("{}: ok", folder.display()),
+            Ok(false) => println!("{}: written without digests (format 1), not verified", folder.display()),
+            Err(e) => {
+                damaged += 1;
+                println!("{}: {e}", folder.display());
+            }
+        }
+    }
+    anyhow::ensure!(damaged == 0, "{damaged} of {} checkpoints are damaged or incomplete", folders.len());
+    Ok(())
 }
 
 fn thousands(n: usize) -> String {
