@@ -2,9 +2,10 @@
 //! with its own host name, running two Slurm tasks (`deploy/slurm/task.sh`: a worker, then a
 //! trainer) each. The ranks reduce hierarchically (shared memory within a host, TCP between
 //! the hosts' leaders); the job makes the update of one process on the union of the batches;
-//! a stranger without the token is refused; and when one host's trainer is killed, the other
-//! ranks stop within `distributed.timeout_s` naming it, and the relaunched job resumes from
-//! the last checkpoint.
+//! a stranger without the token is refused; when one host's trainer is killed, or the link
+//! between the hosts is cut in the middle of the job, the other ranks stop within
+//! `distributed.timeout_s` naming the rank they lost, and the relaunched job (the link mended)
+//! resumes from the last checkpoint.
 //!
 //! Needs root and `ip` (iproute2) and `unshare` (util-linux); skips without them.
 
@@ -22,6 +23,8 @@ use scenemotion_e2e::{
 struct Hosts {
     names: [String; 2],
     addrs: [&'static str; 2],
+    /// Host 0's end of the veth pair.
+    link: String,
 }
 
 const HOST_NAMES: [&str; 2] = ["smhost-a", "smhost-b"];
@@ -41,7 +44,7 @@ impl Hosts {
         let names = [format!("sma{tag}"), format!("smb{tag}")];
         let (va, vb) = (format!("va{tag}"), format!("vb{tag}"));
         let addrs = ["10.221.7.1", "10.221.7.2"];
-        let hosts = Hosts { names, addrs };
+        let hosts = Hosts { names, addrs, link: va.clone() };
         let ok = ip(&["netns", "add", &hosts.names[0]])
             && ip(&["netns", "add", &hosts.names[1]])
             && ip(&["link", "add", &va, "type", "veth", "peer", "name", &vb])
@@ -57,6 +60,12 @@ impl Hosts {
             return None;
         }
         Some(hosts)
+    }
+
+    /// Cuts the link between the hosts (packets are dropped; no process notices) or mends it.
+    fn set_link(&self, up: bool) {
+        let state = if up { "up" } else { "down" };
+        assert!(ip(&["-n", &self.names[0], "link", "set", &self.link, state]), "setting the link {state}");
     }
 
     /// A command that runs on host `h`: in its network namespace, under its host name.
@@ -271,4 +280,53 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
     assert!(rank0.contains(&format!("resuming from {}", resumed_from.display())), "{rank0}");
     assert!(long.join(format!("checkpoints/step-{:08}", step + 2)).exists(), "the relaunched job trained on");
     eprintln!("relaunched from {} and trained to step {}", resumed_from.display(), step + 2);
+
+    // The link between the hosts is cut in the middle of a job: every rank stops within the
+    // time limit, naming the rank across the cut; mended, the relaunch resumes.
+    let cut = dir.path().join("cut");
+    let o = overrides(&cut, &train, &["schedule.joint_epochs=30", "checkpoint.every_steps=2"]);
+    let port = port + 1;
+    let tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
+    let started = Instant::now();
+    while !cut.join("checkpoints/step-00000006").exists() {
+        assert!(started.elapsed() < Duration::from_secs(180), "the job made no progress");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    hosts.set_link(false);
+    let cut_at = Instant::now();
+    let mut stopped_after = Duration::ZERO;
+    for (rank, t) in tasks.into_iter().enumerate() {
+        let out = finished(t);
+        stopped_after = stopped_after.max(cut_at.elapsed());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "rank {rank} went on across a cut link");
+        // The hosts' leaders (ranks 0 and 2) hold the link: each names the other. The others
+        // wait on their own leader and may name it, having hit the same time limit.
+        if rank % 2 == 0 {
+            let across = if rank == 0 { "rank 2" } else { "rank 0" };
+            assert!(stderr.contains(across), "rank {rank}'s error does not name {across}:\n{stderr}");
+            eprintln!(
+                "rank {rank}: {}",
+                stderr.lines().filter(|l| l.starts_with("error")).collect::<Vec<_>>().join(" ")
+            );
+        }
+    }
+    assert!(stopped_after < Duration::from_secs(10 + 10), "the ranks took {stopped_after:?} to stop");
+    eprintln!("every rank stopped {stopped_after:?} after the link was cut");
+    hosts.set_link(true);
+    let resumed_from = newest_checkpoint(&cut).unwrap();
+    let step: u64 = resumed_from.file_name().unwrap().to_string_lossy()["step-".len()..].parse().unwrap();
+    let o = overrides(
+        &cut,
+        &train,
+        &["schedule.joint_epochs=30", "checkpoint.every_steps=2", &format!("schedule.max_steps={}", step + 2)],
+    );
+    let port = port + 1;
+    let tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
+    let outputs: Vec<Output> = tasks.into_iter().map(finished).collect();
+    for (rank, out) in outputs.iter().enumerate() {
+        assert!(out.status.success(), "rank {rank} after the mend failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+    assert!(String::from_utf8_lossy(&outputs[0].stderr).contains(&format!("resuming from {}", resumed_from.display())));
+    eprintln!("mended, the job resumed from {} and trained to step {}", resumed_from.display(), step + 2);
 }

@@ -1,7 +1,7 @@
 //! `scenemotion launch` supervising a job on this machine: a dead worker is restarted where
-//! its trainer needs it, a dead trainer restarts the job from its checkpoint, Ctrl-C stops
-//! everything, and a real Prometheus server scrapes both trainers through the launcher's
-//! service discovery.
+//! its trainer needs it, a dead or frozen trainer restarts the job from its checkpoint, a stop
+//! request (Ctrl-C, SIGTERM) saves the step the trainers are on and stops everything, and a
+//! real Prometheus server scrapes both trainers through the launcher's service discovery.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -109,7 +109,13 @@ impl Launch {
     }
 
     /// Waits for the launcher to exit; returns success and the whole log.
-    fn finish(mut self, within: Duration) -> (bool, String) {
+    fn finish(self, within: Duration) -> (bool, String) {
+        let (code, log) = self.finish_with_code(within);
+        (code == Some(0), log)
+    }
+
+    /// Waits for the launcher to exit; returns its exit code and the whole log.
+    fn finish_with_code(mut self, within: Duration) -> (Option<i32>, String) {
         let deadline = Instant::now() + within;
         loop {
             while let Ok(line) = self.lines.try_recv() {
@@ -120,7 +126,7 @@ impl Launch {
                 while let Ok(line) = self.lines.try_recv() {
                     self.log.push(line);
                 }
-                return (status.success(), self.log.join("\n"));
+                return (status.code(), self.log.join("\n"));
             }
             if Instant::now() > deadline {
                 let _ = self.child.kill();
@@ -339,4 +345,77 @@ fn workers_and_trainers_killed_at_random_moments_lose_and_repeat_nothing() {
         assert!(same, "{name} differs after the kills {kills:?}");
     }
     eprintln!("killed {kills:?}; final weights identical to the undisturbed run's at {calm_step}");
+}
+
+#[test]
+fn a_job_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_jobs_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    // 4 steps an epoch over 2 ranks, 40 in all; no periodic checkpoint.
+    let extra = ["schedule.joint_epochs=8", "schedule.marginal_epochs=2", "checkpoint.every_steps=1000"];
+    let calm = dir.path().join("calm");
+    let (ok, log) = launch(&calm, &train, 2, 1, &extra).finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    let (calm_step, calm_weights) = final_weights(&calm, dir.path());
+    assert_eq!(calm_step, "step-00000040");
+
+    let stopped = dir.path().join("stopped");
+    let mut job = launch(&stopped, &train, 2, 1, &extra);
+    let workers = [job.pid_of("worker 0.0"), job.pid_of("worker 1.0")];
+    job.wait_for("training on", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(job.child.id() as i32, "-TERM");
+    let asked = Instant::now();
+    let (code, log) = job.finish_with_code(Duration::from_secs(120));
+    eprintln!("SIGTERM to the launcher's exit: {} ms", asked.elapsed().as_millis());
+    assert_eq!(code, Some(75), "stopped, resumable:\n{log}");
+    assert!(log.contains("stop requested (SIGTERM)") && log.contains("job stopped on request"), "{log}");
+    assert!(log.contains("stopped on request while") || log.contains("stopped on request (SIGTERM)"), "{log}");
+    for pid in workers {
+        assert!(!alive(pid), "worker {pid} outlived the launcher");
+    }
+    let newest = scenemotion_e2e::newest_checkpoint(&stopped).expect("the stopped step's checkpoint");
+    let name = newest.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(name.as_str() > "step-00000000" && name.as_str() < "step-00000040", "{name}:\n{log}");
+
+    let (ok, log) = launch(&stopped, &train, 2, 1, &extra).finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    assert!(log.contains("resuming from"), "{log}");
+    let (step, weights) = final_weights(&stopped, dir.path());
+    assert_eq!(step, calm_step);
+    for (tensor, x) in &calm_weights {
+        let same = x.iter().zip(&weights[tensor]).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "{tensor} differs after the stop at {name}");
+    }
+    eprintln!("stopped at {name}; resumed to weights identical to the undisturbed job's");
+}
+
+#[test]
+fn a_frozen_trainer_is_named_within_the_collective_time_limit_and_the_job_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let out = dir.path().join("run");
+    let extra = ["schedule.joint_epochs=4", "schedule.marginal_epochs=1"];
+    let mut job = launch(&out, &train, 2, 0, &extra);
+    let frozen = job.pid_of("trainer 1");
+    job.wait_for_file(&out.join("checkpoints/step-00000002"), Duration::from_secs(120));
+    kill(frozen, "-STOP");
+    let stopped_at = Instant::now();
+    // distributed.timeout_s = 10: trainer 0 gives up on its silent peer and names it.
+    let line = job.wait_for("no answer within", Duration::from_secs(60));
+    let detected = stopped_at.elapsed();
+    job.wait_for("restarting the job from its last checkpoint", Duration::from_secs(60));
+    let restarted = stopped_at.elapsed();
+    eprintln!(
+        "a frozen trainer named in {} ms, the job restarting in {} ms",
+        detected.as_millis(),
+        restarted.as_millis()
+    );
+    assert!(detected < Duration::from_secs(20), "{line}");
+    let (ok, log) = job.finish(Duration::from_secs(300));
+    assert!(ok, "{log}");
+    assert!(log.contains("rank 1") && log.contains("no answer within"), "the frozen rank is named:\n{log}");
+    assert!(!alive(frozen), "the frozen trainer was killed");
+    // 16 scenes over 2 ranks in batches of 2: 4 steps an epoch, 20 in all.
+    assert!(out.join("checkpoints/step-00000020/model.bpk").is_file(), "{log}");
 }

@@ -48,6 +48,15 @@ spec:
   completions: 4
   parallelism: 4
   backoffLimit: 3            # a failed pod restarts; trainers resume from the last checkpoint
+  # An evicted or preempted pod gets SIGTERM: its trainer finishes the step, the ranks agree,
+  # rank 0 writes the checkpoint and every trainer exits with 75 ("stopped, resumable"). Those
+  # pods are replaced without counting against backoffLimit, and the new ones resume.
+  podFailurePolicy:
+    rules:
+      - action: Ignore
+        onExitCodes: {containerName: trainer, operator: In, values: [75]}
+      - action: Ignore
+        onPodConditions: [{type: DisruptionTarget}]
   template:
     metadata:
       annotations:
@@ -56,7 +65,9 @@ spec:
         prometheus.io/path: /metrics
     spec:
       subdomain: scenemotion-peers
-      restartPolicy: Never
+      restartPolicy: Never     # podFailurePolicy needs it; the Job replaces pods instead
+      # Time for the step in flight, a validation in flight and the checkpoint after SIGTERM.
+      terminationGracePeriodSeconds: 600
       containers:
         - name: trainer
           image: ghcr.io/scenemotion/scenemotion:0.1.0   # built by deploy/container/Dockerfile

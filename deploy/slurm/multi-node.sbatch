@@ -7,6 +7,13 @@
 #SBATCH --gpus-per-task=1
 #SBATCH --cpus-per-task=8
 #SBATCH --output=%x-%j.out
+#SBATCH --open-mode=append
+# A 24-hour job that asks its trainers to checkpoint 10 minutes before the limit (the paper's
+# model saves in seconds; the margin covers a validation in flight), then requeues itself:
+# the next job resumes from that checkpoint, until the schedule is complete.
+#SBATCH --time=24:00:00
+#SBATCH --signal=USR1@600
+#SBATCH --requeue
 set -euo pipefail
 
 CONFIG=${1:?usage: sbatch multi-node.sbatch CONFIG [key=value...]}
@@ -21,4 +28,13 @@ export JOB_NAME="scenemotion-${SLURM_JOB_ID}"
 
 # run.out must be on a file system every node sees: rank 0 writes checkpoints, all ranks
 # resume from them.
-srun --kill-on-bad-exit=1 deploy/slurm/task.sh "$CONFIG" "$WORKERS" "$@"
+# No --kill-on-bad-exit: a stopped rank exits with 75 only after rank 0's checkpoint is written,
+# and a crashed rank stops its peers within distributed.timeout_s anyway.
+status=0
+srun deploy/slurm/task.sh "$CONFIG" "$WORKERS" "$@" || status=$?
+if [ "$status" -eq 75 ]; then
+  # Stopped on request with a checkpoint (time limit, preemption): go on in a new job.
+  echo "stopped on request at a checkpoint; requeueing job $SLURM_JOB_ID"
+  scontrol requeue "$SLURM_JOB_ID"
+fi
+exit "$status"

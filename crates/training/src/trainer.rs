@@ -3,6 +3,7 @@
 //! validation and checkpoints.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -53,6 +54,9 @@ pub enum RunEnd {
     Finished,
     /// `schedule.max_steps` was reached.
     StepLimit,
+    /// A stop was requested (on any rank): every rank finished the step it was on, and the
+    /// checkpoint of that step is written.
+    Stopped,
 }
 
 /// One trainer rank: the model on an autodiff device, its optimizer and the run's state.
@@ -343,13 +347,15 @@ impl Trainer {
         })
     }
 
-    /// Trains on `source` (which must start at `self.next_position()`) until the run ends or
-    /// the step limit is reached; validates on `validation` when due and writes checkpoints.
-    /// `on_step` sees every step (progress display).
+    /// Trains on `source` (which must start at `self.next_position()`) until the run ends, the
+    /// step limit is reached or `stop` is set; validates on `validation` when due and writes
+    /// checkpoints. `on_step` sees every step (progress display). `stop` is read between steps;
+    /// data-parallel ranks agree on it first, so they all stop after the same step.
     pub fn run(
         &mut self,
         source: &mut dyn BatchSource,
         mut validation: Option<&mut ValidationSet>,
+        stop: &AtomicBool,
         on_step: &mut dyn FnMut(&StepReport),
     ) -> Result<RunEnd, TrainError> {
         let every = self.config.checkpoint.every_steps;
@@ -357,6 +363,9 @@ impl Trainer {
         let mut saved_at = self.state.step;
         let mut validated_at_step = None;
         let end = loop {
+            if self.stop_agreed(stop)? {
+                break RunEnd::Stopped;
+            }
             let Some(expected) = self.next_position() else { break RunEnd::Finished };
             if max_steps > 0 && self.state.step >= max_steps {
                 break RunEnd::StepLimit;
@@ -434,7 +443,13 @@ impl Trainer {
         if saved_at != self.state.step {
             self.save_checkpoint()?;
         }
+        // No rank leaves before rank 0's checkpoint is on disk: a scheduler that ends a job
+        // when its first task exits would otherwise cut the save short.
+        if let Some(dp) = &self.dp {
+            dp.collective.barrier()?;
+        }
         match end {
+            RunEnd::Stopped => {}
             RunEnd::Finished => {
                 if let Some(set) = validation
                     && self.state.validated_epochs < self.config.epochs()
@@ -455,6 +470,13 @@ impl Trainer {
             }
         }
         Ok(end)
+    }
+
+    /// Whether to stop before the next step: this rank's request, or any rank's in a job.
+    fn stop_agreed(&self, stop: &AtomicBool) -> Result<bool, TrainError> {
+        let requested = stop.load(Ordering::SeqCst);
+        let Some(dp) = &self.dp else { return Ok(requested) };
+        Ok(dp.collective.all_gather_u64(u64::from(requested)).wait()?.contains(&1))
     }
 
     /// Every `hash_every_steps` steps, compares a hash of the parameters across ranks.

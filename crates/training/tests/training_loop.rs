@@ -2,6 +2,7 @@
 //! guard, gradient clipping and checkpoint retention.
 
 use std::path::Path;
+use std::sync::atomic::AtomicBool;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::prelude::Tensor;
@@ -73,7 +74,9 @@ fn weights(trainer: &Trainer) -> Vec<u32> {
 
 fn losses(trainer: &mut Trainer, source: &mut dyn BatchSource) -> Vec<(u64, u64)> {
     let mut seen = Vec::new();
-    trainer.run(source, None, &mut |r: &StepReport| seen.push((r.step, r.loss.to_bits()))).unwrap();
+    trainer
+        .run(source, None, &AtomicBool::new(false), &mut |r: &StepReport| seen.push((r.step, r.loss.to_bits())))
+        .unwrap();
     seen
 }
 
@@ -153,7 +156,9 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
     // One bad batch: skipped, counted, the run goes on and the weights stay finite.
     let mut trainer = Trainer::new(config.clone(), &device, None);
     let mut reports = Vec::new();
-    trainer.run(&mut poisoned(vec![1]), None, &mut |r: &StepReport| reports.push(r.clone())).unwrap();
+    trainer
+        .run(&mut poisoned(vec![1]), None, &AtomicBool::new(false), &mut |r: &StepReport| reports.push(r.clone()))
+        .unwrap();
     assert_eq!(reports.len(), 9);
     assert!(reports[1].skipped && !reports[1].loss.is_finite());
     assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())));
@@ -161,7 +166,8 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
 
     // Two in a row: a clear error naming the step and batch.
     let mut trainer = Trainer::new(config.clone(), &device, None);
-    let err = trainer.run(&mut poisoned(vec![3, 4]), None, &mut |_: &StepReport| {}).unwrap_err();
+    let err =
+        trainer.run(&mut poisoned(vec![3, 4]), None, &AtomicBool::new(false), &mut |_: &StepReport| {}).unwrap_err();
     assert!(matches!(err, TrainError::NonFinite { count: 2, step: 5, .. }), "{err}");
     assert!(err.to_string().contains("batch 1:1"), "{err}");
 }

@@ -28,8 +28,10 @@ pub enum TransportError {
     Stalled { worker: usize, expected: Position, seconds: u64 },
     #[error("the trainer stopped taking batches: {0}")]
     TrainerGone(String),
+    #[error("stopped on request while the trainer's queue was full")]
+    Stopped,
     #[error(
-        "shared memory at {path} has {free} bytes free, {needed} needed (raise the size of /dev/shm, e.g. docker --shm-size)"
+        "shared memory at {path} has {free} bytes free, {needed} needed for the workers' batches (raise the size of /dev/shm: docker run --shm-size, or the Kubernetes emptyDir's sizeLimit)"
     )]
     ShmTooSmall { path: String, free: u64, needed: u64 },
 }

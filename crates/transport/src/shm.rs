@@ -68,10 +68,13 @@ fn service(node: &Node<ipc::Service>, name: &str) -> Result<PubSubFactory, Trans
         .map_err(|e| TransportError::ipc("service", e))
 }
 
-/// Fails early when `/dev/shm` cannot hold a publisher's worst case.
-pub fn check_shm_space(batch_bytes: usize) -> Result<(), TransportError> {
+/// Fails early, before anything is mapped, when `/dev/shm` cannot hold the worst case of
+/// `publishers` workers publishing batches of `batch_bytes`.
+pub fn check_shm_space(batch_bytes: usize, publishers: usize) -> Result<(), TransportError> {
     // Worst case per publisher: (loans + subscriber queue + borrowed) samples of full size.
-    let needed = ((1 + QUEUE_DEPTH + 2) * batch_bytes) as u64;
+    // Its segment is sparse until written, so every publisher of the host is counted at once:
+    // checked one by one, each would pass and the last to fill its pages would die of SIGBUS.
+    let needed = (publishers * (1 + QUEUE_DEPTH + 2) * batch_bytes) as u64;
     let path = std::ffi::CString::new("/dev/shm").expect("no NUL");
     let mut stat: libc_statvfs::statvfs = unsafe { std::mem::zeroed() };
     // SAFETY: statvfs writes into the zeroed struct and reads the NUL-terminated path.
@@ -115,30 +118,40 @@ pub struct BatchPublisher {
     service: PubSubFactory,
     publisher: Publisher<ipc::Service, [u8], ()>,
     trainer_gone: Arc<AtomicBool>,
+    stopped: Arc<AtomicBool>,
+    stop: &'static AtomicBool,
     connected: bool,
     connect_timeout: Duration,
 }
 
 impl BatchPublisher {
-    /// `stall_timeout`: how long a send may wait for a trainer that does not take batches.
+    /// `stall_timeout`: how long a send may wait for a trainer that does not take batches;
+    /// `stop`, once set, ends such a wait with `TransportError::Stopped`.
     pub fn new(
         job: &str,
         rank: usize,
         worker: usize,
         max_batch_bytes: usize,
         stall_timeout: Duration,
+        stop: &'static AtomicBool,
     ) -> Result<Self, TransportError> {
-        check_shm_space(max_batch_bytes)?;
+        check_shm_space(max_batch_bytes, 1)?;
         let node = node(&format!("scenemotion-{job}-worker-{rank}-{worker}"))?;
         let service = service(&node, &service_name(job, rank, worker))?;
         let trainer_gone = Arc::new(AtomicBool::new(false));
         let gone = trainer_gone.clone();
+        let stopped = Arc::new(AtomicBool::new(false));
+        let stopping = stopped.clone();
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_batch_bytes)
             .max_loaned_samples(1)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if stop.load(Ordering::Relaxed) {
+                    stopping.store(true, Ordering::Relaxed);
+                    return BackpressureAction::DiscardDataAndFail;
+                }
                 if info.elapsed_time > stall_timeout {
                     gone.store(true, Ordering::Relaxed);
                     return BackpressureAction::DiscardDataAndFail;
@@ -153,6 +166,8 @@ impl BatchPublisher {
             service,
             publisher,
             trainer_gone,
+            stopped,
+            stop,
             connected: false,
             connect_timeout: stall_timeout,
         })
@@ -162,6 +177,9 @@ impl BatchPublisher {
     fn wait_for_subscriber(&mut self) -> Result<(), TransportError> {
         let started = Instant::now();
         while self.service.dynamic_config().number_of_subscribers() == 0 {
+            if self.stop.load(Ordering::Relaxed) {
+                return Err(TransportError::Stopped);
+            }
             if started.elapsed() > self.connect_timeout {
                 return Err(TransportError::TrainerGone(format!(
                     "no trainer subscribed within {} s",
@@ -200,6 +218,7 @@ impl BatchPublisher {
                 // Reached nobody: the connection is being (re)established, for instance while the
                 // trainer's subscriber takes in a restarted worker. Build and send it again; a
                 // copy that arrives twice is dropped by the trainer as stale.
+                Ok(_) if self.stop.load(Ordering::Relaxed) => return Err(TransportError::Stopped),
                 Ok(_) if started.elapsed() < self.connect_timeout => {
                     std::thread::sleep(Duration::from_millis(5));
                     self.publisher.update_connections().map_err(|e| TransportError::ipc("connect", e))?;
@@ -210,6 +229,7 @@ impl BatchPublisher {
                         self.connect_timeout.as_secs()
                     )));
                 }
+                Err(_) if self.stopped.load(Ordering::Relaxed) => return Err(TransportError::Stopped),
                 Err(e) if self.trainer_gone.load(Ordering::Relaxed) => {
                     return Err(TransportError::TrainerGone(format!(
                         "it took no batch within the stall timeout ({e:?})"

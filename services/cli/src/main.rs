@@ -102,6 +102,10 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<shared::stop::StoppedOnRequest>() => {
+            eprintln!("{e}");
+            ExitCode::from(shared::stop::STOPPED_EXIT_CODE)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -2,19 +2,22 @@
 //! and W preprocessing workers per rank (each publishing to its rank's iceoryx2 service),
 //! merges their logs with a prefix, writes Prometheus file-based service discovery for them,
 //! and supervises: a dead worker is restarted at its trainer's position; a dead trainer stops
-//! the job, which restarts from the last checkpoint (a bounded number of times); Ctrl-C stops
-//! everything cleanly.
+//! the job, which restarts from the last checkpoint (a bounded number of times). A stop
+//! request (SIGTERM, SIGINT, SIGUSR1) goes to the trainers, which finish their step and save;
+//! then the workers stop, and the launcher exits with the "stopped, resumable" status.
 
 use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use scenemotion_training::{TrainConfig, checkpoint};
 use scenemotion_transport::Position;
+
+use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -40,14 +43,12 @@ pub struct Args {
     /// CPU threads per trainer (RAYON_NUM_THREADS); by default the cores shared out.
     #[arg(long)]
     threads_per_trainer: Option<usize>,
+    /// Seconds the trainers get, after a stop request, to finish their step and write its
+    /// checkpoint before they are killed.
+    #[arg(long, default_value_t = 300)]
+    stop_grace_s: u64,
     /// Overrides of the config, as for `scenemotion train`.
     overrides: Vec<String>,
-}
-
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_interrupt(_: libc::c_int) {
-    INTERRUPTED.store(true, Ordering::SeqCst);
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,11 +73,13 @@ struct Process {
     output: Vec<JoinHandle<()>>,
     restarts: usize,
     done: bool,
+    /// Its status, once reaped but not yet marked done.
+    exit_status: Option<std::process::ExitStatus>,
 }
 
 impl Process {
     fn new(role: Role, (child, output): (Child, Vec<JoinHandle<()>>), restarts: usize) -> Self {
-        Process { role, child, output, restarts, done: false }
+        Process { role, child, output, restarts, done: false, exit_status: None }
     }
 
     /// Marks it done once it has exited, after its last output line.
@@ -120,7 +123,7 @@ fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdou
     })
 }
 
-fn signal(child: &Child, sig: libc::c_int) {
+fn send_signal(child: &Child, sig: libc::c_int) {
     // SAFETY: kill(2) on a pid this process spawned and has not reaped yet.
     unsafe {
         libc::kill(child.id() as libc::pid_t, sig);
@@ -170,8 +173,14 @@ impl Job {
                     .env("RAYON_NUM_THREADS", "1");
             }
         }
-        let mut child =
-            cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().with_context(|| format!("starting {role}"))?;
+        // A process group of its own: a terminal's Ctrl-C reaches the launcher alone, which stops
+        // the trainers before the workers that feed them.
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {role}"))?;
         let output = vec![
             forward(role.to_string(), child.stdout.take().expect("piped"), true),
             forward(role.to_string(), child.stderr.take().expect("piped"), false),
@@ -250,7 +259,9 @@ impl Job {
 /// Asks every process to stop (SIGTERM), then kills what is left after `grace`.
 fn stop_all(procs: &mut [Process], grace: Duration) {
     for p in procs.iter_mut().filter(|p| !p.done) {
-        signal(&p.child, libc::SIGTERM);
+        send_signal(&p.child, libc::SIGTERM);
+        // A stopped (frozen) process takes no signal until it runs again.
+        send_signal(&p.child, libc::SIGCONT);
     }
     let deadline = Instant::now() + grace;
     for p in procs.iter_mut().filter(|p| !p.done) {
@@ -264,6 +275,51 @@ fn stop_all(procs: &mut [Process], grace: Duration) {
         let _ = p.child.wait();
         p.finished();
     }
+}
+
+/// A stop on request: the trainers get `signal` (they finish their step, agree, save and exit
+/// with the stopped status) and `grace` to do it; then the workers stop. Returns the stopped
+/// error, which exits with that status too, or an error naming a trainer that failed.
+fn stop_job(procs: &mut [Process], signal: libc::c_int, grace: Duration) -> anyhow::Result<()> {
+    let trainers = |p: &&mut Process| matches!(p.role, Role::Trainer(_));
+    for p in procs.iter_mut().filter(trainers).filter(|p| !p.done) {
+        send_signal(&p.child, signal);
+    }
+    let deadline = Instant::now() + grace;
+    let mut failed = Vec::new();
+    for p in procs.iter_mut().filter(trainers) {
+        let status = loop {
+            if let Some(status) = p.exit_status {
+                break Some(status);
+            }
+            if let Ok(Some(status)) = p.child.try_wait() {
+                break Some(status);
+            }
+            if Instant::now() >= deadline {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        match status {
+            Some(s) if s.success() || s.code() == Some(i32::from(STOPPED_EXIT_CODE)) => {}
+            Some(s) => failed.push(format!("{} ({s})", p.role)),
+            None => {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+                failed.push(format!("{} (killed after the {} s grace period)", p.role, grace.as_secs()));
+            }
+        }
+        p.finished();
+    }
+    stop_all(procs, Duration::from_secs(10));
+    if !failed.is_empty() {
+        bail!("stopping on request: {} did not stop cleanly", failed.join(", "));
+    }
+    Err(StoppedOnRequest(format!(
+        "job stopped on request ({}): every trainer saved its step; `scenemotion launch` with the same config resumes it (exit status {STOPPED_EXIT_CODE})",
+        stop::name(signal)
+    ))
+    .into())
 }
 
 fn http_get(addr: &str, path: &str) -> Option<String> {
@@ -284,10 +340,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let threads = args.threads_per_trainer.unwrap_or((cores / args.trainers).max(1));
     let mut job =
         Job { config_path: args.config.clone(), config, token: random_token()?, master_port: 0, threads, args };
-    // SAFETY: installs a handler that only stores to an atomic.
-    unsafe {
-        libc::signal(libc::SIGINT, on_interrupt as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_interrupt as *const () as libc::sighandler_t);
+    stop::install(Signals::StopAndSave);
+    let grace = Duration::from_secs(job.args.stop_grace_s);
+    if job.args.workers > 0 {
+        // Every worker of every trainer on this machine, counted at once.
+        let batch_bytes =
+            scenemotion_samples::Layout::new(job.config.data.dataset.dims(), job.config.data.batch_scenes).total_bytes;
+        scenemotion_transport::shm::check_shm_space(batch_bytes, job.args.trainers * job.args.workers)?;
     }
     let targets = job.write_targets()?;
     tracing::info!(
@@ -301,10 +360,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut restarts = 0;
     let mut procs = job.start_all()?;
     loop {
-        if INTERRUPTED.load(Ordering::SeqCst) {
-            tracing::warn!("interrupted: stopping every process");
-            stop_all(&mut procs, Duration::from_secs(10));
-            bail!("interrupted");
+        if let Some(signal) = stop::requested() {
+            tracing::warn!(
+                "stop requested ({}): the trainers finish their step and save, then the workers stop",
+                stop::name(signal)
+            );
+            return stop_job(&mut procs, signal, grace);
         }
         let mut trainer_failed = None;
         for i in 0..procs.len() {
@@ -317,6 +378,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 _ if status.success() => {
                     p.finished();
                     tracing::info!("{} finished", p.role);
+                }
+                Role::Trainer(r) if status.code() == Some(i32::from(STOPPED_EXIT_CODE)) => {
+                    // Asked to stop by someone else (the ranks agree, so all of them stop).
+                    tracing::warn!("trainer {r} stopped on request: stopping the job");
+                    p.exit_status = Some(status);
+                    return stop_job(&mut procs, libc::SIGTERM, grace);
                 }
                 Role::Trainer(r) => {
                     p.finished();

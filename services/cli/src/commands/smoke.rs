@@ -91,7 +91,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         overrides.extend(["data.dataset=\"av2\"", "model.future=60", "optim.lr=2e-3"].map(str::to_owned));
     }
     overrides.extend(args.overrides.iter().cloned());
-    let outcome = train(SMOKE_CONFIG, &overrides, "none")?;
+    let outcome = train(SMOKE_CONFIG, &overrides, "none", &std::sync::atomic::AtomicBool::new(false))?;
 
     let t = &outcome.trainer;
     let first = outcome.first_loss.context("no step was trained")?;

@@ -6,6 +6,7 @@ use anyhow::Context;
 use scenemotion_training::checkpoint;
 use scenemotion_training::trainer::RunEnd;
 
+use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
 use crate::shared::training::{mean, train};
 
 #[derive(clap::Args)]
@@ -36,11 +37,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut overrides = args.overrides.clone();
     overrides.extend(args.backend.map(|b| format!("backend.name={b:?}")));
     overrides.extend(args.device_index.map(|i| format!("backend.device_index={i}")));
-    let outcome = train(&text, &overrides, &args.resume)?;
+    stop::install(Signals::StopAndSave);
+    let outcome = train(&text, &overrides, &args.resume, stop::flag())?;
     let t = &outcome.trainer;
     let end = match outcome.end {
+        _ if outcome.already_complete => "run already complete",
         RunEnd::Finished => "run complete",
         RunEnd::StepLimit => "stopped at schedule.max_steps",
+        RunEnd::Stopped => "stopped on request",
     };
     println!(
         "{end}: {} steps ({} scenes) in {:.1} s: {:.2} scenes/s; loss {} -> {}; {} skipped steps in all",
@@ -76,6 +80,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         });
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if outcome.end == RunEnd::Stopped {
+        let signal = stop::requested_by().unwrap_or("a stop request");
+        let at = latest.map_or_else(|| "no checkpoint".to_string(), |c| format!("checkpoint {}", c.dir.display()));
+        return Err(StoppedOnRequest(format!(
+            "stopped on request ({signal}) at step {}, {at}; `--resume auto` continues the run (exit status {STOPPED_EXIT_CODE})",
+            t.state.step
+        ))
+        .into());
     }
     Ok(())
 }

@@ -7,9 +7,11 @@ use scenemotion_collective::Rendezvous;
 use scenemotion_telemetry::worker::WorkerMetrics;
 use scenemotion_training::{TrainConfig, checkpoint};
 use scenemotion_transport::Position;
+use scenemotion_transport::TransportError;
 use scenemotion_transport::shm::BatchPublisher;
 
 use crate::shared::data::{DataArgs, PlanArgs};
+use crate::shared::stop::{self, Signals};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -46,6 +48,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    stop::install(Signals::Stop);
     anyhow::ensure!(args.worker < args.workers, "--worker must be below --workers");
     let (mut source, plan, job, from) = match &args.config {
         Some(path) => {
@@ -79,9 +82,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (bound, _) = scenemotion_telemetry::serve(registry.clone(), addr)?;
         tracing::info!("metrics on http://{bound}/metrics");
     }
-    let mut publisher =
-        BatchPublisher::new(&job, rank, args.worker, plan.max_batch_bytes(), Duration::from_secs(args.stall_timeout_s))
-            .context("opening the trainer's batch service")?;
+    let mut publisher = BatchPublisher::new(
+        &job,
+        rank,
+        args.worker,
+        plan.max_batch_bytes(),
+        Duration::from_secs(args.stall_timeout_s),
+        stop::flag(),
+    )
+    .context("opening the trainer's batch service")?;
     let positions = plan.worker_positions(args.worker, args.workers, from);
     tracing::info!(
         job = job,
@@ -93,6 +102,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let mut order: Option<(u64, Vec<usize>)> = None;
     for p in positions {
+        if let Some(signal) = stop::requested_by() {
+            tracing::info!(worker = args.worker, next = %p, "stopped on request ({signal})");
+            return Ok(());
+        }
         if order.as_ref().map(|(e, _)| *e) != Some(p.epoch) {
             order = Some((p.epoch, plan.order(p.epoch)));
         }
@@ -101,11 +114,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let bytes = scenemotion_samples::Layout::new(plan.dims, bytes).total_bytes;
         let started = Instant::now();
         let mut report = None;
-        let waited = publisher.publish(bytes, |buf| {
+        let published = publisher.publish(bytes, |buf| {
             let (_, r) = plan.build(source.as_mut(), epoch_order, p, buf)?;
             report = Some(r);
             Ok::<_, scenemotion_transport::TransportError>(())
-        })??;
+        });
+        let waited = match published {
+            Err(TransportError::Stopped) => {
+                tracing::info!(worker = args.worker, batch = %p, "stopped on request while its trainer's queue was full");
+                return Ok(());
+            }
+            other => other??,
+        };
         let report = report.expect("built before sending");
         metrics.batch_build_seconds.observe((started.elapsed() - waited).as_secs_f64());
         metrics.publish_wait_seconds.observe(waited.as_secs_f64());

@@ -54,14 +54,18 @@ pub fn open_scenarios(
     skip_corrupt: bool,
 ) -> anyhow::Result<scenemotion_formats::index::IndexedScenarios> {
     use scenemotion_formats::index::{IndexedScenarios, read_index};
-    let rows = if let [single] = inputs
+    let (rows, skipped) = if let [single] = inputs
         && single.ends_with(".arrow")
     {
-        read_index(std::path::Path::new(single))?
+        (read_index(std::path::Path::new(single))?, 0)
     } else {
-        index_rows(inputs, skip_corrupt)?.0
+        index_rows(inputs, skip_corrupt)?
     };
-    anyhow::ensure!(!rows.is_empty(), "no scenarios in {inputs:?}");
+    anyhow::ensure!(
+        !rows.is_empty(),
+        "no scenarios in {inputs:?}{}: there is nothing to read",
+        if skipped > 0 { format!(" ({skipped} corrupt records skipped)") } else { String::new() }
+    );
     let scenarios = IndexedScenarios::new(rows);
     scenarios.dataset().map_err(anyhow::Error::msg)?;
     Ok(scenarios)

@@ -3,12 +3,13 @@
 //! from here too), the job joined, resumed from its checkpoint and trained to the end.
 
 use std::path::Path;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::cache::SampleCache;
-use scenemotion_samples::order::Share;
+use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Ranking, SceneSource};
 use scenemotion_telemetry::trainer::TrainerMetrics;
 use scenemotion_training::checkpoint::{self, Checkpoint};
@@ -32,6 +33,9 @@ pub struct Outcome {
     pub seconds: f64,
     pub metrics_addr: Option<std::net::SocketAddr>,
     pub end: RunEnd,
+    /// The checkpoint resumed from had completed the schedule already (a requeued job that
+    /// had finished): nothing was trained.
+    pub already_complete: bool,
 }
 
 pub fn mean(v: &[f64]) -> Option<f64> {
@@ -41,8 +45,14 @@ pub fn mean(v: &[f64]) -> Option<f64> {
 fn find_checkpoint(config: &TrainConfig, resume: &str) -> anyhow::Result<Option<Checkpoint>> {
     match resume {
         "none" => Ok(None),
-        "auto" => Ok(checkpoint::latest(&Path::new(&config.run.out).join("checkpoints"))?),
-        path => Ok(Some(Checkpoint::open(Path::new(path))?)),
+        "auto" => Ok(checkpoint::newest_good(&Path::new(&config.run.out).join("checkpoints"))?),
+        path => {
+            let c = Checkpoint::open(Path::new(path))?;
+            if !c.verify()? {
+                tracing::warn!("{path}: written without digests (format 1), used unverified");
+            }
+            Ok(Some(c))
+        }
     }
 }
 
@@ -120,9 +130,17 @@ fn join_job(trainer: Trainer, rv: &Rendezvous, config: &TrainConfig) -> anyhow::
     Ok(trainer.with_data_parallel(dp)?)
 }
 
+/// This rank's batch plan; a split or a configuration that gives no step is an error that
+/// says why and what to change.
 pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize) -> anyhow::Result<Plan> {
+    if scenes == 0 {
+        bail!(
+            "data.train holds no scenes{}: there is nothing to train on",
+            if config.data.skip_corrupt { " that could be read (the rest were skipped as corrupt)" } else { "" }
+        );
+    }
     anyhow::ensure!(scenes >= world_size, "{scenes} training scenes cannot feed {world_size} trainers");
-    Ok(Plan {
+    let plan = Plan {
         seed: config.run.seed,
         epochs: config.epochs(),
         sampling: config.sampling()?,
@@ -130,11 +148,23 @@ pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize)
         dims: config.data.dataset.dims(),
         augmentation: config.data.augment.then_some(Augmentation::PAPER),
         scenes,
-    })
+    };
+    if plan.batches_per_epoch() == 0 {
+        let sampling = match plan.sampling {
+            Sampling::Shuffle => "shuffle".to_string(),
+            Sampling::Draws { fraction } => format!("draws={fraction}"),
+        };
+        bail!(
+            "an epoch gives no batch: data.sampling = \"{sampling}\" makes an epoch of {} of data.train's {scenes} scenes, fewer than the {world_size} trainer(s) that share it; add scenes, or sample more of them per epoch (data.sampling = \"shuffle\" takes every scene)",
+            plan.epoch_len()
+        );
+    }
+    Ok(plan)
 }
 
 /// Runs (or resumes) a training run; relative data paths are read from the working folder.
-pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<Outcome> {
+/// `stop` asks the run to end after the step in flight, with a checkpoint of it.
+pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) -> anyhow::Result<Outcome> {
     let mut config = TrainConfig::parse(text, overrides)?;
     let found = find_checkpoint(&config, resume)?;
     if let Some(c) = &found {
@@ -155,6 +185,12 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
             Some(bound)
         }
     };
+    // What would make the run fail later is found before the model is built.
+    let scenes = open_train(&config)?;
+    let plan = plan(&config, scenes.len(), rv.rank, rv.world_size)?;
+    if config.data.source == DataSource::Workers {
+        scenemotion_transport::shm::check_shm_space(plan.max_batch_bytes(), config.data.workers)?;
+    }
     let mut trainer = match &found {
         Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
         None => Trainer::new(config.clone(), &device, Some(metrics)),
@@ -162,8 +198,6 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
     if rv.world_size > 1 {
         trainer = join_job(trainer, &rv, &config)?;
     }
-    let scenes = open_train(&config)?;
-    let plan = plan(&config, scenes.len(), rv.rank, rv.world_size)?;
     let from = trainer.next_position().unwrap_or(Position { epoch: plan.epochs, batch: 0 });
     let mut source: Box<dyn BatchSource> = match config.data.source {
         DataSource::InProcess => Box::new(InProcess::new(plan.clone(), scenes, from)),
@@ -205,7 +239,17 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
     );
     let started = Instant::now();
     let (mut first_loss, mut last_losses, mut steps, mut trained) = (None, Vec::new(), 0u64, 0u64);
-    let end = trainer.run(source.as_mut(), validation.as_mut(), &mut |r: &StepReport| {
+    let already_complete = trainer.next_position().is_none();
+    if already_complete {
+        tracing::info!(
+            step = trainer.state.step,
+            "the checkpoint resumed from completed the schedule already: nothing to train"
+        );
+    }
+    let end = if already_complete {
+        RunEnd::Finished
+    } else {
+        trainer.run(source.as_mut(), validation.as_mut(), stop, &mut |r: &StepReport| {
         steps += 1;
         if !r.skipped {
             trained += r.scenes as u64;
@@ -221,7 +265,8 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
             let waiting = r.collective_wait.as_secs_f64() / r.duration.as_secs_f64().max(1e-9);
             tracing::info!(step = r.step, batch = %r.position, loss = r.loss, lr = r.learning_rate, grad_norm = r.gradient_norm, collective_wait_share = waiting, "step");
         }
-    })?;
+    })?
+    };
     bar.finish_and_clear();
     Ok(Outcome {
         trainer,
@@ -232,5 +277,6 @@ pub fn train(text: &str, overrides: &[String], resume: &str) -> anyhow::Result<O
         seconds: started.elapsed().as_secs_f64(),
         metrics_addr,
         end,
+        already_complete,
     })
 }

@@ -134,7 +134,7 @@ fn send(args: &Args, plan: &Plan, target: &str, bytes: usize) -> anyhow::Result<
     let order = plan.order(0);
     let mut blank = Blank(plan.scenes);
     if target == "shm" {
-        let mut publisher = BatchPublisher::new(JOB, 0, 0, bytes, Duration::from_secs(60))?;
+        let mut publisher = BatchPublisher::new(JOB, 0, 0, bytes, Duration::from_secs(60), &NEVER_STOPPED)?;
         for batch in 0..args.batches {
             publisher.publish(bytes, |buf| {
                 plan.build(&mut blank, &order, Position { epoch: 0, batch }, buf)?;
@@ -154,3 +154,6 @@ fn send(args: &Args, plan: &Plan, target: &str, bytes: usize) -> anyhow::Result<
     }
     Ok(())
 }
+
+/// The benchmark's worker runs to its last batch.
+static NEVER_STOPPED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);

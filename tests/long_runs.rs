@@ -1,0 +1,369 @@
+//! Long runs as clusters treat them: a trainer stopped by SIGTERM between checkpoints saves the
+//! step it was on and, resumed, ends with an undisturbed run's weights; a requeued finished run
+//! does no harm; a damaged checkpoint is refused with its file named and the newest good one
+//! is used; a full or read-only checkpoint folder stops the run naming the folder, with the
+//! earlier checkpoints intact; a configuration that gives no step says why before training; a
+//! /dev/shm too small for a job's batches is found before anything starts.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use scenemotion_e2e::{
+    TINY_MODEL, generated_splits, newest_checkpoint, read_safetensors, run, run_ok, scenemotion_bin, workspace_root,
+};
+
+/// The exit status of a run stopped on request.
+const STOPPED: i32 = 75;
+
+/// A tiny model on 2-scene batches, no validation, no metrics endpoint.
+fn train_args(out: &Path, train: &str, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        workspace_root().join("configs/smoke.toml").display().to_string(),
+        format!("run.out={:?}", out.display().to_string()),
+        format!("data.train=[{train:?}]"),
+        "data.val=[]".into(),
+        "data.batch_scenes=2".into(),
+        "metrics.addr=\"\"".into(),
+    ];
+    args.extend(TINY_MODEL.iter().chain(extra).map(|s| s.to_string()));
+    args
+}
+
+fn refs(args: &[String]) -> Vec<&str> {
+    args.iter().map(String::as_str).collect()
+}
+
+/// A running `scenemotion` whose log lines arrive on a channel.
+struct Running {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    log: Vec<String>,
+}
+
+fn spawn(args: &[String]) -> Running {
+    let mut child = Command::new(scenemotion_bin())
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("scenemotion starts");
+    let (tx, lines) = mpsc::channel();
+    let stderr = child.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    Running { child, lines, log: Vec::new() }
+}
+
+impl Running {
+    fn wait_for(&mut self, needle: &str, within: Duration) {
+        let deadline = Instant::now() + within;
+        loop {
+            match self.lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(line) => {
+                    let found = line.contains(needle);
+                    self.log.push(line);
+                    if found {
+                        return;
+                    }
+                }
+                Err(_) => panic!("no `{needle}` in the log:\n{}", self.log.join("\n")),
+            }
+        }
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        // SAFETY: kill(2) on a child this test spawned and has not reaped.
+        unsafe { libc::kill(self.child.id() as i32, signal) };
+    }
+
+    /// Waits for the exit; returns its status code and the whole log.
+    fn finish(mut self, within: Duration) -> (Option<i32>, String) {
+        let deadline = Instant::now() + within;
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(100));
+                self.log.extend(self.lines.try_iter());
+                return (status.code(), self.log.join("\n"));
+            }
+            self.log.extend(self.lines.try_iter());
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("did not finish:\n{}", self.log.join("\n"));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// The weights of a run's newest checkpoint, exported, by tensor.
+fn final_weights(out: &Path) -> (PathBuf, scenemotion_e2e::Weights) {
+    let newest = newest_checkpoint(out).expect("a checkpoint");
+    let file = out.join("final.safetensors");
+    run_ok(&["model", "export", "--checkpoint", newest.to_str().unwrap(), "--out", file.to_str().unwrap()]);
+    (newest, read_safetensors(&file))
+}
+
+fn assert_same_weights(a: &scenemotion_e2e::Weights, b: &scenemotion_e2e::Weights, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: the same tensors");
+    for (name, x) in a {
+        let same = x.iter().zip(&b[name]).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "{what}: {name} differs");
+    }
+}
+
+fn checkpoint_names(out: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .map(|entries| entries.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
+    names.sort();
+    names
+}
+
+#[test]
+fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_runs_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);
+    // 12 steps an epoch, 96 in all; no periodic checkpoint.
+    let extra = ["schedule.joint_epochs=6", "schedule.marginal_epochs=2", "checkpoint.every_steps=1000"];
+
+    let calm = dir.path().join("calm");
+    let stdout = run_ok(&refs(&train_args(&calm, &train, &extra)));
+    assert!(stdout.starts_with("run complete: 96 steps"), "{stdout}");
+    let (_, calm_weights) = final_weights(&calm);
+
+    let stopped = dir.path().join("stopped");
+    let args = train_args(&stopped, &train, &extra);
+    let mut trainer = spawn(&args);
+    trainer.wait_for("training on", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(700));
+    let asked = Instant::now();
+    trainer.signal(libc::SIGTERM);
+    let (code, log) = trainer.finish(Duration::from_secs(60));
+    let took = asked.elapsed();
+    assert_eq!(code, Some(STOPPED), "{log}");
+    let at = log
+        .split("stopped on request (SIGTERM) at step ")
+        .nth(1)
+        .and_then(|rest| rest.split(',').next())
+        .and_then(|step| step.parse::<u64>().ok())
+        .unwrap_or_else(|| panic!("no stop message:\n{log}"));
+    assert!(at > 0 && at < 96, "stopped at step {at}, not between the first and the last:\n{log}");
+    let names = checkpoint_names(&stopped);
+    assert_eq!(names.last(), Some(&format!("step-{at:08}")), "the step it was on is saved: {names:?}");
+    eprintln!("SIGTERM to exit with the checkpoint of step {at}: {} ms", took.as_millis());
+
+    // Resumed, it ends exactly where the undisturbed run ended.
+    let stdout = run_ok(&refs(&args));
+    assert!(stdout.starts_with("run complete:"), "{stdout}");
+    let (newest, weights) = final_weights(&stopped);
+    assert!(newest.ends_with("step-00000096"), "{}", newest.display());
+    assert_same_weights(&calm_weights, &weights, "stopped and resumed against undisturbed");
+
+    // A requeued job of a finished run says so, succeeds and changes nothing.
+    let before = std::fs::read(newest.join("model.bpk")).unwrap();
+    let stdout = run_ok(&refs(&args));
+    assert!(stdout.starts_with("run already complete: 0 steps"), "{stdout}");
+    assert_eq!(std::fs::read(newest.join("model.bpk")).unwrap(), before);
+}
+
+/// Flips one bit in the middle of a file.
+fn flip_a_bit(path: &Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_damaged_checkpoint_is_refused_by_name_and_the_newest_good_one_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let out = dir.path().join("run");
+    // 8 steps an epoch, 16 in all; checkpoints at 8, 12 and 16 kept.
+    let args = train_args(
+        &out,
+        &train,
+        &[
+            "schedule.joint_epochs=1",
+            "schedule.marginal_epochs=1",
+            "checkpoint.every_steps=4",
+            "checkpoint.keep_last=3",
+        ],
+    );
+    run_ok(&refs(&args));
+    assert_eq!(checkpoint_names(&out), ["step-00000008", "step-00000012", "step-00000016"]);
+    let root = out.join("checkpoints");
+    let newest = root.join("step-00000016");
+    let good_model = std::fs::read(newest.join("model.bpk")).unwrap();
+
+    let verified = run_ok(&["model", "verify", newest.to_str().unwrap()]);
+    assert!(verified.contains("ok"), "{verified}");
+    flip_a_bit(&newest.join("model.bpk"));
+    let verify = run(&["model", "verify", root.to_str().unwrap()]);
+    let (stdout, stderr) = (String::from_utf8_lossy(&verify.stdout), String::from_utf8_lossy(&verify.stderr));
+    assert!(!verify.status.success(), "a damaged checkpoint fails verification:\n{stdout}\n{stderr}");
+    assert!(stdout.contains("step-00000016") && stdout.contains("model.bpk is damaged"), "{stdout}");
+    assert!(stdout.contains("step-00000012: ok"), "the others verify: {stdout}");
+
+    // Named explicitly, it is refused; `--resume auto` passes over it to step 12 and trains
+    // steps 13 to 16 again, to the very bytes the undamaged checkpoint held.
+    let mut explicit = args.clone();
+    explicit.extend(["--resume".to_string(), newest.display().to_string()]);
+    let refused = run(&refs(&explicit));
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("model.bpk is damaged"), "{stderr}");
+    let mut resumed = spawn(&args);
+    resumed.wait_for("passing over a damaged checkpoint", Duration::from_secs(60));
+    let (code, log) = resumed.finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("resuming from") && log.contains("step-00000012"), "{log}");
+    assert_eq!(std::fs::read(newest.join("model.bpk")).unwrap(), good_model, "the retrained step 16");
+    run_ok(&["model", "verify", root.to_str().unwrap()]);
+
+    // A checkpoint without its digests is incomplete, and is never loaded.
+    std::fs::remove_file(root.join("step-00000016/SHA256SUMS")).unwrap();
+    let verify = run(&["model", "verify", root.join("step-00000016").to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&verify.stdout);
+    assert!(!verify.status.success() && stdout.contains("SHA256SUMS is missing"), "{stdout}");
+}
+
+/// A tmpfs of `bytes` mounted at `at` (root only), unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(at: &Path, bytes: u64) -> Option<Tmpfs> {
+        std::fs::create_dir_all(at).unwrap();
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
+            .arg(at)
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then(|| Tmpfs(at.to_owned()))
+    }
+
+    fn read_only(&self) {
+        let status = Command::new("mount").args(["-o", "remount,ro"]).arg(&self.0).status().unwrap();
+        assert!(status.success(), "remounting {} read-only", self.0.display());
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+fn checkpoint_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir).unwrap().flatten().map(|e| e.metadata().unwrap().len()).sum()
+}
+
+#[test]
+fn a_full_or_read_only_checkpoint_folder_stops_the_run_and_keeps_the_earlier_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    let extra = ["checkpoint.every_steps=2", "checkpoint.keep_last=1"];
+    // How much one checkpoint takes, measured on an ordinary folder.
+    let probe = dir.path().join("probe");
+    let mut args = train_args(&probe, &train, &extra);
+    args.push("schedule.max_steps=2".into());
+    run_ok(&refs(&args));
+    let one = checkpoint_bytes(&newest_checkpoint(&probe).unwrap());
+
+    // Room for one checkpoint and a half: the second cannot be written beside the first.
+    let Some(disk) = Tmpfs::mount(&dir.path().join("disk"), one * 3 / 2) else {
+        eprintln!("a_full_or_read_only_checkpoint_folder_...: skipped, mounting a tmpfs needs root");
+        return;
+    };
+    let out = disk.0.join("run");
+    let args = train_args(&out, &train, &extra);
+    let failed = run(&refs(&args));
+    let stderr = String::from_utf8_lossy(&failed.stderr);
+    let folder = out.join("checkpoints").display().to_string();
+    assert!(!failed.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("no checkpoint could be written to {folder}")), "{stderr}");
+    assert!(stderr.contains("No space left on device"), "{stderr}");
+    assert_eq!(checkpoint_names(&out), ["step-00000002"], "the first kept, no partial left");
+    run_ok(&["model", "verify", &folder]);
+
+    // The same folder read-only: the resumed run stops at its first save, step 2 intact.
+    disk.read_only();
+    let failed = run(&refs(&args));
+    let stderr = String::from_utf8_lossy(&failed.stderr);
+    assert!(!failed.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("no checkpoint could be written to {folder}")), "{stderr}");
+    assert!(stderr.contains("Read-only file system"), "{stderr}");
+    assert_eq!(checkpoint_names(&out), ["step-00000002"]);
+    run_ok(&["model", "verify", &folder]);
+}
+
+#[test]
+fn a_configuration_that_gives_no_step_says_why_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    run_ok(&["synth", "--out", data.to_str().unwrap(), "--scenarios", "1", "--shards", "1", "--split", "training"]);
+    let train = format!("{}/training.tfrecord-*", data.display());
+    // The paper's run on one scenario: a quarter of it drawn per epoch is no scene at all.
+    let args = [
+        "train",
+        "--config",
+        &workspace_root().join("configs/train-paper.toml").display().to_string(),
+        &format!("run.out={:?}", dir.path().join("run").display().to_string()),
+        &format!("data.train=[{train:?}]"),
+        "data.batch_scenes=1",
+        "backend.name=\"cpu\"",
+        "metrics.addr=\"\"",
+    ]
+    .map(str::to_owned);
+    let out: Output = run(&refs(&args));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("an epoch gives no batch") && stderr.contains("data.sampling"), "{stderr}");
+    assert!(!stderr.contains("run complete"), "{stderr}");
+
+    // A split whose every record is corrupt, skipped: nothing to train on.
+    let corrupt = dir.path().join("corrupt.tfrecord");
+    std::fs::write(&corrupt, vec![0x5a; 4096]).unwrap();
+    let mut args = train_args(&dir.path().join("run2"), &corrupt.display().to_string(), &[]);
+    args.push("data.skip_corrupt=true".into());
+    let out = run(&refs(&args));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("no scenarios in") && stderr.contains("corrupt records skipped"), "{stderr}");
+}
+
+#[test]
+fn a_dev_shm_too_small_for_the_jobs_batches_is_found_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 8, 2);
+    // A mount namespace of its own with a 16 MB /dev/shm: 2 trainers x 2 workers of 28-scene
+    // batches need about 0.5 GB.
+    let out = Command::new("unshare")
+        .args(["-m", "sh", "-c", "mount -t tmpfs -o size=16m tmpfs /dev/shm && exec \"$0\" \"$@\""])
+        .arg(scenemotion_bin())
+        .args(["launch", "--config"])
+        .arg(workspace_root().join("configs/smoke.toml"))
+        .args(["--trainers", "2", "--workers", "2"])
+        .arg(format!("run.out={:?}", dir.path().join("run").display().to_string()))
+        .arg(format!("data.train=[{train:?}]"))
+        .arg("data.batch_scenes=28")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("unshare failed") || stderr.contains("mount: ") {
+        eprintln!("a_dev_shm_too_small_...: skipped, a mount namespace needs root ({stderr})");
+        return;
+    }
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("shared memory at /dev/shm has") && stderr.contains("--shm-size"), "{stderr}");
+    assert!(!stderr.contains("started trainer"), "nothing starts: {stderr}");
+}
