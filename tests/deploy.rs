@@ -75,6 +75,9 @@ fn every_metric_the_dashboard_and_rules_name_is_exported() {
     }
 }
 
+/// `promtool check` accepts the config and the rules, and `promtool test rules` runs the alerts'
+/// unit tests (`rules.test.yml`: each alert fires on the series that should raise it and stays
+/// silent on a healthy rank).
 #[test]
 fn promtool_accepts_the_prometheus_config_and_rules() {
     let Ok(status) = Command::new("promtool").arg("--version").output() else {
@@ -85,7 +88,9 @@ fn promtool_accepts_the_prometheus_config_and_rules() {
     };
     assert!(status.status.success());
     let dir = workspace_root().join("deploy/prometheus");
-    for args in [["check", "rules", "rules.yml"], ["check", "config", "prometheus.yml"]] {
+    for args in
+        [["check", "rules", "rules.yml"], ["check", "config", "prometheus.yml"], ["test", "rules", "rules.test.yml"]]
+    {
         let out = Command::new("promtool").args(args).current_dir(&dir).output().unwrap();
         assert!(
             out.status.success(),

@@ -20,6 +20,18 @@ groups:
         labels: {severity: critical}
         annotations:
           summary: "Trainer {{ $labels.instance }} is not answering its metrics endpoint"
+      - alert: ScenemotionWorkerDown
+        expr: up{role="worker"} == 0
+        for: 2m
+        labels: {severity: warning}
+        annotations:
+          summary: "Worker {{ $labels.instance }} is not answering its metrics endpoint (the launcher restarts dead workers)"
+      - alert: ScenemotionTrainerStalled
+        expr: increase(scenemotion_train_steps_total[10m]) == 0
+        for: 5m
+        labels: {severity: critical}
+        annotations:
+          summary: "Rank {{ $labels.rank }} of {{ $labels.job }} has taken no step for 15 minutes"
       - alert: ScenemotionDataStarvation
         expr: scenemotion:data_wait_share:5m > 0.3
         for: 10m
@@ -43,3 +55,9 @@ groups:
         labels: {severity: warning}
         annotations:
           summary: "Rank {{ $labels.rank }} spends over half its step in the gradient all-reduce"
+      - alert: ScenemotionCollectiveWaitHigh
+        expr: scenemotion_allreduce_wait_ratio > 0.5
+        for: 15m
+        labels: {severity: warning}
+        annotations:
+          summary: "Rank {{ $labels.rank }} of {{ $labels.job }} is blocked on collectives {{ $value | humanizePercentage }} of its step time"
