@@ -419,3 +419,132 @@ fn a_frozen_trainer_is_named_within_the_collective_time_limit_and_the_job_restar
     // 16 scenes over 2 ranks in batches of 2: 4 steps an epoch, 20 in all.
     assert!(out.join("checkpoints/step-00000020/model.bpk").is_file(), "{log}");
 }
+
+/// A PromQL query through Prometheus's HTTP API: the result's series (their label sets), or
+/// the error Prometheus gave.
+fn promql(addr: &str, query: &str) -> Result<Vec<serde_json::Value>, String> {
+    use std::io::{Read, Write};
+    let encoded: String = query
+        .bytes()
+        .map(|b| if b.is_ascii_alphanumeric() { (b as char).to_string() } else { format!("%{b:02X}") })
+        .collect();
+    let mut stream = std::net::TcpStream::connect(addr).map_err(|e| e.to_string())?;
+    stream.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    // HTTP/1.0: a body without chunked framing.
+    write!(stream, "GET /api/v1/query?query={encoded} HTTP/1.0\r\nHost: {addr}\r\n\r\n").map_err(|e| e.to_string())?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response).map_err(|e| e.to_string())?;
+    let body = response.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+    let v: serde_json::Value = serde_json::from_str(body).map_err(|e| format!("{e}: {body}"))?;
+    if v["status"] != "success" {
+        return Err(format!("{query}: {body}"));
+    }
+    Ok(v["data"]["result"].as_array().cloned().unwrap_or_default().iter().map(|r| r["metric"].clone()).collect())
+}
+
+#[test]
+fn every_dashboard_panel_and_alert_runs_on_a_live_prometheus_scraping_a_launched_job() {
+    let Ok(prometheus) = which("prometheus") else {
+        eprintln!("every_dashboard_panel_...: skipped, no `prometheus` on PATH (.ci/run installs Debian's package)");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = generated_splits(&dir.path().join("data"), 16, 4);
+    let out = dir.path().join("run");
+    let mut job = launch(
+        &out,
+        &train,
+        2,
+        1,
+        &["schedule.joint_epochs=400", "validation.every_epochs=1", &format!("data.val=[{val:?}]")],
+    );
+    let job_name = job.wait_for("launching job", Duration::from_secs(30));
+    let job_name = job_name.split("launching job ").nth(1).unwrap().split(';').next().unwrap().to_string();
+    let root = workspace_root();
+    let config = dir.path().join("prometheus.yml");
+    std::fs::write(
+        &config,
+        format!(
+            "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nrule_files: [{:?}]\nscrape_configs:\n  - job_name: scenemotion\n    honor_labels: true\n    file_sd_configs:\n      - files: [{:?}]\n        refresh_interval: 1s\n",
+            root.join("deploy/prometheus/rules.yml").display().to_string(),
+            out.join("prometheus/targets.json").display().to_string()
+        ),
+    )
+    .unwrap();
+    let port = free_port();
+    let mut server = Command::new(prometheus)
+        .arg(format!("--config.file={}", config.display()))
+        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
+        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("prometheus starts");
+    let addr = format!("127.0.0.1:{port}");
+
+    // Every panel's queries, with the dashboard's $job variable filled in.
+    let dashboard: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("deploy/grafana/dashboards/scenemotion.json")).unwrap(),
+    )
+    .unwrap();
+    let mut panels: Vec<(String, String)> = Vec::new();
+    for panel in dashboard["panels"].as_array().unwrap() {
+        for target in panel["targets"].as_array().into_iter().flatten() {
+            let expr = target["expr"].as_str().unwrap().replace("$job", &job_name);
+            panels.push((panel["title"].as_str().unwrap().to_string(), expr));
+        }
+    }
+    // Which series each panel must show: both trainers, or both trainers' workers; rank 0's
+    // alone where the panel asks for it; the job as a whole for sums over it.
+    let wants = |title: &str, expr: &str| -> Option<&'static str> {
+        if title.contains("DCGM") {
+            None // NVIDIA's exporter: no GPU here
+        } else if expr.contains("rank=\"0\"") || expr.starts_with("scenemotion:train_scenes_per_second") {
+            Some("one")
+        } else {
+            Some("ranks")
+        }
+    };
+    // Until every panel has its series (rates need two scrapes, rules an evaluation, the
+    // validation and checkpoint panels their first epoch).
+    let deadline = Instant::now() + Duration::from_secs(150);
+    let missing = loop {
+        let missing: Vec<String> = panels
+            .iter()
+            .filter_map(|(title, expr)| {
+                let want = wants(title, expr)?;
+                let series = match promql(&addr, expr) {
+                    Ok(s) => s,
+                    Err(e) => return Some(format!("{title}: {e}")),
+                };
+                let ranks: std::collections::BTreeSet<String> =
+                    series.iter().filter_map(|m| m["rank"].as_str().map(str::to_owned)).collect();
+                let ok = match want {
+                    "one" => !series.is_empty(),
+                    _ => ranks.contains("0") && ranks.contains("1"),
+                };
+                (!ok).then(|| format!("{title}: {expr} gave {series:?}"))
+            })
+            .collect();
+        if missing.is_empty() || Instant::now() > deadline {
+            break missing;
+        }
+        std::thread::sleep(Duration::from_secs(1));
+    };
+    // Every alert's expression evaluates (a healthy job need not raise any).
+    let rules = std::fs::read_to_string(root.join("deploy/prometheus/rules.yml")).unwrap();
+    let alerts: Vec<String> =
+        rules.lines().map(str::trim).filter_map(|l| l.strip_prefix("expr: ")).map(str::to_owned).collect();
+    let failing: Vec<String> = alerts.iter().filter_map(|e| promql(&addr, e).err()).collect();
+    // The workers' series, scraped through the launcher's discovery.
+    let workers = promql(&addr, &format!("scenemotion_worker_batches_published_total{{job=\"{job_name}\"}}")).unwrap();
+    let _ = server.kill();
+    let _ = server.wait();
+    kill(job.child.id() as i32, "-INT");
+    let _ = job.finish(Duration::from_secs(60));
+    assert!(missing.is_empty(), "panels without their series:\n{}", missing.join("\n"));
+    assert!(failing.is_empty(), "rule expressions Prometheus refused:\n{}", failing.join("\n"));
+    let ranks: std::collections::BTreeSet<&str> = workers.iter().filter_map(|m| m["rank"].as_str()).collect();
+    assert_eq!(ranks.len(), 2, "both trainers' workers scraped: {workers:?}");
+    eprintln!("{} panel queries and {} rule expressions ran against a live Prometheus", panels.len(), alerts.len());
+}
