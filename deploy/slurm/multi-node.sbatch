@@ -1,6 +1,6 @@
 #!/bin/bash
 # Several nodes, one trainer task per GPU; the same task script as on one node.
-#   sbatch --nodes=4 deploy/slurm/multi-node.sbatch configs/train-paper.toml data.train=/data/womd/training
+#   sbatch --nodes=4 deploy/slurm/multi-node.sbatch configs/train-paper.toml 'data.train=["/data/womd/training"]'
 #SBATCH --job-name=scenemotion
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=4

@@ -1,6 +1,6 @@
 #!/bin/bash
 # One node, one trainer task per GPU, each with its own preprocessing workers.
-#   sbatch deploy/slurm/one-node.sbatch configs/train-paper.toml data.train=/data/womd/training data.val=/data/womd/validation
+#   sbatch deploy/slurm/one-node.sbatch configs/train-paper.toml 'data.train=["/data/womd/training"]' 'data.val=["/data/womd/validation"]'
 #SBATCH --job-name=scenemotion
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=4
