@@ -118,7 +118,6 @@ pub struct BatchPublisher {
     service: PubSubFactory,
     publisher: Publisher<ipc::Service, [u8], ()>,
     trainer_gone: Arc<AtomicBool>,
-    stopped: Arc<AtomicBool>,
     stop: &'static AtomicBool,
     connected: bool,
     connect_timeout: Duration,
@@ -140,8 +139,6 @@ impl BatchPublisher {
         let service = service(&node, &service_name(job, rank, worker))?;
         let trainer_gone = Arc::new(AtomicBool::new(false));
         let gone = trainer_gone.clone();
-        let stopped = Arc::new(AtomicBool::new(false));
-        let stopping = stopped.clone();
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_batch_bytes)
@@ -149,7 +146,6 @@ impl BatchPublisher {
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
                 if stop.load(Ordering::Relaxed) {
-                    stopping.store(true, Ordering::Relaxed);
                     return BackpressureAction::DiscardDataAndFail;
                 }
                 if info.elapsed_time > stall_timeout {
@@ -166,7 +162,6 @@ impl BatchPublisher {
             service,
             publisher,
             trainer_gone,
-            stopped,
             stop,
             connected: false,
             connect_timeout: stall_timeout,
@@ -229,7 +224,7 @@ impl BatchPublisher {
                         self.connect_timeout.as_secs()
                     )));
                 }
-                Err(_) if self.stopped.load(Ordering::Relaxed) => return Err(TransportError::Stopped),
+                Err(_) if self.stop.load(Ordering::Relaxed) => return Err(TransportError::Stopped),
                 Err(e) if self.trainer_gone.load(Ordering::Relaxed) => {
                     return Err(TransportError::TrainerGone(format!(
                         "it took no batch within the stall timeout ({e:?})"

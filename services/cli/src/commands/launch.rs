@@ -73,13 +73,11 @@ struct Process {
     output: Vec<JoinHandle<()>>,
     restarts: usize,
     done: bool,
-    /// Its status, once reaped but not yet marked done.
-    exit_status: Option<std::process::ExitStatus>,
 }
 
 impl Process {
     fn new(role: Role, (child, output): (Child, Vec<JoinHandle<()>>), restarts: usize) -> Self {
-        Process { role, child, output, restarts, done: false, exit_status: None }
+        Process { role, child, output, restarts, done: false }
     }
 
     /// Marks it done once it has exited, after its last output line.
@@ -288,10 +286,8 @@ fn stop_job(procs: &mut [Process], signal: libc::c_int, grace: Duration) -> anyh
     let deadline = Instant::now() + grace;
     let mut failed = Vec::new();
     for p in procs.iter_mut().filter(trainers) {
+        // A child reaped already keeps its status for try_wait.
         let status = loop {
-            if let Some(status) = p.exit_status {
-                break Some(status);
-            }
             if let Ok(Some(status)) = p.child.try_wait() {
                 break Some(status);
             }
@@ -382,7 +378,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Role::Trainer(r) if status.code() == Some(i32::from(STOPPED_EXIT_CODE)) => {
                     // Asked to stop by someone else (the ranks agree, so all of them stop).
                     tracing::warn!("trainer {r} stopped on request: stopping the job");
-                    p.exit_status = Some(status);
                     return stop_job(&mut procs, libc::SIGTERM, grace);
                 }
                 Role::Trainer(r) => {
