@@ -168,6 +168,39 @@ fn free_port() -> u16 {
     20_000 + (std::process::id() % 20_000) as u16
 }
 
+/// The four tasks of a 30-epoch job checkpointing every 2 steps, once it has written step 6.
+fn start_long_job(hosts: &Hosts, out: &Path, train: &str, port: u16, token: &str) -> Vec<Child> {
+    let o = overrides(out, train, &["schedule.joint_epochs=30", "checkpoint.every_steps=2"]);
+    let tasks = (0..4).map(|r| task(hosts, r / 2, r, r % 2, port, token, &o)).collect();
+    let started = Instant::now();
+    while !out.join("checkpoints/step-00000006").exists() {
+        assert!(started.elapsed() < Duration::from_secs(180), "the job made no progress");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    tasks
+}
+
+/// Relaunches the job of `out`: it must resume from its newest checkpoint and train 2 more
+/// steps. Returns that checkpoint and the step it resumed at.
+fn relaunch(hosts: &Hosts, out: &Path, train: &str, port: u16, token: &str) -> (std::path::PathBuf, u64) {
+    let resumed_from = newest_checkpoint(out).unwrap();
+    let step: u64 = resumed_from.file_name().unwrap().to_string_lossy()["step-".len()..].parse().unwrap();
+    let o = overrides(
+        out,
+        train,
+        &["schedule.joint_epochs=30", "checkpoint.every_steps=2", &format!("schedule.max_steps={}", step + 2)],
+    );
+    let tasks: Vec<Child> = (0..4).map(|r| task(hosts, r / 2, r, r % 2, port, token, &o)).collect();
+    let outputs: Vec<Output> = tasks.into_iter().map(finished).collect();
+    for (rank, out) in outputs.iter().enumerate() {
+        assert!(out.status.success(), "relaunched rank {rank} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let rank0 = String::from_utf8_lossy(&outputs[0].stderr);
+    assert!(rank0.contains(&format!("resuming from {}", resumed_from.display())), "{rank0}");
+    assert!(out.join(format!("checkpoints/step-{:08}", step + 2)).exists(), "the relaunched job trained on");
+    (resumed_from, step)
+}
+
 #[test]
 fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() {
     let Some(hosts) = Hosts::create() else { return };
@@ -242,14 +275,8 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
 
     // A longer job; host 1's leader dies after a few checkpoints.
     let long = dir.path().join("long");
-    let o = overrides(&long, &train, &["schedule.joint_epochs=30", "checkpoint.every_steps=2"]);
     let port = port + 1;
-    let mut tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
-    let started = Instant::now();
-    while !long.join("checkpoints/step-00000006").exists() {
-        assert!(started.elapsed() < Duration::from_secs(180), "the job made no progress");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let mut tasks = start_long_job(&hosts, &long, &train, port, token);
     let mut victim = tasks.remove(2);
     stop(&mut victim);
     let killed = Instant::now();
@@ -263,35 +290,14 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
     eprintln!("the other ranks stopped {:?} after rank 2 was killed", killed.elapsed());
 
     // Relaunched, the job resumes from its newest checkpoint and goes on.
-    let resumed_from = newest_checkpoint(&long).unwrap();
-    let step: u64 = resumed_from.file_name().unwrap().to_string_lossy()["step-".len()..].parse().unwrap();
-    let o = overrides(
-        &long,
-        &train,
-        &["schedule.joint_epochs=30", "checkpoint.every_steps=2", &format!("schedule.max_steps={}", step + 2)],
-    );
-    let port = port + 1;
-    let tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
-    let outputs: Vec<Output> = tasks.into_iter().map(finished).collect();
-    for (rank, out) in outputs.iter().enumerate() {
-        assert!(out.status.success(), "relaunched rank {rank} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    }
-    let rank0 = String::from_utf8_lossy(&outputs[0].stderr);
-    assert!(rank0.contains(&format!("resuming from {}", resumed_from.display())), "{rank0}");
-    assert!(long.join(format!("checkpoints/step-{:08}", step + 2)).exists(), "the relaunched job trained on");
+    let (resumed_from, step) = relaunch(&hosts, &long, &train, port + 1, token);
     eprintln!("relaunched from {} and trained to step {}", resumed_from.display(), step + 2);
 
     // The link between the hosts is cut in the middle of a job: every rank stops within the
     // time limit, naming the rank across the cut; mended, the relaunch resumes.
     let cut = dir.path().join("cut");
-    let o = overrides(&cut, &train, &["schedule.joint_epochs=30", "checkpoint.every_steps=2"]);
-    let port = port + 1;
-    let tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
-    let started = Instant::now();
-    while !cut.join("checkpoints/step-00000006").exists() {
-        assert!(started.elapsed() < Duration::from_secs(180), "the job made no progress");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let port = port + 2;
+    let tasks = start_long_job(&hosts, &cut, &train, port, token);
     hosts.set_link(false);
     let cut_at = Instant::now();
     let mut stopped_after = Duration::ZERO;
@@ -314,19 +320,6 @@ fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() 
     assert!(stopped_after < Duration::from_secs(10 + 10), "the ranks took {stopped_after:?} to stop");
     eprintln!("every rank stopped {stopped_after:?} after the link was cut");
     hosts.set_link(true);
-    let resumed_from = newest_checkpoint(&cut).unwrap();
-    let step: u64 = resumed_from.file_name().unwrap().to_string_lossy()["step-".len()..].parse().unwrap();
-    let o = overrides(
-        &cut,
-        &train,
-        &["schedule.joint_epochs=30", "checkpoint.every_steps=2", &format!("schedule.max_steps={}", step + 2)],
-    );
-    let port = port + 1;
-    let tasks: Vec<Child> = (0..4).map(|r| task(&hosts, r / 2, r, r % 2, port, token, &o)).collect();
-    let outputs: Vec<Output> = tasks.into_iter().map(finished).collect();
-    for (rank, out) in outputs.iter().enumerate() {
-        assert!(out.status.success(), "rank {rank} after the mend failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    }
-    assert!(String::from_utf8_lossy(&outputs[0].stderr).contains(&format!("resuming from {}", resumed_from.display())));
+    let (resumed_from, step) = relaunch(&hosts, &cut, &train, port + 1, token);
     eprintln!("mended, the job resumed from {} and trained to step {}", resumed_from.display(), step + 2);
 }

@@ -9,7 +9,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use scenemotion_e2e::{TINY_MODEL, free_port, generated_splits, http_get, scenemotion_bin, workspace_root};
+use scenemotion_e2e::{
+    TINY_MODEL, assert_same_weights, final_weights, free_port, generated_splits, scenemotion_bin, workspace_root,
+};
 
 static JOBS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
@@ -211,35 +213,13 @@ fn prometheus_scrapes_both_trainers_of_a_launched_job() {
     let out = dir.path().join("run");
     let mut job = launch(&out, &train, 2, 1, &["schedule.joint_epochs=200"]);
     job.wait_for("launching job", Duration::from_secs(30));
-    let targets = out.join("prometheus/targets.json");
-    let config = dir.path().join("prometheus.yml");
-    std::fs::write(
-        &config,
-        format!(
-            "global:\n  scrape_interval: 1s\nscrape_configs:\n  - job_name: scenemotion\n    honor_labels: true\n    file_sd_configs:\n      - files: [{:?}]\n        refresh_interval: 1s\n",
-            targets.display().to_string()
-        ),
-    )
-    .unwrap();
-    let port = free_port();
-    let mut server = Command::new(prometheus)
-        .arg(format!("--config.file={}", config.display()))
-        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
-        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("prometheus starts");
-    let addr = format!("127.0.0.1:{port}");
+    let (mut server, addr) = start_prometheus(&prometheus, dir.path(), &out);
     let deadline = Instant::now() + Duration::from_secs(90);
     let ranks = loop {
-        let body = http_get(&addr, "/api/v1/query?query=scenemotion_train_loss").map(|(_, b)| b).unwrap_or_default();
-        let ranks: Vec<String> = serde_json::from_str::<serde_json::Value>(&body)
-            .ok()
-            .and_then(|v| v["data"]["result"].as_array().cloned())
+        let ranks: Vec<String> = promql(&addr, "scenemotion_train_loss")
             .unwrap_or_default()
             .iter()
-            .filter_map(|r| r["metric"]["rank"].as_str().map(str::to_string))
+            .filter_map(|m| m["rank"].as_str().map(str::to_string))
             .collect();
         if ranks.len() >= 2 || Instant::now() > deadline {
             break ranks;
@@ -259,21 +239,6 @@ fn which(program: &str) -> Result<std::path::PathBuf, ()> {
     std::env::var_os("PATH")
         .and_then(|paths| std::env::split_paths(&paths).map(|d| d.join(program)).find(|p| p.is_file()))
         .ok_or(())
-}
-
-/// The weights of a run folder's newest checkpoint, as exported safetensors bytes' tensors.
-fn final_weights(out: &Path, scratch: &Path) -> (String, std::collections::BTreeMap<String, Vec<f32>>) {
-    let newest = scenemotion_e2e::newest_checkpoint(out).expect("a checkpoint");
-    let file = scratch.join("weights.safetensors");
-    scenemotion_e2e::run_ok(&[
-        "model",
-        "export",
-        "--checkpoint",
-        newest.to_str().unwrap(),
-        "--out",
-        file.to_str().unwrap(),
-    ]);
-    (newest.file_name().unwrap().to_string_lossy().into_owned(), scenemotion_e2e::read_safetensors(&file))
 }
 
 #[test]
@@ -340,10 +305,7 @@ fn workers_and_trainers_killed_at_random_moments_lose_and_repeat_nothing() {
     // Checkpoints, resumes and re-sent batches changed nothing: the same weights, bit for bit.
     let (stormy_step, stormy_weights) = final_weights(&stormy, dir.path());
     assert_eq!(calm_step, stormy_step, "killed {kills:?}");
-    for (name, x) in &calm_weights {
-        let same = x.iter().zip(&stormy_weights[name]).all(|(a, b)| a.to_bits() == b.to_bits());
-        assert!(same, "{name} differs after the kills {kills:?}");
-    }
+    assert_same_weights(&calm_weights, &stormy_weights, &format!("after the kills {kills:?}"));
     eprintln!("killed {kills:?}; final weights identical to the undisturbed run's at {calm_step}");
 }
 
@@ -383,10 +345,7 @@ fn a_job_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_jobs_we
     assert!(log.contains("resuming from"), "{log}");
     let (step, weights) = final_weights(&stopped, dir.path());
     assert_eq!(step, calm_step);
-    for (tensor, x) in &calm_weights {
-        let same = x.iter().zip(&weights[tensor]).all(|(a, b)| a.to_bits() == b.to_bits());
-        assert!(same, "{tensor} differs after the stop at {name}");
-    }
+    assert_same_weights(&calm_weights, &weights, &format!("after the stop at {name}"));
     eprintln!("stopped at {name}; resumed to weights identical to the undisturbed job's");
 }
 
@@ -418,6 +377,31 @@ fn a_frozen_trainer_is_named_within_the_collective_time_limit_and_the_job_restar
     assert!(!alive(frozen), "the frozen trainer was killed");
     // 16 scenes over 2 ranks in batches of 2: 4 steps an epoch, 20 in all.
     assert!(out.join("checkpoints/step-00000020/model.bpk").is_file(), "{log}");
+}
+
+/// A real Prometheus in `dir` with the project's rules, scraping every second what the
+/// launcher's discovery for the run folder `run_out` lists; returns it and its address.
+fn start_prometheus(prometheus: &Path, dir: &Path, run_out: &Path) -> (Child, String) {
+    let config = dir.join("prometheus.yml");
+    std::fs::write(
+        &config,
+        format!(
+            "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nrule_files: [{:?}]\nscrape_configs:\n  - job_name: scenemotion\n    honor_labels: true\n    file_sd_configs:\n      - files: [{:?}]\n        refresh_interval: 1s\n",
+            workspace_root().join("deploy/prometheus/rules.yml").display().to_string(),
+            run_out.join("prometheus/targets.json").display().to_string()
+        ),
+    )
+    .unwrap();
+    let port = free_port();
+    let server = Command::new(prometheus)
+        .arg(format!("--config.file={}", config.display()))
+        .arg(format!("--storage.tsdb.path={}", dir.join("tsdb").display()))
+        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("prometheus starts");
+    (server, format!("127.0.0.1:{port}"))
 }
 
 /// A PromQL query through Prometheus's HTTP API: the result's series (their label sets), or
@@ -461,26 +445,7 @@ fn every_dashboard_panel_and_alert_runs_on_a_live_prometheus_scraping_a_launched
     let job_name = job.wait_for("launching job", Duration::from_secs(30));
     let job_name = job_name.split("launching job ").nth(1).unwrap().split(';').next().unwrap().to_string();
     let root = workspace_root();
-    let config = dir.path().join("prometheus.yml");
-    std::fs::write(
-        &config,
-        format!(
-            "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nrule_files: [{:?}]\nscrape_configs:\n  - job_name: scenemotion\n    honor_labels: true\n    file_sd_configs:\n      - files: [{:?}]\n        refresh_interval: 1s\n",
-            root.join("deploy/prometheus/rules.yml").display().to_string(),
-            out.join("prometheus/targets.json").display().to_string()
-        ),
-    )
-    .unwrap();
-    let port = free_port();
-    let mut server = Command::new(prometheus)
-        .arg(format!("--config.file={}", config.display()))
-        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
-        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("prometheus starts");
-    let addr = format!("127.0.0.1:{port}");
+    let (mut server, addr) = start_prometheus(&prometheus, dir.path(), &out);
 
     // Every panel's queries, with the dashboard's $job variable filled in.
     let dashboard: serde_json::Value = serde_json::from_str(

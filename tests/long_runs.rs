@@ -12,7 +12,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, generated_splits, newest_checkpoint, read_safetensors, run, run_ok, scenemotion_bin, workspace_root,
+    TINY_MODEL, assert_same_weights, final_weights, generated_splits, newest_checkpoint, run, run_ok, scenemotion_bin,
+    workspace_root,
 };
 
 /// The exit status of a run stopped on request.
@@ -104,22 +105,6 @@ impl Running {
     }
 }
 
-/// The weights of a run's newest checkpoint, exported, by tensor.
-fn final_weights(out: &Path) -> (PathBuf, scenemotion_e2e::Weights) {
-    let newest = newest_checkpoint(out).expect("a checkpoint");
-    let file = out.join("final.safetensors");
-    run_ok(&["model", "export", "--checkpoint", newest.to_str().unwrap(), "--out", file.to_str().unwrap()]);
-    (newest, read_safetensors(&file))
-}
-
-fn assert_same_weights(a: &scenemotion_e2e::Weights, b: &scenemotion_e2e::Weights, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}: the same tensors");
-    for (name, x) in a {
-        let same = x.iter().zip(&b[name]).all(|(p, q)| p.to_bits() == q.to_bits());
-        assert!(same, "{what}: {name} differs");
-    }
-}
-
 fn checkpoint_names(out: &Path) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
         .map(|entries| entries.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect())
@@ -138,7 +123,7 @@ fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_run
     let calm = dir.path().join("calm");
     let stdout = run_ok(&refs(&train_args(&calm, &train, &extra)));
     assert!(stdout.starts_with("run complete: 96 steps"), "{stdout}");
-    let (_, calm_weights) = final_weights(&calm);
+    let (_, calm_weights) = final_weights(&calm, dir.path());
 
     let stopped = dir.path().join("stopped");
     let args = train_args(&stopped, &train, &extra);
@@ -164,11 +149,12 @@ fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_run
     // Resumed, it ends exactly where the undisturbed run ended.
     let stdout = run_ok(&refs(&args));
     assert!(stdout.starts_with("run complete:"), "{stdout}");
-    let (newest, weights) = final_weights(&stopped);
-    assert!(newest.ends_with("step-00000096"), "{}", newest.display());
+    let (step, weights) = final_weights(&stopped, dir.path());
+    assert_eq!(step, "step-00000096");
     assert_same_weights(&calm_weights, &weights, "stopped and resumed against undisturbed");
 
     // A requeued job of a finished run says so, succeeds and changes nothing.
+    let newest = stopped.join("checkpoints").join(&step);
     let before = std::fs::read(newest.join("model.bpk")).unwrap();
     let stdout = run_ok(&refs(&args));
     assert!(stdout.starts_with("run already complete: 0 steps"), "{stdout}");

@@ -209,6 +209,24 @@ pub fn newest_checkpoint(run: &Path) -> Option<PathBuf> {
     steps.pop()
 }
 
+/// The weights of a run folder's newest checkpoint, exported to safetensors in `scratch`: the
+/// checkpoint's folder name and its tensors.
+pub fn final_weights(run: &Path, scratch: &Path) -> (String, Weights) {
+    let newest = newest_checkpoint(run).expect("a checkpoint");
+    let file = scratch.join("weights.safetensors");
+    run_ok(&["model", "export", "--checkpoint", newest.to_str().unwrap(), "--out", file.to_str().unwrap()]);
+    (newest.file_name().unwrap().to_string_lossy().into_owned(), read_safetensors(&file))
+}
+
+/// Two sets of weights equal to the bit; a difference names the tensor.
+pub fn assert_same_weights(a: &Weights, b: &Weights, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: the same tensors");
+    for (name, x) in a {
+        let same = x.iter().zip(&b[name]).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "{what}: {name} differs");
+    }
+}
+
 /// A free TCP port on loopback (free when asked; good enough for tests).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
