@@ -104,8 +104,18 @@ fn attention_and_gradients(
 
 /// The paper's model on the real scenario: the loss and trajectories on wgpu equal flex's to
 /// 1e-4, and every parameter's gradient to 1e-3 of its norm (each is a sum over thousands of
-/// tokens through 18 layers, added in another order on the GPU: 0.6 to 1.1e-4 measured). Its attention is masked over the
-/// views' tokens and unmasked in the decoder, with the kernels on both sides.
+/// tokens through 18 layers, added in another order on the GPU: 0.6 to 1.1e-4 measured), or,
+/// where the gradient jumps under a rounding-sized change, to three times that jump. Its
+/// attention is masked over the views' tokens and unmasked in the decoder, with the kernels on
+/// both sides.
+///
+/// The jumps are measured, not assumed: the CPU gradient is taken again at weights moved by a
+/// relative 1e-5 (two random directions), which moves most gradients by 1e-4 to 2e-4 of their
+/// norm, as the GPU's rounding does. The confidence head's first two layers move by 1.1e-2 to
+/// 2.4e-2 there, every other parameter by under 1.5e-3: their gradients sum terms over the
+/// modes that cancel (softmax minus one-hot sums to zero, and the modes' features are nearly
+/// equal at initialisation), so one ReLU input near zero that rounds to the other side moves
+/// them by 1e-2.
 #[test]
 fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
     use scenemotion_model::network::loss::{Winner, loss};
@@ -136,17 +146,35 @@ fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
     let (outputs_gpu, gradients_gpu) = run(&on_gpu, &gpu);
     assert_same(&["loss", "trajectories"], &outputs_cpu, &outputs_gpu);
     assert_eq!(gradients_cpu.len(), gradients_gpu.len());
+
+    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let distance = |a: &[f32], b: &[f32]| norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>());
+    let mut jump = vec![0.0f32; gradients_cpu.len()];
+    for seed in [11, 12] {
+        cpu.seed(seed);
+        let moved = model.clone().map(&mut Nudge { relative: 1e-5 });
+        for (jump, (a, b)) in jump.iter_mut().zip(gradients_cpu.iter().zip(&run(&moved, &cpu).1)) {
+            *jump = jump.max(distance(a, b));
+        }
+    }
     // Parameters the loss does not depend on (the keys' biases, which softmax cancels) get
     // rounding noise on both sides: theirs is held to an absolute bound, 1e-6 of the whole
-    // gradient's norm, and every other parameter's to 1e-3 of its own.
-    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    // gradient's norm.
     let noise = 1e-6 * norm(&gradients_cpu.concat());
-    let mut worst = 0.0f32;
+    let (mut worst, mut loose) = (0.0f32, 0);
     for (i, (a, b)) in gradients_cpu.iter().zip(&gradients_gpu).enumerate() {
-        let error = norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>());
+        let error = distance(a, b);
         if norm(a) > noise {
+            let bound = (1e-3 * norm(a)).max(3.0 * jump[i]);
+            loose += usize::from(bound > 1e-2 * norm(a));
             worst = worst.max(error / norm(a));
-            assert!(error < 1e-3 * norm(a), "parameter {i}: gradient differs by {:.2e} of its norm", error / norm(a));
+            assert!(
+                error < bound,
+                "parameter {i} ({} values): gradient differs by {:.2e} of its norm, a 1e-5 change of the weights moves it by {:.2e}",
+                a.len(),
+                error / norm(a),
+                jump[i] / norm(a)
+            );
         } else {
             assert!(
                 error < noise,
@@ -155,7 +183,26 @@ fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
             );
         }
     }
-    eprintln!("largest gradient difference {worst:.2e} of a parameter's gradient norm");
+    // Measured: the confidence head's first two layers, weights and biases; more would mean the
+    // bound no longer checks the model.
+    assert!(loose <= 4, "{loose} parameters' gradients jump by over 1e-2 under a 1e-5 change of the weights");
+    eprintln!("largest gradient difference {worst:.2e} of a parameter's gradient norm; {loose} held to over 1e-2");
+}
+
+/// Moves every float parameter by a random relative amount of at most `relative`, from the
+/// device's generator.
+struct Nudge {
+    relative: f64,
+}
+
+impl burn::module::ModuleMapper for Nudge {
+    fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+        use burn::tensor::Distribution;
+        param.map(|t| {
+            let factor = Tensor::<D>::random(t.shape(), Distribution::Uniform(-self.relative, self.relative), &t.device());
+            (t.clone() * (factor + 1.0)).detach().require_grad()
+        })
+    }
 }
 
 /// Every float parameter's gradient in module order (zeros where a parameter has none).
