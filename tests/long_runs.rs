@@ -3,13 +3,17 @@
 //! does no harm; a damaged checkpoint is refused with its file named and the newest good one
 //! is used; a full or read-only checkpoint folder stops the run naming the folder, with the
 //! earlier checkpoints intact; a configuration that gives no step says why before training; a
-//! /dev/shm too small for a job's batches is found before anything starts.
+//! /dev/shm too small for a job's batches is found before anything starts. Through every stop
+//! and kill, the run's TensorBoard history holds each step once, with the undisturbed run's
+//! values, and TensorBoard's own reader sees the same.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+
+use scenemotion_telemetry::events::read_scalars;
 
 use scenemotion_e2e::{
     TINY_MODEL, assert_same_weights, final_weights, generated_splits, newest_checkpoint, run, run_ok, scenemotion_bin,
@@ -113,17 +117,94 @@ fn checkpoint_names(out: &Path) -> Vec<String> {
     names
 }
 
+type History = std::collections::BTreeMap<String, Vec<(i64, f64)>>;
+
+fn history(run: &Path) -> History {
+    read_scalars(&run.join("events")).unwrap()
+}
+
+/// The training and validation curves of two runs are the same, step for step and bit for bit,
+/// each step once.
+fn assert_same_history(want: &History, got: &History, steps: i64) {
+    let loss: Vec<i64> = want["train/loss"].iter().map(|p| p.0).collect();
+    assert_eq!(loss, (1..=steps).collect::<Vec<_>>(), "every step once in the undisturbed run");
+    assert_eq!(want.keys().collect::<Vec<_>>(), got.keys().collect::<Vec<_>>());
+    for (tag, points) in want {
+        // Timings differ between runs; the model's figures do not.
+        if tag.ends_with("_per_second") || tag.ends_with("_share") {
+            assert_eq!(points.len(), got[tag].len(), "{tag}");
+            continue;
+        }
+        assert_eq!(points, &got[tag], "{tag}");
+    }
+}
+
+/// The scalars of a run's history as TensorBoard's `EventAccumulator` reads them (None, with a
+/// message, where the Python package is not installed).
+fn tensorboard_scalars(events: &Path) -> Option<History> {
+    let script = r#"
+import json, sys
+from tensorboard.backend.event_processing import event_accumulator as ea
+acc = ea.EventAccumulator(sys.argv[1], size_guidance={ea.SCALARS: 0})
+acc.Reload()
+print(json.dumps({t: [[e.step, e.value] for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}))
+"#;
+    let probe = Command::new("python3").args(["-c", "import tensorboard"]).output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped TensorBoard's reader: `python3 -m pip install tensorboard` to check against it");
+        return None;
+    }
+    let out = Command::new("python3").args(["-c", script, events.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let tags = json.as_object().unwrap();
+    Some(
+        tags.iter()
+            .map(|(tag, points)| {
+                // The values are f32s; JSON's decimal is rounded back to one.
+                let value = |p: &serde_json::Value| f64::from(p.as_f64().unwrap() as f32);
+                let points = points.as_array().unwrap().iter().map(|p| (p[0].as_i64().unwrap(), value(&p[1])));
+                (tag.clone(), points.collect())
+            })
+            .collect(),
+    )
+}
+
 #[test]
 fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_runs_weights() {
     let dir = tempfile::tempdir().unwrap();
-    let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);
-    // 12 steps an epoch, 96 in all; no periodic checkpoint.
-    let extra = ["schedule.joint_epochs=6", "schedule.marginal_epochs=2", "checkpoint.every_steps=1000"];
+    let (train, val) = generated_splits(&dir.path().join("data"), 24, 2);
+    // 12 steps an epoch, 96 in all; no periodic checkpoint; validation every 4 epochs.
+    let data_val = format!("data.val=[{val:?}]");
+    let extra = ["schedule.joint_epochs=6", "schedule.marginal_epochs=2", "checkpoint.every_steps=1000", &data_val];
 
     let calm = dir.path().join("calm");
     let stdout = run_ok(&refs(&train_args(&calm, &train, &extra)));
     assert!(stdout.starts_with("run complete: 96 steps"), "{stdout}");
+    let events = calm.join("events");
+    assert!(stdout.contains(&format!("open it with `tensorboard --logdir {}`", events.display())), "{stdout}");
     let (_, calm_weights) = final_weights(&calm, dir.path());
+    let calm_history = history(&calm);
+    for tag in [
+        "train/loss",
+        "train/nll_joint",
+        "train/nll_marginal",
+        "train/cross_entropy",
+        "train/learning_rate",
+        "train/gradient_norm",
+        "train/skipped_steps",
+        "train/scenes_per_second",
+        "train/collective_wait_share",
+        "val/loss",
+        "val/min_ade",
+        "val/min_fde",
+        "val/constant_velocity_ade",
+    ] {
+        assert!(calm_history.contains_key(tag), "{tag} in {:?}", calm_history.keys());
+    }
+    // The joint stage is epochs 0 to 5 (steps 1 to 72); validations after epochs 4 and 8.
+    assert_eq!(calm_history["train/nll_joint"].last().unwrap().0, 72);
+    assert_eq!(calm_history["val/min_ade"].iter().map(|p| p.0).collect::<Vec<_>>(), [48, 96]);
 
     let stopped = dir.path().join("stopped");
     let args = train_args(&stopped, &train, &extra);
@@ -145,13 +226,18 @@ fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_run
     let names = checkpoint_names(&stopped);
     assert_eq!(names.last(), Some(&format!("step-{at:08}")), "the step it was on is saved: {names:?}");
     eprintln!("SIGTERM to exit with the checkpoint of step {at}: {} ms", took.as_millis());
+    assert_eq!(history(&stopped)["train/loss"].last().unwrap().0, at as i64, "the history up to the saved step");
 
-    // Resumed, it ends exactly where the undisturbed run ended.
+    // Resumed, it ends exactly where the undisturbed run ended, with the same history.
     let stdout = run_ok(&refs(&args));
     assert!(stdout.starts_with("run complete:"), "{stdout}");
     let (step, weights) = final_weights(&stopped, dir.path());
     assert_eq!(step, "step-00000096");
     assert_same_weights(&calm_weights, &weights, "stopped and resumed against undisturbed");
+    assert_same_history(&calm_history, &history(&stopped), 96);
+    if let Some(seen) = tensorboard_scalars(&stopped.join("events")) {
+        assert_same_history(&calm_history, &seen, 96);
+    }
 
     // A requeued job of a finished run says so, succeeds and changes nothing.
     let newest = stopped.join("checkpoints").join(&step);
@@ -159,6 +245,42 @@ fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_run
     let stdout = run_ok(&refs(&args));
     assert!(stdout.starts_with("run already complete: 0 steps"), "{stdout}");
     assert_eq!(std::fs::read(newest.join("model.bpk")).unwrap(), before);
+    assert_same_history(&calm_history, &history(&stopped), 96);
+}
+
+/// A trainer killed between checkpoints had written steps its checkpoint does not hold (and
+/// maybe half a record); resumed, it writes them again, once.
+#[test]
+fn a_killed_trainers_history_is_cut_back_to_its_checkpoint_and_continues_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
+    // 8 steps an epoch, 48 in all; a checkpoint every 10 steps.
+    let extra = ["schedule.joint_epochs=4", "schedule.marginal_epochs=2", "checkpoint.every_steps=10"];
+    let calm = dir.path().join("calm");
+    run_ok(&refs(&train_args(&calm, &train, &extra)));
+
+    let killed = dir.path().join("killed");
+    let args = train_args(&killed, &train, &extra);
+    let mut trainer = spawn(&args);
+    trainer.wait_for("checkpoints/step-00000010", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(300));
+    trainer.signal(libc::SIGKILL);
+    let (code, log) = trainer.finish(Duration::from_secs(60));
+    assert_eq!(code, None, "killed: {log}");
+    let written = history(&killed)["train/loss"].last().map_or(0, |p| p.0);
+    let saved: i64 = checkpoint_names(&killed).last().unwrap()["step-".len()..].parse().unwrap();
+    eprintln!("killed with steps up to {written} in the history and the checkpoint of step {saved}");
+
+    let mut resumed = spawn(&args);
+    let (code, log) = {
+        resumed.wait_for("resuming from", Duration::from_secs(60));
+        resumed.finish(Duration::from_secs(120))
+    };
+    assert_eq!(code, Some(0), "{log}");
+    if written > saved {
+        assert!(log.contains(&format!("history cut back to step {saved}")), "{log}");
+    }
+    assert_same_history(&history(&calm), &history(&killed), 48);
 }
 
 /// Flips one bit in the middle of a file.

@@ -301,6 +301,15 @@ impl<W: Write> RecordWriter<W> {
         Ok(())
     }
 
+    /// Hands what is buffered on to the inner writer's destination.
+    pub fn flush(&mut self) -> Result<(), FormatError> {
+        self.inner.flush().map_err(|e| FormatError::io(&self.path, e))
+    }
+
+    pub fn get_ref(&self) -> &W {
+        &self.inner
+    }
+
     /// Flushes and returns the inner writer.
     pub fn finish(mut self) -> Result<W, FormatError> {
         self.inner.flush().map_err(|e| FormatError::io(&self.path, e))?;

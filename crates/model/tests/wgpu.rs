@@ -199,7 +199,8 @@ impl burn::module::ModuleMapper for Nudge {
     fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
         use burn::tensor::Distribution;
         param.map(|t| {
-            let factor = Tensor::<D>::random(t.shape(), Distribution::Uniform(-self.relative, self.relative), &t.device());
+            let factor =
+                Tensor::<D>::random(t.shape(), Distribution::Uniform(-self.relative, self.relative), &t.device());
             (t.clone() * (factor + 1.0)).detach().require_grad()
         })
     }

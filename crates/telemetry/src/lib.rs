@@ -1,7 +1,9 @@
 //! Prometheus metrics for scenemotion's processes: the metric names (they live here, once),
 //! a registry per process with `job` and role labels, and a small HTTP endpoint serving
-//! `/metrics` (text exposition format) and `/healthz`.
+//! `/metrics` (text exposition format) and `/healthz`; and TensorBoard event files, the
+//! history a run leaves behind.
 
+pub mod events;
 pub mod trainer;
 pub mod worker;
 

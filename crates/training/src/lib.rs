@@ -1,6 +1,6 @@
 //! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
-//! clipping and averaging (`grads`), checkpoints (`checkpoint`), validation (`validate`) and
-//! the training loop (`trainer`).
+//! clipping and averaging (`grads`), checkpoints (`checkpoint`), validation (`validate`), the
+//! run's TensorBoard history (`history`) and the training loop (`trainer`).
 //!
 //! Invariants: a run is a pure function of its config and its data: batches come in plan
 //! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
@@ -10,6 +10,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod distributed;
 pub mod grads;
+pub mod history;
 pub mod trainer;
 pub mod validate;
 
@@ -54,6 +55,8 @@ pub enum TrainError {
         "{count} steps in a row had a non-finite loss or gradient (the last at step {step}, batch {batch}); stopping (guard.max_nonfinite_in_row)"
     )]
     NonFinite { count: u64, step: u64, batch: String },
+    #[error("the run's history: {0}")]
+    History(#[from] scenemotion_telemetry::events::EventsError),
 }
 
 impl TrainError {

@@ -18,6 +18,7 @@ use scenemotion_transport::{BatchSource, Position};
 use crate::checkpoint::{self, Checkpoint, FORMAT_VERSION, TrainState};
 use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
+use crate::history::{self, History};
 use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
 
@@ -77,6 +78,8 @@ pub struct Trainer {
     pub last_validation: Option<ValidationReport>,
     /// Peers, when this is one rank of a data-parallel job.
     dp: Option<DataParallel>,
+    /// Rank 0's event files, opened when `run` starts.
+    history: Option<History>,
 }
 
 fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
@@ -155,6 +158,7 @@ impl Trainer {
             scenes_per_second: 0.0,
             last_validation: None,
             dp: None,
+            history: None,
         }
     }
 
@@ -189,6 +193,11 @@ impl Trainer {
 
     pub fn checkpoint_root(&self) -> &Path {
         &self.checkpoints
+    }
+
+    /// Where rank 0 writes the run's TensorBoard event files.
+    pub fn events_dir(&self) -> PathBuf {
+        history::events_dir(&self.config.run.out)
     }
 
     /// The next batch the run needs (where a data source must start), `None` when it is over.
@@ -362,6 +371,12 @@ impl Trainer {
         let max_steps = self.config.schedule.max_steps;
         let mut saved_at = self.state.step;
         let mut validated_at_step = None;
+        if self.rank() == 0 && self.history.is_none() {
+            let world_size = self.dp.as_ref().map_or(1, DataParallel::world_size);
+            let history = History::open(&self.events_dir(), self.state.step, world_size)?;
+            tracing::info!("history in {}", history.file().display());
+            self.history = Some(history);
+        }
         let end = loop {
             if self.stop_agreed(stop)? {
                 break RunEnd::Stopped;
@@ -412,6 +427,9 @@ impl Trainer {
             self.state.epoch = next.map_or(expected.epoch, |p| p.epoch);
             self.state.stage = stage_name(stage_of(&self.config, self.state.epoch)).into();
             self.observe(&report);
+            if let Some(history) = &mut self.history {
+                history.step(&report, self.state.skipped_steps)?;
+            }
             on_step(&report);
             if self.state.nonfinite_in_row >= self.config.guard.max_nonfinite_in_row {
                 return Err(TrainError::NonFinite {
@@ -561,6 +579,9 @@ impl Trainer {
             m.validation_min_ade.set(report.min_ade);
             m.validation_min_fde.set(report.min_fde);
         }
+        if let Some(history) = &mut self.history {
+            history.validation(self.state.step, stage, &report)?;
+        }
         self.last_validation = Some(report.clone());
         Ok(report)
     }
@@ -570,6 +591,9 @@ impl Trainer {
     pub fn save_checkpoint(&mut self) -> Result<Option<Checkpoint>, TrainError> {
         if self.rank() != 0 {
             return Ok(None);
+        }
+        if let Some(history) = &mut self.history {
+            history.sync()?;
         }
         let started = Instant::now();
         let config_toml = self.config.to_toml();

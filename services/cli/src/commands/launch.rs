@@ -353,6 +353,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         job.config.run.job,
         targets.display()
     );
+    println!("{}", crate::shared::training::history_line(&job.config.run.out));
     let mut restarts = 0;
     let mut procs = job.start_all()?;
     loop {
@@ -415,6 +416,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             // Workers finish with their last batch; stop any that still wait.
             stop_all(&mut procs, Duration::from_secs(10));
             tracing::info!("job {} complete", job.config.run.job);
+            println!("{}", crate::shared::training::history_line(&job.config.run.out));
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(100));

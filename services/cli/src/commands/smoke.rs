@@ -125,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let lead: Vec<String> = margins.iter().map(|(name, by, unit)| format!("{name} {by:+.3}{unit}")).collect();
     println!("    the model's lead over constant velocity: {}", lead.join(", "));
     println!("  checkpoint: {}", checkpoint.dir.display());
+    println!("  {}", crate::shared::training::history_line(&t.config.run.out));
     if let Some(addr) = outcome.metrics_addr {
         println!("  metrics were served at http://{addr}/metrics (the endpoint closes with the run)");
     }

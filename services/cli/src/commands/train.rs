@@ -7,7 +7,7 @@ use scenemotion_training::checkpoint;
 use scenemotion_training::trainer::RunEnd;
 
 use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
-use crate::shared::training::{mean, train};
+use crate::shared::training::{history_line, mean, train};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -65,6 +65,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let latest = checkpoint::latest(t.checkpoint_root())?;
     if let Some(c) = &latest {
         println!("checkpoint: {}", c.dir.display());
+    }
+    if t.rank() == 0 {
+        println!("{}", history_line(&t.config.run.out));
     }
     if let Some(path) = &args.json {
         let report = serde_json::json!({

@@ -42,6 +42,16 @@ pub fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
+/// Where a run's TensorBoard history is and the command that opens it.
+pub fn history_line(run_out: &str) -> String {
+    let dir = scenemotion_training::history::events_dir(run_out);
+    format!(
+        "history (TensorBoard event files): {}; open it with `tensorboard --logdir {}`",
+        dir.display(),
+        dir.display()
+    )
+}
+
 fn find_checkpoint(config: &TrainConfig, resume: &str) -> anyhow::Result<Option<Checkpoint>> {
     match resume {
         "none" => Ok(None),
@@ -225,6 +235,9 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
 
     let total = plan.epochs * plan.batches_per_epoch();
     let limit = if config.schedule.max_steps > 0 { total.min(config.schedule.max_steps) } else { total };
+    if rv.rank == 0 {
+        tracing::info!("{}", history_line(&config.run.out));
+    }
     let bar = progress(limit, "training");
     bar.set_position(trainer.state.step.min(limit));
     tracing::info!(
