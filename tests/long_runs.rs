@@ -1,7 +1,7 @@
 //! Long runs as clusters treat them: a trainer stopped by SIGTERM between checkpoints saves the
 //! step it was on and, resumed, ends with an undisturbed run's weights; a requeued finished run
 //! does no harm; a damaged checkpoint is refused with its file named and the newest good one
-//! is used; a full or read-only checkpoint folder stops the run naming the folder, with the
+//! is used; a full or read-only run folder stops the run naming what it cannot write, with the
 //! earlier checkpoints intact; a configuration that gives no step says why before training; a
 //! /dev/shm too small for a job's batches is found before anything starts. Through every stop
 //! and kill, the run's TensorBoard history holds each step once, with the undisturbed run's
@@ -376,7 +376,7 @@ fn checkpoint_bytes(dir: &Path) -> u64 {
 }
 
 #[test]
-fn a_full_or_read_only_checkpoint_folder_stops_the_run_and_keeps_the_earlier_checkpoints() {
+fn a_full_or_read_only_run_folder_stops_the_run_and_keeps_the_earlier_checkpoints() {
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
     let extra = ["checkpoint.every_steps=2", "checkpoint.keep_last=1"];
@@ -389,7 +389,7 @@ fn a_full_or_read_only_checkpoint_folder_stops_the_run_and_keeps_the_earlier_che
 
     // Room for one checkpoint and a half: the second cannot be written beside the first.
     let Some(disk) = Tmpfs::mount(&dir.path().join("disk"), one * 3 / 2) else {
-        eprintln!("a_full_or_read_only_checkpoint_folder_...: skipped, mounting a tmpfs needs root");
+        eprintln!("a_full_or_read_only_run_folder_...: skipped, mounting a tmpfs needs root");
         return;
     };
     let out = disk.0.join("run");
@@ -403,12 +403,13 @@ fn a_full_or_read_only_checkpoint_folder_stops_the_run_and_keeps_the_earlier_che
     assert_eq!(checkpoint_names(&out), ["step-00000002"], "the first kept, no partial left");
     run_ok(&["model", "verify", &folder]);
 
-    // The same folder read-only: the resumed run stops at its first save, step 2 intact.
+    // The same folder read-only: the resumed run stops before its first step, naming the history
+    // it cannot continue; step 2 intact.
     disk.read_only();
     let failed = run(&refs(&args));
     let stderr = String::from_utf8_lossy(&failed.stderr);
     assert!(!failed.status.success(), "{stderr}");
-    assert!(stderr.contains(&format!("no checkpoint could be written to {folder}")), "{stderr}");
+    assert!(stderr.contains(&out.join("events").display().to_string()), "{stderr}");
     assert!(stderr.contains("Read-only file system"), "{stderr}");
     assert_eq!(checkpoint_names(&out), ["step-00000002"]);
     run_ok(&["model", "verify", &folder]);

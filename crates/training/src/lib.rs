@@ -55,7 +55,7 @@ pub enum TrainError {
         "{count} steps in a row had a non-finite loss or gradient (the last at step {step}, batch {batch}); stopping (guard.max_nonfinite_in_row)"
     )]
     NonFinite { count: u64, step: u64, batch: String },
-    #[error("the run's history: {0}")]
+    #[error(transparent)]
     History(#[from] scenemotion_telemetry::events::EventsError),
 }
 
