@@ -1,5 +1,6 @@
 //! `scenemotion train` as a user runs it: a short run on generated scenes that learns and
-//! serves its metrics, and a trainer killed in the middle of writing a checkpoint.
+//! serves its metrics, a trainer killed in the middle of writing a checkpoint, and runs'
+//! histories plotted side by side.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -321,4 +322,51 @@ fn a_trainer_fed_by_worker_processes_trains_exactly_as_in_process() {
     assert_eq!(losses(&in_process), losses(&from_workers), "in process:\n{in_process}\nfrom workers:\n{from_workers}");
     let validation = |s: &str| s.lines().find(|l| l.starts_with("validation")).map(str::to_string);
     assert_eq!(validation(&in_process), validation(&from_workers));
+}
+
+/// `scenemotion plot` of two runs: one panel a metric, each run's curve in its colour in every
+/// panel it has data for, read from the runs' event files.
+#[test]
+fn plot_draws_each_runs_curves_from_its_history() {
+    use scenemotion_render::plot::run_color;
+
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = generated_splits(&dir.path().join("data"), 8, 2);
+    let (slow, fast) = (dir.path().join("slow"), dir.path().join("fast"));
+    for (out, lr) in [(&slow, "optim.lr=1e-4"), (&fast, "optim.lr=3e-3")] {
+        let args = train_args(out, &train, &val, &["metrics.addr=\"\"", lr]);
+        run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+    let picture = dir.path().join("runs.png");
+    let (slow_arg, fast_arg, out) =
+        (slow.to_str().unwrap(), fast.join("events").display().to_string(), picture.display().to_string());
+    let stdout = run_ok(&["plot", slow_arg, &fast_arg, "--out", &out, "--metrics", "train/loss,val/min_ade"]);
+    assert!(stdout.contains("train/loss, val/min_ade of 2 runs (slow, events)"), "{stdout}");
+
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&picture).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    // Two panels side by side under the legend.
+    assert_eq!((info.width, info.height), (1280, 440));
+    let count = |color: [u8; 3], columns: std::ops::Range<usize>| {
+        let rows = 40..440;
+        rows.flat_map(|y| columns.clone().map(move |x| (y * 1280 + x) * 3))
+            .filter(|&i| pixels[i..i + 3] == color)
+            .count()
+    };
+    for (run, name) in [(0, "slow"), (1, "fast")] {
+        let (loss, ade) = (count(run_color(run), 0..640), count(run_color(run), 640..1280));
+        // 8 steps of loss; 2 validations make a line too.
+        assert!(loss > 100 && ade > 20, "{name}: {loss} loss pixels, {ade} minADE pixels");
+    }
+
+    let unknown = scenemotion_e2e::run(&["plot", slow_arg, "--out", &out, "--metrics", "val/mAP"]);
+    let stderr = String::from_utf8_lossy(&unknown.stderr);
+    assert!(!unknown.status.success() && stderr.contains("no run has `val/mAP`; the runs hold: train/"), "{stderr}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let nothing = scenemotion_e2e::run(&["plot", empty.to_str().unwrap(), "--out", &out]);
+    let stderr = String::from_utf8_lossy(&nothing.stderr);
+    assert!(stderr.contains("no TensorBoard event files with scalars"), "{stderr}");
 }

@@ -1,37 +1,53 @@
-//! A small RGB raster with a world-to-pixel transform: thick polylines, filled rotated boxes
-//! and rings, blended with an opacity.
+//! A small RGB raster with a transform from drawing to pixel coordinates: thick polylines,
+//! filled rotated boxes, rings and rectangles, blended with an opacity, and text in an 8x8
+//! bitmap font.
 
 pub type Color = [u8; 3];
 
 pub struct Canvas {
-    size: u32,
+    width: u32,
+    height: u32,
     rgb: Vec<u8>,
-    /// World x, y of the centre and metres per side.
-    centre: (f64, f64),
-    scale: f64,
+    /// Pixel = origin + drawing coordinate * scale, per axis.
+    origin: (f64, f64),
+    scale: (f64, f64),
 }
 
 impl Canvas {
+    /// A square picture of the world: `side` metres around (cx, cy), y up.
     pub fn new(size: u32, background: Color, cx: f64, cy: f64, side: f64) -> Self {
-        let rgb = background.iter().copied().cycle().take((size * size * 3) as usize).collect();
-        Canvas { size, rgb, centre: (cx, cy), scale: f64::from(size) / side }
+        let s = f64::from(size) / side;
+        let half = f64::from(size) / 2.0;
+        Canvas { origin: (half - cx * s, half + cy * s), scale: (s, -s), ..Self::in_pixels(size, size, background) }
+    }
+
+    /// A picture drawn in pixel coordinates, y down.
+    pub fn in_pixels(width: u32, height: u32, background: Color) -> Self {
+        let rgb = background.iter().copied().cycle().take((width * height * 3) as usize).collect();
+        Canvas { width, height, rgb, origin: (0.0, 0.0), scale: (1.0, 1.0) }
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
     }
 
     pub fn pixels(&self) -> &[u8] {
         &self.rgb
     }
 
-    /// World to pixel coordinates (y up in the world, down in the picture).
     fn to_pixel(&self, p: [f64; 2]) -> (f64, f64) {
-        let half = f64::from(self.size) / 2.0;
-        (half + (p[0] - self.centre.0) * self.scale, half - (p[1] - self.centre.1) * self.scale)
+        (self.origin.0 + p[0] * self.scale.0, self.origin.1 + p[1] * self.scale.1)
     }
 
     fn blend(&mut self, x: i64, y: i64, color: Color, alpha: f64) {
-        if x < 0 || y < 0 || x >= i64::from(self.size) || y >= i64::from(self.size) {
+        if x < 0 || y < 0 || x >= i64::from(self.width) || y >= i64::from(self.height) {
             return;
         }
-        let i = ((y as u32 * self.size + x as u32) * 3) as usize;
+        let i = ((y as u32 * self.width + x as u32) * 3) as usize;
         for (channel, &target) in self.rgb[i..i + 3].iter_mut().zip(&color) {
             let old = f64::from(*channel);
             *channel = (old + (f64::from(target) - old) * alpha).round() as u8;
@@ -50,9 +66,9 @@ impl Canvas {
         }
     }
 
-    /// A line `width` metres wide (at least a pixel) through `points`.
+    /// A line `width` drawing units wide (at least a pixel) through `points`.
     pub fn polyline(&mut self, points: &[[f64; 2]], width: f64, color: Color, alpha: f64) {
-        let radius = (width * self.scale / 2.0).max(0.6);
+        let radius = (width * self.scale.0.abs() / 2.0).max(0.6);
         let mut painted = std::collections::HashSet::new();
         for pair in points.windows(2) {
             let (a, b) = (self.to_pixel(pair[0]), self.to_pixel(pair[1]));
@@ -122,4 +138,33 @@ impl Canvas {
             .collect();
         self.polyline(&points, width, color, alpha);
     }
+
+    /// The pixels from (x0, y0) up to, not including, (x1, y1), in pixel coordinates.
+    pub fn fill_rect(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), color: Color) {
+        for y in y0..y1 {
+            for x in x0..x1 {
+                self.blend(x, y, color, 1.0);
+            }
+        }
+    }
+
+    /// `text` with its top left corner at (x, y) in pixel coordinates, each font pixel drawn as
+    /// `zoom` x `zoom`; characters outside ASCII are drawn as `?`.
+    pub fn text(&mut self, (x, y): (i64, i64), text: &str, color: Color, zoom: i64) {
+        for (i, c) in text.chars().enumerate() {
+            let glyph = font8x8::legacy::BASIC_LEGACY[if c.is_ascii() { c as usize } else { '?' as usize }];
+            let left = x + i as i64 * GLYPH * zoom;
+            for (row, bits) in glyph.iter().enumerate() {
+                for column in 0..GLYPH {
+                    if bits >> column & 1 == 1 {
+                        let (px, py) = (left + column * zoom, y + row as i64 * zoom);
+                        self.fill_rect((px, py), (px + zoom, py + zoom), color);
+                    }
+                }
+            }
+        }
+    }
 }
+
+/// Pixels per side of a glyph of the font.
+pub const GLYPH: i64 = 8;

@@ -1,11 +1,14 @@
 //! Pictures of a scene and its forecasts, like the paper's figures: lanes and road lines,
 //! agents as boxes, their history, the modes of each focal agent shaded by score, the ground
-//! truth, and the waypoints that cluster between agents highlighted. Written as PNG.
+//! truth, and the waypoints that cluster between agents highlighted; and (`plot`) runs' curves
+//! side by side. Written as PNG.
 //!
-//! Invariant: a pure function of its inputs (no fonts, no system libraries); the canvas is
-//! square and the view fits the focal agents' history, forecasts and ground truth.
+//! Invariant: a pure function of its inputs (no system fonts or libraries: text is an 8x8
+//! bitmap font compiled in); a scene's canvas is square and its view fits the focal agents'
+//! history, forecasts and ground truth.
 
 mod canvas;
+pub mod plot;
 
 use std::path::Path;
 
@@ -38,7 +41,8 @@ pub struct Picture<'a> {
 }
 
 const BACKGROUND: Color = [250, 250, 248];
-const AGENT_COLORS: [Color; 8] = [
+/// Focal agents' colours in scenes, and runs' in plots.
+const SERIES_COLORS: [Color; 8] = [
     [31, 119, 180],
     [255, 127, 14],
     [44, 160, 44],
@@ -144,7 +148,7 @@ fn draw(p: &Picture<'_>) -> Canvas {
     // Forecasts: each focal agent's modes in its colour, more opaque the likelier; its ground
     // truth future in black.
     for (i, f) in p.forecasts.iter().enumerate() {
-        let color = AGENT_COLORS[i % AGENT_COLORS.len()];
+        let color = SERIES_COLORS[i % SERIES_COLORS.len()];
         let best = f.modes.iter().map(|m| m.0).fold(f32::EPSILON, f32::max);
         for (score, positions) in &f.modes {
             c.polyline(positions, 0.35, color, 0.15 + 0.85 * f64::from(score / best));
@@ -163,10 +167,13 @@ fn draw(p: &Picture<'_>) -> Canvas {
 
 /// Writes the picture as an 8-bit RGB PNG.
 pub fn write_png(p: &Picture<'_>, path: &Path) -> Result<(), RenderError> {
+    encode_png(&draw(p), path)
+}
+
+fn encode_png(canvas: &Canvas, path: &Path) -> Result<(), RenderError> {
     let fail = |e: &dyn std::fmt::Display| RenderError { path: path.display().to_string(), message: e.to_string() };
-    let canvas = draw(p);
     let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), p.size, p.size);
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), canvas.width(), canvas.height());
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(|e| fail(&e))?;

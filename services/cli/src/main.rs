@@ -61,6 +61,8 @@ enum Command {
     Interactions(commands::interactions::Args),
     /// PNG pictures of scenes with a checkpoint's forecasts and the waypoint clusters.
     Render(commands::render::Args),
+    /// Runs' curves side by side (PNG) from their TensorBoard event files: one panel a metric.
+    Plot(commands::plot::Args),
     /// The SceneMotion model: parameter summary, safetensors export.
     #[command(subcommand)]
     Model(commands::model::Model),
@@ -96,6 +98,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => commands::eval::run(args),
         Command::Interactions(args) => commands::interactions::run(args),
         Command::Render(args) => commands::render::run(args),
+        Command::Plot(args) => commands::plot::run(args),
         Command::Model(command) => commands::model::run(command),
         Command::Devices(args) => commands::devices::run(args),
         Command::Bench(bench) => commands::bench::run(bench),

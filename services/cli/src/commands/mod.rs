@@ -9,6 +9,7 @@ pub mod interactions;
 pub mod launch;
 pub mod metrics;
 pub mod model;
+pub mod plot;
 pub mod preprocess;
 pub mod render;
 pub mod smoke;
