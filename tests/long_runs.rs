@@ -199,9 +199,21 @@ fn a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_run
         "val/min_ade",
         "val/min_fde",
         "val/constant_velocity_ade",
+        "val/waymo/mAP",
+        "val/waymo/soft_mAP",
+        "val/waymo/min_ade",
+        "val/waymo/miss_rate",
+        "val/waymo/overlap_rate",
+        "val/waymo/vehicle/mAP",
+        "val/constant_velocity/waymo/mAP",
     ] {
         assert!(calm_history.contains_key(tag), "{tag} in {:?}", calm_history.keys());
     }
+    assert!(
+        calm_history["val/waymo/mAP"].iter().all(|p| (0.0..=1.0).contains(&p.1)),
+        "{:?}",
+        calm_history["val/waymo/mAP"]
+    );
     // The joint stage is epochs 0 to 5 (steps 1 to 72); validations after epochs 4 and 8.
     assert_eq!(calm_history["train/nll_joint"].last().unwrap().0, 72);
     assert_eq!(calm_history["val/min_ade"].iter().map(|p| p.0).collect::<Vec<_>>(), [48, 96]);

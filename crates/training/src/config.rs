@@ -138,6 +138,9 @@ pub struct ValidationConfig {
     /// Validate on at most this many held-out scenes (0: all of them).
     pub max_scenes: usize,
     pub batch_scenes: usize,
+    /// Also score the scenes with the benchmark's official metrics (Waymo's or AV2's), beside
+    /// constant velocity's, in the log and the history.
+    pub official_metrics: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -242,7 +245,7 @@ impl Default for CheckpointConfig {
 
 impl Default for ValidationConfig {
     fn default() -> Self {
-        ValidationConfig { every_epochs: 1, max_scenes: 0, batch_scenes: 8 }
+        ValidationConfig { every_epochs: 1, max_scenes: 0, batch_scenes: 8, official_metrics: true }
     }
 }
 

@@ -1,7 +1,8 @@
 //! The run's history as TensorBoard event files in `<run.out>/events`, written by rank 0: per
 //! optimizer step the job's loss and its parts, the learning rate, the gradient norm, the
 //! skipped steps so far, the job's scenes per second and rank 0's waiting shares (`train/...`);
-//! per validation its figures beside the constant-velocity baseline's (`val/...`).
+//! per validation its figures and the benchmark's official metrics, beside the constant-velocity
+//! baseline's (`val/...`).
 //!
 //! A resumed run cuts the history back to its checkpoint's step first, and the history is on
 //! disk before every checkpoint: each step is in it exactly once however the run was stopped.
@@ -78,18 +79,19 @@ impl History {
 
     pub fn validation(&mut self, step: u64, stage: Winner, v: &ValidationReport) -> Result<(), EventsError> {
         let nll = nll_tag(stage, "val");
-        self.writer.scalars(
-            step,
-            &[
-                ("val/loss", v.loss),
-                (nll.as_str(), v.nll),
-                ("val/cross_entropy", v.cross_entropy),
-                ("val/min_ade", v.min_ade),
-                ("val/min_fde", v.min_fde),
-                ("val/constant_velocity_ade", v.constant_velocity_ade),
-                ("val/constant_velocity_fde", v.constant_velocity_fde),
-            ],
-        )?;
+        let official: Vec<(String, f64)> =
+            v.official.iter().map(|(name, value)| (format!("val/{name}"), *value)).collect();
+        let mut values = vec![
+            ("val/loss", v.loss),
+            (nll.as_str(), v.nll),
+            ("val/cross_entropy", v.cross_entropy),
+            ("val/min_ade", v.min_ade),
+            ("val/min_fde", v.min_fde),
+            ("val/constant_velocity_ade", v.constant_velocity_ade),
+            ("val/constant_velocity_fde", v.constant_velocity_fde),
+        ];
+        values.extend(official.iter().map(|(tag, value)| (tag.as_str(), *value)));
+        self.writer.scalars(step, &values)?;
         self.writer.flush()
     }
 

@@ -55,6 +55,8 @@ pub enum TrainError {
         "{count} steps in a row had a non-finite loss or gradient (the last at step {step}, batch {batch}); stopping (guard.max_nonfinite_in_row)"
     )]
     NonFinite { count: u64, step: u64, batch: String },
+    #[error("the official metrics of the validation: {0}")]
+    Official(Box<dyn std::error::Error + Send + Sync>),
     #[error(transparent)]
     History(#[from] scenemotion_telemetry::events::EventsError),
 }

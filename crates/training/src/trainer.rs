@@ -563,7 +563,10 @@ impl Trainer {
         if let Some(dp) = &self.dp {
             sums = ValidationSums::from_slice(&dp.collective.all_reduce_sum(sums.to_vec()).wait()?);
         }
-        let report = sums.report();
+        let mut report = sums.report();
+        if let Some(official) = &mut set.official {
+            report.official = official.score(&model, &self.config.model, &device).map_err(TrainError::Official)?;
+        }
         tracing::info!(
             step = self.state.step,
             loss = report.loss,

@@ -106,6 +106,8 @@ pub struct ValidationReport {
     pub min_fde: f64,
     pub constant_velocity_ade: f64,
     pub constant_velocity_fde: f64,
+    /// The benchmark's own metrics of the same scenes (see `OfficialMetrics`), by name.
+    pub official: Vec<(String, f64)>,
 }
 
 /// Sums over validated scenes; ranks validate disjoint shares and add their sums.
@@ -158,8 +160,21 @@ impl ValidationSums {
             min_fde: self.model.fde(),
             constant_velocity_ade: self.baseline.ade(),
             constant_velocity_fde: self.baseline.fde(),
+            official: Vec::new(),
         }
     }
+}
+
+/// A benchmark's own metrics of weights on the validation scenes (the official Waymo or AV2
+/// metrics, which live above this crate): named figures, the model's and the constant-velocity
+/// baseline's.
+pub trait OfficialMetrics: Send {
+    fn score(
+        &mut self,
+        model: &SceneMotion,
+        config: &ModelConfig,
+        device: &Device,
+    ) -> Result<Vec<(String, f64)>, Box<dyn std::error::Error + Send + Sync>>;
 }
 
 /// A held-out split: scenes built with the evaluation ranking and no augmentation.
@@ -169,13 +184,16 @@ pub struct ValidationSet {
     /// Scenes to validate on (the first ones of the split).
     pub scenes: usize,
     pub batch_scenes: usize,
+    /// Scores the same scenes with the benchmark's metrics, where set. Every rank scores all of
+    /// them: the metrics do not add up over shares, and the ranks would wait for one anyway.
+    pub official: Option<Box<dyn OfficialMetrics>>,
 }
 
 impl ValidationSet {
     pub fn new(source: Box<dyn SceneSource + Send>, dims: Dims, max_scenes: usize, batch_scenes: usize) -> Self {
         let len = source.len();
         let scenes = if max_scenes == 0 { len } else { max_scenes.min(len) };
-        ValidationSet { source, dims, scenes, batch_scenes }
+        ValidationSet { source, dims, scenes, batch_scenes, official: None }
     }
 
     /// Runs `model` (without autodiff) on `device` over share `rank` of `world_size` of the

@@ -5,8 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
+use burn::prelude::Device;
 use scenemotion_evaluation::av2_submission::{Av2Entry, Av2SubmissionWriter};
-use scenemotion_evaluation::forecast::submission_entry;
+use scenemotion_evaluation::forecast::{Model, submission_entry};
 use scenemotion_evaluation::per_scenario::PerScenarioWriter;
 use scenemotion_evaluation::source::Truth;
 use scenemotion_evaluation::submission::{DEFAULT_SHARD_BYTES, check_entry};
@@ -15,8 +16,10 @@ use scenemotion_formats::Dataset;
 use scenemotion_formats::submission::Submission;
 use scenemotion_metrics::av2::{Av2Accumulator, Av2Report, Av2Truth};
 use scenemotion_metrics::interactions::AgentForecast;
-use scenemotion_metrics::{Accumulator, Report};
+use scenemotion_metrics::{Accumulator, REPORTED_TYPES, Report};
 use scenemotion_model::network::predict::ScenePrediction;
+use scenemotion_model::{ModelConfig, SceneMotion};
+use scenemotion_training::validate::OfficialMetrics;
 
 use super::device::load_checkpoint;
 use super::inputs::{Source, sources};
@@ -341,4 +344,97 @@ pub fn agent_forecasts(scene: &ScenePrediction) -> Vec<AgentForecast> {
             modes: a.modes.iter().map(|m| (m.scene_mode, m.score, m.positions.clone())).collect(),
         })
         .collect()
+}
+
+/// The official metrics of a training run's validation scenes (Waymo's or AV2's, whichever the
+/// split is): the model's overall and per object type, and constant velocity's overall, which is
+/// scored once (it does not learn).
+pub struct OfficialOnValidation {
+    data: GroundTruth,
+    scenes: usize,
+    baseline: Option<Vec<(String, f64)>>,
+}
+
+impl OfficialOnValidation {
+    /// `scenes`: the first this many of the split, as the validation takes them.
+    pub fn new(data: &[String], scenes: usize) -> Self {
+        OfficialOnValidation { data: GroundTruth { data: data.to_vec(), dataset: None }, scenes, baseline: None }
+    }
+
+    fn figures(&self, forecaster: &Forecaster) -> anyhow::Result<Vec<(String, f64)>> {
+        let mut files = self.data.files()?;
+        files.truncate(self.scenes);
+        anyhow::ensure!(
+            files.len() == self.scenes,
+            "the validation takes {} scenes, the metrics found {} in {}",
+            self.scenes,
+            files.len(),
+            self.data.data.join(" ")
+        );
+        let options = Options { batch_scenes: 8, keep_scenarios: false };
+        if files.dataset() == Dataset::Av2 {
+            let report = eval_av2(files, forecaster, options, None, false)?.0;
+            let mut figures = Vec::new();
+            for (k, m) in [("k6", report.k6), ("k1", report.k1)] {
+                figures.extend([
+                    (format!("av2/{k}/min_ade"), m.min_ade),
+                    (format!("av2/{k}/min_fde"), m.min_fde),
+                    (format!("av2/{k}/miss_rate"), m.miss_rate),
+                    (format!("av2/{k}/brier_min_fde"), m.brier_min_fde),
+                ]);
+            }
+            return Ok(figures);
+        }
+        let mut scoring = Scoring::new(None)?;
+        scenemotion_evaluation::run(files, forecaster, options, &mut |s| {
+            let truth = womd(&s.truth);
+            let entry = submission_entry(&truth.scenario_id, s.tracks, false);
+            let groups = check_entry(&entry, s.index, truth)?;
+            scoring.add(truth, &groups)
+        })?;
+        let report = scoring.finish()?;
+        let mut figures = Vec::new();
+        let types =
+            REPORTED_TYPES.iter().map(|(_, name)| (format!("TYPE_{name}"), format!("waymo/{}", name.to_lowercase())));
+        for (group, prefix) in std::iter::once(("ALL".to_string(), "waymo".to_string())).chain(types) {
+            // Waymo's -1s of a type the scenes do not have are left out.
+            let Some(m) = report.get(&group).filter(|m| m.min_ade >= 0.0) else { continue };
+            figures.extend([
+                (format!("{prefix}/mAP"), m.mean_average_precision),
+                (format!("{prefix}/soft_mAP"), m.soft_mean_average_precision),
+                (format!("{prefix}/min_ade"), m.min_ade),
+                (format!("{prefix}/min_fde"), m.min_fde),
+                (format!("{prefix}/miss_rate"), m.miss_rate),
+                (format!("{prefix}/overlap_rate"), m.overlap_rate),
+            ]);
+        }
+        Ok(figures)
+    }
+}
+
+impl OfficialMetrics for OfficialOnValidation {
+    fn score(
+        &mut self,
+        model: &SceneMotion,
+        config: &ModelConfig,
+        device: &Device,
+    ) -> Result<Vec<(String, f64)>, Box<dyn std::error::Error + Send + Sync>> {
+        let model = Model { model: model.clone(), config: config.clone(), device: device.clone() };
+        let mut figures = self.figures(&Forecaster::Model(Box::new(model)))?;
+        let overall: Vec<String> = figures
+            .iter()
+            .filter(|(name, _)| name.starts_with("av2/k6/") || name.matches('/').count() == 1)
+            .map(|(name, v)| format!("{name} {v:.3}"))
+            .collect();
+        tracing::info!("official metrics of the validation: {}", overall.join(", "));
+        if self.baseline.is_none() {
+            let overall = self.figures(&Forecaster::ConstantVelocity)?.into_iter().filter(|(name, _)| {
+                // Overall only: `waymo/mAP`, `av2/k6/min_ade`, not per type.
+                !REPORTED_TYPES.iter().any(|(_, t)| name.contains(&format!("/{}/", t.to_lowercase())))
+            });
+            self.baseline = Some(overall.map(|(name, v)| (format!("constant_velocity/{name}"), v)).collect());
+        }
+        figures.extend(self.baseline.iter().flatten().cloned());
+        Ok(figures)
+    }
 }

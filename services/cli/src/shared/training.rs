@@ -20,6 +20,7 @@ use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
 use scenemotion_transport::shm::ShmSource;
 use scenemotion_transport::{BatchSource, InProcess, IndexedSource, Plan, Position};
 
+use super::evaluation::OfficialOnValidation;
 use super::inputs::open_scenarios;
 use super::progress;
 
@@ -230,7 +231,12 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
         check_dataset(&scenarios, &config, "data.val")?;
         let dims = config.data.dataset.dims();
         let source = IndexedSource::new(scenarios, dims, Ranking::Evaluation, config.data.skip_corrupt);
-        Some(ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes))
+        let mut set =
+            ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes);
+        if config.validation.official_metrics {
+            set.official = Some(Box::new(OfficialOnValidation::new(&config.data.val, set.scenes)));
+        }
+        Some(set)
     };
 
     let total = plan.epochs * plan.batches_per_epoch();
