@@ -1,6 +1,7 @@
 //! Data-parallel `scenemotion train` processes on this machine, over the TCP ring and over
 //! shared memory: the job's update equals one process trained on the union of the ranks'
-//! batches (and is the same bits on both transports), and a dead peer stops the others.
+//! batches (and is the same bits on both transports), its history is rank 0's with the union's
+//! loss, and a dead peer stops the others.
 
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
@@ -82,6 +83,15 @@ fn check_union(world_size: usize, transport: &str) -> Weights {
     assert_eq!(job_weights.len(), single_weights.len());
     let (worst, name) = largest_difference_from_the_union(&job_weights, &single_weights);
     assert!(worst <= 2e-4, "{world_size} ranks over {transport}: {name} differs by {worst:.2e} of its norm");
+    // One history, rank 0's, with the job's loss: the union's, step for step.
+    let files = scenemotion_telemetry::events::event_files(&job.join("events")).unwrap();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let history = |run: &Path| scenemotion_telemetry::events::read_scalars(&run.join("events")).unwrap();
+    let (job_loss, single_loss) = (history(&job)["train/loss"].clone(), history(&single)["train/loss"].clone());
+    assert_eq!(job_loss.iter().map(|p| p.0).collect::<Vec<_>>(), single_loss.iter().map(|p| p.0).collect::<Vec<_>>());
+    for ((step, a), (_, b)) in job_loss.iter().zip(&single_loss) {
+        assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "step {step}: the job's loss {a}, the union's {b}");
+    }
     eprintln!(
         "{world_size} ranks over {transport} against one process on the union: largest difference {worst:.2e} of a tensor's norm ({name})"
     );
