@@ -70,6 +70,8 @@ const MARGIN_RIGHT: f64 = 24.0;
 const MARGIN_TOP: f64 = 36.0;
 const MARGIN_BOTTOM: f64 = 56.0;
 const ZOOM: i64 = 2;
+/// Series of at most this many points get a marker at each.
+const MARKED_POINTS: usize = 64;
 const TEXT: Color = [30, 30, 30];
 const GRID: Color = [225, 225, 225];
 const AXIS: Color = [120, 120, 120];
@@ -158,12 +160,17 @@ fn draw_panel(canvas: &mut Canvas, panel: &Panel, steps: (f64, f64), x_label: &s
     canvas.fill_rect((px(frame.left), px(frame.bottom)), (px(frame.right) + 1, px(frame.bottom) + 1), AXIS);
 
     for series in &panel.series {
+        let color = run_color(series.run);
+        // Few points (validations) are marked, so that a reader sees where they are.
+        let marked = series.points.len() <= MARKED_POINTS;
         for piece in series.points.split(|p| !(p.0.is_finite() && p.1.is_finite())) {
             let pixels: Vec<[f64; 2]> = thin(piece, &frame).into_iter().map(|(x, y)| [x, y]).collect();
-            if pixels.len() == 1 {
-                canvas.polyline(&[pixels[0], [pixels[0][0] + 0.1, pixels[0][1]]], 4.0, run_color(series.run), 1.0);
+            canvas.polyline(&pixels, 2.0, color, 1.0);
+            if marked || pixels.len() == 1 {
+                for p in &pixels {
+                    canvas.polyline(&[*p, [p[0] + 0.1, p[1]]], 7.0, color, 1.0);
+                }
             }
-            canvas.polyline(&pixels, 2.0, run_color(series.run), 1.0);
         }
     }
     frame
