@@ -341,7 +341,7 @@ fn plot_draws_each_runs_curves_from_its_history() {
     let (slow_arg, fast_arg, out) =
         (slow.to_str().unwrap(), fast.join("events").display().to_string(), picture.display().to_string());
     let stdout = run_ok(&["plot", slow_arg, &fast_arg, "--out", &out, "--metrics", "train/loss,val/min_ade"]);
-    assert!(stdout.contains("train/loss, val/min_ade of 2 runs (slow, events)"), "{stdout}");
+    assert!(stdout.contains("train/loss, val/min_ade of 2 runs (slow, fast)"), "{stdout}");
 
     let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&picture).unwrap()));
     let mut reader = decoder.read_info().unwrap();

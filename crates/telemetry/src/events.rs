@@ -24,6 +24,9 @@ pub const FILE_VERSION: &str = "brain.Event:2";
 
 const SESSION_START: i64 = 1;
 
+/// The suffix of a file being rewritten by `cut_after`.
+const TEMPORARY: &str = ".cut-tmp";
+
 #[derive(Debug, thiserror::Error)]
 pub enum EventsError {
     #[error("{}: {source}", path.display())]
@@ -211,7 +214,9 @@ pub fn event_files(dir: &Path) -> Result<Vec<PathBuf>, EventsError> {
     };
     for entry in entries {
         let path = entry.map_err(io(dir))?.path();
-        if path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains("tfevents")) && path.is_file() {
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        // A cut's temporary file (left by a process killed while cutting) is never read.
+        if name.contains("tfevents") && !name.ends_with(TEMPORARY) && path.is_file() {
             files.push(path);
         }
     }
@@ -280,7 +285,7 @@ pub fn cut_after(dir: &Path, step: u64) -> Result<Cut, EventsError> {
         }
         cut.events += before - kept.len();
         cut.torn_bytes += file.torn_bytes;
-        let temporary = path.with_extension("cut.tmp");
+        let temporary = PathBuf::from(format!("{}{TEMPORARY}", path.display()));
         let mut records =
             RecordWriter::new(BufWriter::new(File::create(&temporary).map_err(io(&temporary))?), &temporary);
         for event in kept {
@@ -363,6 +368,10 @@ mod tests {
         second.start(4).unwrap();
         second.scalars(4, &[("train/loss", 40.0)]).unwrap();
         second.flush().unwrap();
+        assert_eq!(event_files(dir.path()).unwrap().len(), 2);
+        // What a process killed in the middle of a cut leaves is not history.
+        let leftover = format!("{}{TEMPORARY}", event_files(dir.path()).unwrap()[0].display());
+        std::fs::copy(&path, &leftover).unwrap();
         assert_eq!(event_files(dir.path()).unwrap().len(), 2);
         assert_eq!(read_scalars(dir.path()).unwrap()["train/loss"], vec![(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]);
     }

@@ -45,11 +45,15 @@ fn events_of(run: &Path) -> PathBuf {
     if inner.is_dir() { inner } else { run.to_owned() }
 }
 
-/// Legend names: each run's folder name, or its whole path where two names would be the same.
+/// Legend names: each run's folder name (the run's, for an `events` folder), or its whole path
+/// where two names would be the same.
 fn names(runs: &[PathBuf]) -> Vec<String> {
     let short: Vec<String> = runs
         .iter()
-        .map(|r| r.file_name().map_or_else(|| r.display().to_string(), |n| n.to_string_lossy().into_owned()))
+        .map(|r| {
+            let run = if r.file_name().is_some_and(|n| n == "events") { r.parent().unwrap_or(r) } else { r };
+            run.file_name().map_or_else(|| r.display().to_string(), |n| n.to_string_lossy().into_owned())
+        })
         .collect();
     let unique = short.iter().collect::<std::collections::BTreeSet<_>>().len() == short.len();
     if unique { short } else { runs.iter().map(|r| r.display().to_string()).collect() }
