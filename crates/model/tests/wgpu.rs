@@ -11,8 +11,18 @@ mod scenes;
 
 use scenes::{batch_bytes, real_scenario};
 
+/// burn's CPU generator is one per process: each test here seeds it and draws from it, so they
+/// take turns, or one test's draws would interleave with another's (the model gradient test
+/// measures its bounds from seeded draws).
+static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn take_the_generator() -> std::sync::MutexGuard<'static, ()> {
+    GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 #[test]
 fn wgpu_and_cpu_give_the_same_outputs() {
+    let _generator = take_the_generator();
     let config = ModelConfig::tiny();
     let cpu = Device::flex();
     let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
@@ -40,6 +50,7 @@ fn wgpu_and_cpu_give_the_same_outputs() {
 /// same inputs unmasked.
 #[test]
 fn attention_kernels_on_wgpu_match_the_cpu_on_the_real_scenario() {
+    let _generator = take_the_generator();
     use burn::tensor::Distribution;
 
     let cpu = Device::flex().autodiff();
@@ -118,6 +129,7 @@ fn attention_and_gradients(
 /// them by 1e-2.
 #[test]
 fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
+    let _generator = take_the_generator();
     use scenemotion_model::network::loss::{Winner, loss};
 
     let config = ModelConfig { dropout: 0.0, ..ModelConfig::default() };
@@ -227,6 +239,7 @@ fn parameter_gradients(model: &SceneMotion, grads: &burn::optim::GradientsParams
 /// the ReLU.
 #[test]
 fn dense_gradients_on_wgpu_match_the_cpu() {
+    let _generator = take_the_generator();
     use burn::tensor::Distribution;
     use scenemotion_model::ops::dense::with_weights;
 
@@ -266,6 +279,7 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
 /// than one block of the column sums, read through a transposed (strided) view.
 #[test]
 fn layer_norm_gradients_on_wgpu_match_the_cpu() {
+    let _generator = take_the_generator();
     use burn::tensor::Distribution;
     use scenemotion_model::ops::norm::normalise;
 
@@ -310,6 +324,7 @@ fn layer_norm_gradients_on_wgpu_match_the_cpu() {
 /// weights give both).
 #[test]
 fn adamw_updates_on_wgpu_match_the_cpu() {
+    let _generator = take_the_generator();
     use burn::backend::Dispatch;
     use burn::tensor::Distribution;
     use scenemotion_model::ops::adamw::{AdamWBackend, AdamWStep};
