@@ -41,7 +41,7 @@ fn is_loss(tag: &str) -> bool {
 }
 
 fn events_of(run: &Path) -> PathBuf {
-    let inner = run.join("events");
+    let inner = scenemotion_training::history::events_dir(&run.to_string_lossy());
     if inner.is_dir() { inner } else { run.to_owned() }
 }
 

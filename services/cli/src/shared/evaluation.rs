@@ -361,7 +361,8 @@ impl OfficialOnValidation {
         OfficialOnValidation { data: GroundTruth { data: data.to_vec(), dataset: None }, scenes, baseline: None }
     }
 
-    fn figures(&self, forecaster: &Forecaster) -> anyhow::Result<Vec<(String, f64)>> {
+    /// The forecaster's figures, overall and (`per_type`) per object type.
+    fn figures(&self, forecaster: &Forecaster, per_type: bool) -> anyhow::Result<Vec<(String, f64)>> {
         let mut files = self.data.files()?;
         files.truncate(self.scenes);
         anyhow::ensure!(
@@ -394,8 +395,10 @@ impl OfficialOnValidation {
         })?;
         let report = scoring.finish()?;
         let mut figures = Vec::new();
-        let types =
-            REPORTED_TYPES.iter().map(|(_, name)| (format!("TYPE_{name}"), format!("waymo/{}", name.to_lowercase())));
+        let types = REPORTED_TYPES
+            .iter()
+            .filter(|_| per_type)
+            .map(|(_, name)| (format!("TYPE_{name}"), format!("waymo/{}", name.to_lowercase())));
         for (group, prefix) in std::iter::once(("ALL".to_string(), "waymo".to_string())).chain(types) {
             // Waymo's -1s of a type the scenes do not have are left out.
             let Some(m) = report.get(&group).filter(|m| m.min_ade >= 0.0) else { continue };
@@ -420,7 +423,7 @@ impl OfficialMetrics for OfficialOnValidation {
         device: &Device,
     ) -> Result<Vec<(String, f64)>, Box<dyn std::error::Error + Send + Sync>> {
         let model = Model { model: model.clone(), config: config.clone(), device: device.clone() };
-        let mut figures = self.figures(&Forecaster::Model(Box::new(model)))?;
+        let mut figures = self.figures(&Forecaster::Model(Box::new(model)), true)?;
         let overall: Vec<String> = figures
             .iter()
             .filter(|(name, _)| name.starts_with("av2/k6/") || name.matches('/').count() == 1)
@@ -428,11 +431,9 @@ impl OfficialMetrics for OfficialOnValidation {
             .collect();
         tracing::info!("official metrics of the validation: {}", overall.join(", "));
         if self.baseline.is_none() {
-            let overall = self.figures(&Forecaster::ConstantVelocity)?.into_iter().filter(|(name, _)| {
-                // Overall only: `waymo/mAP`, `av2/k6/min_ade`, not per type.
-                !REPORTED_TYPES.iter().any(|(_, t)| name.contains(&format!("/{}/", t.to_lowercase())))
-            });
-            self.baseline = Some(overall.map(|(name, v)| (format!("constant_velocity/{name}"), v)).collect());
+            let overall = self.figures(&Forecaster::ConstantVelocity, false)?;
+            self.baseline =
+                Some(overall.into_iter().map(|(name, v)| (format!("constant_velocity/{name}"), v)).collect());
         }
         figures.extend(self.baseline.iter().flatten().cloned());
         Ok(figures)
