@@ -17,6 +17,7 @@ pub mod config;
 mod kernels;
 pub mod network;
 pub mod ops;
+pub mod reference;
 pub mod summary;
 pub mod weights;
 

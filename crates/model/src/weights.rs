@@ -8,22 +8,31 @@
 //! `reduction.0.self_attention.query.weight` [256, 256], `reduction.0.cross.norm_kv.weight`,
 //! `context.5.feed_forward.fc2.bias`, `anchors` [6, 256], `motion.7.cross.attention.output.weight`,
 //! `pred.fc3.weight` [400, 512], `conf.fc3.bias` [1]. Layer norms use PyTorch's `weight`/`bias`.
+//!
+//! Beside them, the authors' PyTorch model's names ([`crate::reference`]): their state dicts
+//! (`.pt`), Lightning checkpoints (`.ckpt`) and safetensors are read through burn-store's
+//! PyTorch reader, and safetensors under their names are written.
 
+use std::collections::HashMap;
 use std::path::Path;
 
+use burn::store::pytorch_reader::{DType, PytorchReader};
 use burn::store::{BurnToPyTorchAdapter, BurnpackStore, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 
 use crate::SceneMotion;
+use crate::reference::{HostTensor, Mismatch, Tensors};
 
 #[derive(Debug, thiserror::Error)]
-#[error("{path}: {message}")]
-pub struct WeightsError {
-    pub path: String,
-    pub message: String,
+pub enum WeightsError {
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+    /// `fits` names the configuration the tensors would fit, where one does.
+    #[error("{path}: {mismatch}{fits}")]
+    Mismatch { path: String, mismatch: Mismatch, fits: String },
 }
 
 fn error(path: &Path, e: impl std::fmt::Display) -> WeightsError {
-    WeightsError { path: path.display().to_string(), message: e.to_string() }
+    WeightsError::File { path: path.display().to_string(), message: e.to_string() }
 }
 
 /// Writes the model as a burnpack record.
@@ -40,6 +49,251 @@ pub fn load_record(model: &mut SceneMotion, path: &Path) -> Result<(), WeightsEr
         return Err(error(path, format!("missing tensors: {:?}", result.missing)));
     }
     Ok(())
+}
+
+/// The model's tensors under the names and in the layout `export_safetensors` writes.
+pub fn named_tensors(model: &SceneMotion) -> Result<Tensors, WeightsError> {
+    let memory = Path::new("(memory)");
+    let mut store = SafetensorsStore::from_bytes(None).with_to_adapter(BurnToPyTorchAdapter);
+    model.save_into(&mut store).map_err(|e| error(memory, format!("{e:?}")))?;
+    let bytes = store.get_bytes().map_err(|e| error(memory, format!("{e:?}")))?;
+    let (tensors, _) = parse_safetensors(&bytes, memory)?;
+    Ok(tensors)
+}
+
+/// Loads tensors under `named_tensors`' names into `model`: every parameter must be given,
+/// and every tensor must be one. `source` names where they came from, for errors.
+pub fn load_named(model: &mut SceneMotion, tensors: &Tensors, source: &Path) -> Result<(), WeightsError> {
+    let expected = named_tensors(model)?;
+    let mut mismatch = Mismatch::default();
+    for (name, t) in &expected {
+        match tensors.get(name) {
+            None => mismatch.missing.push((name.clone(), t.shape.clone())),
+            Some(found) if found.shape != t.shape => {
+                mismatch.wrong_shape.push((name.clone(), found.shape.clone(), t.shape.clone()))
+            }
+            Some(_) => {}
+        }
+    }
+    mismatch.extra = tensors
+        .iter()
+        .filter(|(name, _)| !expected.contains_key(*name))
+        .map(|(name, t)| (name.clone(), t.shape.clone()))
+        .collect();
+    if mismatch != Mismatch::default() {
+        return Err(WeightsError::Mismatch { path: source.display().to_string(), mismatch, fits: String::new() });
+    }
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), F32View(t))), None)
+        .map_err(|e| error(source, e))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).with_from_adapter(PyTorchToBurnAdapter);
+    let result = model.load_from(&mut store).map_err(|e| error(source, format!("{e:?}")))?;
+    if !result.missing.is_empty() || !result.unused.is_empty() || !result.errors.is_empty() {
+        return Err(error(
+            source,
+            format!("loading: missing {:?}, unused {:?}, errors {:?}", result.missing, result.unused, result.errors),
+        ));
+    }
+    Ok(())
+}
+
+/// A tensor as safetensors writes it: f32, little-endian.
+struct F32View<'a>(&'a HostTensor);
+
+impl safetensors::View for F32View<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        safetensors::Dtype::F32
+    }
+
+    fn shape(&self) -> &[usize] {
+        &self.0.shape
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        self.0.data.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>().into()
+    }
+
+    fn data_len(&self) -> usize {
+        self.0.data.len() * 4
+    }
+}
+
+/// Writes tensors as safetensors (f32), through a temporary file and a rename. The header
+/// lists them in name order with one metadata entry, so the same tensors give the same bytes.
+pub fn write_safetensors(path: &Path, tensors: &Tensors, format: &str) -> Result<(), WeightsError> {
+    let metadata = HashMap::from([("format".to_owned(), format.to_owned())]);
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), F32View(t))), Some(metadata))
+        .map_err(|e| error(path, e))?;
+    let partial = path.with_extension("safetensors.partial");
+    std::fs::write(&partial, bytes).map_err(|e| error(&partial, e))?;
+    std::fs::rename(&partial, path).map_err(|e| error(path, e))
+}
+
+/// Floating-point values of any width as f32 (f16 and bf16 exactly; f64 rounded).
+fn to_f32(bytes: &[u8], width: usize, decode: impl Fn(&[u8]) -> f32) -> Vec<f32> {
+    bytes.chunks_exact(width).map(decode).collect()
+}
+
+/// A safetensors file's tensors as f32, and the dtype they were stored in when not f32.
+fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(Tensors, Option<String>), WeightsError> {
+    let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| error(path, e))?;
+    let mut converted = None;
+    let mut tensors = Tensors::new();
+    for (name, view) in file.iter() {
+        let data = view.data();
+        let values = match view.dtype() {
+            safetensors::Dtype::F32 => to_f32(data, 4, |b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
+            safetensors::Dtype::F16 => to_f32(data, 2, |b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
+            safetensors::Dtype::BF16 => to_f32(data, 2, |b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()),
+            safetensors::Dtype::F64 => to_f32(data, 8, |b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32),
+            other => return Err(error(path, format!("tensor `{name}` is {other:?}, not a floating-point type"))),
+        };
+        if view.dtype() != safetensors::Dtype::F32 {
+            converted = Some(format!("{:?}", view.dtype()));
+        }
+        tensors.insert(name.to_owned(), HostTensor { shape: view.shape().to_vec(), data: values });
+    }
+    Ok((tensors, converted))
+}
+
+/// What holds a reference model's weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Container {
+    /// `torch.save(model.state_dict())`.
+    StateDict,
+    /// A PyTorch Lightning checkpoint: the weights are its `state_dict` entry.
+    Lightning,
+    Safetensors,
+}
+
+/// The reference model's tensors of a file, found under their prefix.
+#[derive(Debug)]
+pub struct ReferenceWeights {
+    pub container: Container,
+    /// The prefix taken off the names (`model.` in the authors' Lightning module).
+    pub prefix: String,
+    pub tensors: Tensors,
+    /// Tensors of the state dict outside the prefix (the Lightning module's other buffers).
+    pub ignored: Vec<String>,
+    /// Tensors of the file outside its state dict (optimizer state), not read.
+    pub other_state: usize,
+    /// The dtype the weights were stored in, when not f32.
+    pub converted_from: Option<String>,
+}
+
+/// A tensor name every reference model has, and no other module of the authors' Lightning
+/// module: it fixes the prefix.
+const MARKER: &str = "reduction_decoder.learned_embs.anchors";
+
+/// Reads a reference model's weights: a PyTorch state dict, a Lightning checkpoint or
+/// safetensors. `prefix` is taken off the state dict's names (found where absent: the part
+/// before the one tensor named `...reduction_decoder.learned_embs.anchors`).
+pub fn read_reference(path: &Path, prefix: Option<&str>) -> Result<ReferenceWeights, WeightsError> {
+    let mut head = [0u8; 9];
+    let read = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .map_err(|e| error(path, e))?;
+    // safetensors: an 8-byte header length, then the JSON header.
+    let (container, names, converted_from, tensors) = if read == 9 && head[8] == b'{' {
+        let bytes = std::fs::read(path).map_err(|e| error(path, e))?;
+        let (tensors, converted) = parse_safetensors(&bytes, path)?;
+        (Container::Safetensors, tensors.keys().cloned().collect::<Vec<_>>(), converted, Some(tensors))
+    } else {
+        (Container::StateDict, Vec::new(), None, None)
+    };
+    let reader = match tensors {
+        Some(_) => None,
+        None => {
+            Some(PytorchReader::new(path).map_err(|e| error(path, format!("not a PyTorch file or safetensors: {e}")))?)
+        }
+    };
+    let mut all: Vec<String> = match &reader {
+        Some(r) => r.keys(),
+        None => names,
+    };
+    all.sort();
+    // A Lightning checkpoint is a dictionary whose `state_dict` holds the module's tensors.
+    let lightning = reader.is_some() && all.iter().any(|n| n.starts_with("state_dict."));
+    let container = if lightning { Container::Lightning } else { container };
+    let in_state_dict: Vec<&str> = if lightning {
+        all.iter().filter_map(|n| n.strip_prefix("state_dict.")).collect()
+    } else {
+        all.iter().map(String::as_str).collect()
+    };
+    let other_state = all.len() - in_state_dict.len();
+    let prefix = match prefix {
+        Some(p) => {
+            let p = p.strip_prefix("state_dict.").unwrap_or(p);
+            if p.is_empty() || p.ends_with('.') { p.to_owned() } else { format!("{p}.") }
+        }
+        None => {
+            let found: Vec<&str> = in_state_dict.iter().filter_map(|n| n.strip_suffix(MARKER)).collect();
+            match found.as_slice() {
+                [one] => (*one).to_owned(),
+                [] => {
+                    let sample: Vec<&str> = in_state_dict.iter().take(5).copied().collect();
+                    return Err(error(
+                        path,
+                        format!(
+                            "no SceneMotion weights: no tensor is named `{MARKER}` (the reference's RED tokens); the {} tensors begin {sample:?}",
+                            in_state_dict.len()
+                        ),
+                    ));
+                }
+                several => {
+                    return Err(error(
+                        path,
+                        format!("several models' weights, under the prefixes {several:?}: choose one with --prefix"),
+                    ));
+                }
+            }
+        }
+    };
+    let (kept, ignored): (Vec<&str>, Vec<&str>) = in_state_dict.iter().partition(|n| n.starts_with(prefix.as_str()));
+    if kept.is_empty() {
+        return Err(error(path, format!("no tensor of the state dict begins with the prefix `{prefix}`")));
+    }
+    let full = |name: &str| if lightning { format!("state_dict.{name}") } else { name.to_owned() };
+    let (tensors, converted_from) = match (reader, tensors) {
+        (_, Some(mut tensors)) => {
+            let tensors =
+                kept.iter().map(|n| (n[prefix.len()..].to_owned(), tensors.remove(*n).expect("listed"))).collect();
+            (tensors, converted_from)
+        }
+        (Some(reader), None) => {
+            let mut converted = None;
+            let mut tensors = Tensors::new();
+            for name in &kept {
+                let tensor = reader.get(&full(name)).expect("listed");
+                let bytes = tensor.read().map_err(|e| error(path, e))?;
+                let values = match tensor.dtype() {
+                    DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes),
+                    DType::F16 => to_f32(&bytes, 2, |b| half::f16::from_ne_bytes([b[0], b[1]]).to_f32()),
+                    DType::BF16 => to_f32(&bytes, 2, |b| half::bf16::from_ne_bytes([b[0], b[1]]).to_f32()),
+                    DType::F64 => to_f32(&bytes, 8, |b| f64::from_ne_bytes(b.try_into().expect("8 bytes")) as f32),
+                    other => {
+                        return Err(error(path, format!("tensor `{name}` is {other:?}, not a floating-point type")));
+                    }
+                };
+                if tensor.dtype() != DType::F32 {
+                    converted = Some(format!("{:?}", tensor.dtype()));
+                }
+                tensors.insert(
+                    name[prefix.len()..].to_owned(),
+                    HostTensor { shape: tensor.shape().to_vec(), data: values },
+                );
+            }
+            (tensors, converted)
+        }
+        (None, None) => unreachable!("one of the two readers"),
+    };
+    Ok(ReferenceWeights {
+        container,
+        prefix,
+        tensors,
+        ignored: ignored.into_iter().map(str::to_owned).collect(),
+        other_state,
+        converted_from,
+    })
 }
 
 /// Exports the weights as safetensors in PyTorch's layout.

@@ -6,9 +6,18 @@ use burn::module::Param;
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
 use burn::prelude::*;
 
+use scenemotion_samples::layout::{AGENT_FEATURES, GEO_FEATURES};
+
 use super::input::Inputs;
 use crate::ModelConfig;
 use crate::ops::dense::{dense, with_weights};
+
+/// Agent types: vehicle, pedestrian, cyclist.
+pub const AGENT_TYPES: usize = 3;
+/// Traffic-light states: unknown, stop, caution, go, flashing.
+pub const LIGHT_STATES: usize = 5;
+/// Polyline classes (MODEL.md's order, freeway to crosswalk).
+pub const MAP_CLASSES: usize = 11;
 
 /// input -> hidden -> hidden -> hidden with ReLU after every layer. The first layer is a
 /// linear map of the continuous features plus one embedding row per class of each index (a
@@ -97,10 +106,10 @@ fn zeros_param(rows: usize, c: &ModelConfig, device: &Device) -> Param<Tensor<2>
 impl LocalEncoder {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
         LocalEncoder {
-            focal: TokenMlp::new(12, 3, c.history, c, device),
-            other: TokenMlp::new(12, 3, c.history, c, device),
-            light: TokenMlp::new(7, 5, c.history, c, device),
-            map: TokenMlp::new(7, 11, c.nodes, c, device),
+            focal: TokenMlp::new(AGENT_FEATURES, AGENT_TYPES, c.history, c, device),
+            other: TokenMlp::new(AGENT_FEATURES, AGENT_TYPES, c.history, c, device),
+            light: TokenMlp::new(GEO_FEATURES, LIGHT_STATES, c.history, c, device),
+            map: TokenMlp::new(GEO_FEATURES, MAP_CLASSES, c.nodes, c, device),
             focal_position: zeros_param(c.history, c, device),
             other_position: zeros_param(c.history, c, device),
             light_position: zeros_param(c.history, c, device),
