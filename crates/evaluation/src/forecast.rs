@@ -11,7 +11,7 @@ use scenemotion_metrics::PREDICTION_STEPS;
 use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
-use scenemotion_training::{Checkpoint, TrainConfig};
+use scenemotion_training::Checkpoint;
 
 use crate::EvalError;
 use crate::source::Truth;
@@ -28,7 +28,7 @@ impl Model {
     pub fn load(checkpoint: &Path, device: Device) -> Result<Self, EvalError> {
         let checkpoint = Checkpoint::open(checkpoint)?;
         checkpoint.verify()?;
-        let config = TrainConfig::parse(&checkpoint.config_text()?, &[])?.model;
+        let config = checkpoint.model_config()?;
         let mut model = SceneMotion::new(&config, &device);
         scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
         Ok(Model { model, config, device })

@@ -28,7 +28,7 @@ pub enum WeightsError {
     File { path: String, message: String },
     /// `fits` names the configuration the tensors would fit, where one does.
     #[error("{path}: {mismatch}{fits}")]
-    Mismatch { path: String, mismatch: Mismatch, fits: String },
+    Mismatch { path: String, mismatch: Box<Mismatch>, fits: String },
 }
 
 fn error(path: &Path, e: impl std::fmt::Display) -> WeightsError {
@@ -81,7 +81,11 @@ pub fn load_named(model: &mut SceneMotion, tensors: &Tensors, source: &Path) -> 
         .map(|(name, t)| (name.clone(), t.shape.clone()))
         .collect();
     if mismatch != Mismatch::default() {
-        return Err(WeightsError::Mismatch { path: source.display().to_string(), mismatch, fits: String::new() });
+        return Err(WeightsError::Mismatch {
+            path: source.display().to_string(),
+            mismatch: Box::new(mismatch),
+            fits: String::new(),
+        });
     }
     let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), F32View(t))), None)
         .map_err(|e| error(source, e))?;

@@ -54,6 +54,11 @@ pub struct TrainState {
     pub samples_trained: u64,
     /// The last epoch validated, so a resumed run does not validate it again.
     pub validated_epochs: u64,
+    /// Set on a checkpoint of weights made elsewhere (`scenemotion model import`): where they
+    /// came from. Its optimizer state is a fresh optimizer's, and a run that starts from it
+    /// starts at step 0 with its own config (fine-tuning).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_from: Option<String>,
 }
 
 impl TrainState {
@@ -82,6 +87,19 @@ impl Checkpoint {
     pub fn config_text(&self) -> Result<String, TrainError> {
         let path = self.dir.join(CONFIG_FILE);
         fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))
+    }
+
+    /// The model configuration the weights were made with (the `[model]` section of the
+    /// config; an imported checkpoint's config has no training data to check).
+    pub fn model_config(&self) -> Result<scenemotion_model::ModelConfig, TrainError> {
+        let path = self.dir.join(CONFIG_FILE);
+        let invalid = |m: String| TrainError::Checkpoint { path: path.display().to_string(), message: m };
+        let table: toml::Table = self.config_text()?.parse().map_err(|e| invalid(format!("{e}")))?;
+        let model = table.get("model").cloned().unwrap_or_else(|| toml::Value::Table(Default::default()));
+        let config: scenemotion_model::ModelConfig =
+            model.try_into().map_err(|e: toml::de::Error| invalid(format!("[model]: {e}")))?;
+        config.check().map_err(|e| invalid(e.to_string()))?;
+        Ok(config)
     }
 
     /// Reads a checkpoint folder; an error names what is missing or malformed.
@@ -251,6 +269,42 @@ pub fn save(
     sync_dir(root).map_err(failed)?;
     prune(root, keep_last.max(1))?;
     Ok((Checkpoint { dir, state: TrainState { format: FORMAT_VERSION, ..state.clone() } }, bytes))
+}
+
+/// Writes a checkpoint as the folder `dir` itself (which must not exist), through a temporary
+/// sibling folder and a rename, as `save` does under a run's `checkpoints/`.
+pub fn save_as(
+    dir: &Path,
+    state: &TrainState,
+    config_toml: &str,
+    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<Checkpoint, TrainError> {
+    let failed =
+        |e: TrainError| TrainError::CheckpointNotWritten { folder: dir.display().to_string(), cause: e.to_string() };
+    if dir.exists() {
+        return Err(failed(TrainError::Checkpoint {
+            path: dir.display().to_string(),
+            message: "exists already: choose a new folder".into(),
+        }));
+    }
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    fs::create_dir_all(&parent).map_err(|e| failed(TrainError::io(&parent, e)))?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let partial = parent.join(format!("{PARTIAL_PREFIX}{name}"));
+    if partial.exists() {
+        fs::remove_dir_all(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
+    }
+    fs::create_dir(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
+    if let Err(e) = write_partial(&partial, state, config_toml, write_weights) {
+        let _ = fs::remove_dir_all(&partial);
+        return Err(failed(e));
+    }
+    fs::rename(&partial, dir).map_err(|e| failed(TrainError::io(dir, e)))?;
+    sync_dir(&parent).map_err(failed)?;
+    Ok(Checkpoint { dir: dir.to_path_buf(), state: TrainState { format: FORMAT_VERSION, ..state.clone() } })
 }
 
 /// The checkpoint's files in `partial`, synced, with their digests read back from disk;

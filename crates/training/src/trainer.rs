@@ -111,6 +111,7 @@ impl Trainer {
             scenes_trained: 0,
             samples_trained: 0,
             validated_epochs: 0,
+            weights_from: None,
         };
         let optimizer = optimizer(&config);
         Self::assemble(config, device, model, optimizer, state, metrics)
@@ -134,6 +135,24 @@ impl Trainer {
             .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })?;
         tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next, "resuming from {}", checkpoint.dir.display());
         Ok(Self::assemble(config, device, model, optimizer, checkpoint.state.clone(), metrics))
+    }
+
+    /// A fresh run (step 0, a fresh optimizer, `config`'s schedule and seed) that starts from
+    /// the weights of `checkpoint`, which `config.model` must describe: fine-tuning.
+    pub fn fine_tune(
+        config: TrainConfig,
+        device: &Device,
+        checkpoint: &Checkpoint,
+        metrics: Option<TrainerMetrics>,
+    ) -> Result<Self, TrainError> {
+        let mut trainer = Self::new(config, device, metrics);
+        load_record(&mut trainer.model, &checkpoint.model_path())?;
+        tracing::info!(
+            "fine-tuning from {} (weights only: {}), with a fresh optimizer, from step 0",
+            checkpoint.dir.display(),
+            checkpoint.state.weights_from.as_deref().unwrap_or("a scenemotion run")
+        );
+        Ok(trainer)
     }
 
     fn assemble(
@@ -614,6 +633,35 @@ impl Trainer {
         }
         Ok(Some(saved))
     }
+}
+
+/// Writes weights made elsewhere as a checkpoint folder `dir`: `model`, a fresh optimizer's
+/// state, step 0, and `config` (whose `[model]` is the weights'). `origin` says where the
+/// weights came from; `train --resume <dir>` fine-tunes from it.
+pub fn save_weights_checkpoint(
+    dir: &std::path::Path,
+    config: &TrainConfig,
+    model: &SceneMotion,
+    origin: &str,
+) -> Result<Checkpoint, TrainError> {
+    let state = TrainState {
+        format: FORMAT_VERSION,
+        step: 0,
+        next: Some(Position::default().to_string()),
+        stage: stage_name(stage_of(config, 0)).into(),
+        epoch: 0,
+        seed: config.run.seed,
+        nonfinite_in_row: 0,
+        skipped_steps: 0,
+        scenes_trained: 0,
+        samples_trained: 0,
+        validated_epochs: 0,
+        weights_from: Some(origin.to_owned()),
+    };
+    checkpoint::save_as(dir, &state, &config.to_toml(), |partial| {
+        save_record(model, &partial.join(checkpoint::MODEL_FILE))?;
+        save_optimizer(&optimizer(config), &partial.join(checkpoint::OPTIMIZER_FILE))
+    })
 }
 
 /// Writes the optimizer state with its tensors in parameter order. burn lists them in the

@@ -178,9 +178,20 @@ pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize)
 pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) -> anyhow::Result<Outcome> {
     let mut config = TrainConfig::parse(text, overrides)?;
     let found = find_checkpoint(&config, resume)?;
-    if let Some(c) = &found {
+    match &found {
+        // Weights made elsewhere: a new run of the command line's config, whose model is the
+        // one the weights fit.
+        Some(c) if c.state.weights_from.is_some() => {
+            let model = c.model_config()?;
+            if model != config.model {
+                tracing::info!("model configuration taken from {}, whose weights fix it", c.dir.display());
+                config.model = model;
+                config.check()?;
+            }
+        }
         // The checkpoint's config is the run's; the command line's overrides still apply.
-        config = TrainConfig::parse(&c.config_text()?, overrides)?;
+        Some(c) => config = TrainConfig::parse(&c.config_text()?, overrides)?,
+        None => {}
     }
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
     let device =
@@ -203,6 +214,7 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
         scenemotion_transport::shm::check_shm_space(plan.max_batch_bytes(), config.data.workers)?;
     }
     let mut trainer = match &found {
+        Some(c) if c.state.weights_from.is_some() => Trainer::fine_tune(config.clone(), &device, c, Some(metrics))?,
         Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
         None => Trainer::new(config.clone(), &device, Some(metrics)),
     };
