@@ -221,3 +221,30 @@ fn loading_names_what_is_missing_or_extra() {
     assert!(message.contains("1 missing: anchors [6, 32]"), "{message}");
     assert!(message.contains("1 not part of the model: anchors_typo [6, 32]"), "{message}");
 }
+
+#[test]
+fn half_precision_weights_are_read_as_f32() {
+    let theirs = read_reference(&fixture("scene_motion.pt"), None).unwrap().tensors;
+    let bf16: Vec<(String, Vec<usize>, Vec<u8>)> = theirs
+        .iter()
+        .map(|(n, t)| {
+            (n.clone(), t.shape.clone(), t.data.iter().flat_map(|&v| half::bf16::from_f32(v).to_le_bytes()).collect())
+        })
+        .collect();
+    let views: Vec<(&str, safetensors::tensor::TensorView<'_>)> = bf16
+        .iter()
+        .map(|(n, shape, bytes)| {
+            (n.as_str(), safetensors::tensor::TensorView::new(safetensors::Dtype::BF16, shape.clone(), bytes).unwrap())
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bf16.safetensors");
+    safetensors::serialize_to_file(views, None, &path).unwrap();
+    let read = read_reference(&path, None).unwrap();
+    assert_eq!(read.container, Container::Safetensors);
+    assert_eq!(read.converted_from.as_deref(), Some("BF16"));
+    for (name, t) in &theirs {
+        let expected: Vec<f32> = t.data.iter().map(|&v| half::bf16::from_f32(v).to_f32()).collect();
+        assert_eq!(read.tensors[name].data, expected, "{name}");
+    }
+}
