@@ -409,3 +409,32 @@ pub fn infer_config(reference: &Tensors, base: &ModelConfig) -> Option<ModelConf
     compare(&ReferenceLayout::new(&config).reference_shapes(), reference).ok()?;
     Some(config)
 }
+
+/// What in a reference state dict says that its model was configured in a way scenemotion
+/// does not build (and so no configuration of ours fits it).
+pub fn unsupported_variants(reference: &Tensors) -> Vec<&'static str> {
+    let any = |needle: &str| reference.keys().any(|n| n.contains(needle));
+    let mut found = Vec::new();
+    if any("motion_decoder.params_decoders.") || any("motion_decoder._decoders.1.") {
+        found.push("an ensemble of motion decoders (n_decoders > 1)");
+    }
+    if reference.get(&format!("{MOTION}anchors.anchors")).is_some_and(|t| t.shape.first() == Some(&3)) {
+        found.push("anchors per agent type (multi_modal_anchors.use_agent_type)");
+    }
+    if any("mlp_pred._decoders.1.") || any("mlp_pred.params_decoders.") {
+        found.push("prediction heads per agent type (mlp_head.use_agent_type)");
+    }
+    if any("anchors.mlp_anchor.") {
+        found.push("a learned mode embedding (multi_modal_anchors.mode_emb: linear or mlp)");
+    }
+    if any("local_encoder.point_net_") {
+        found.push("PointNet encoders (local_encoder.use_point_net)");
+    }
+    if !reference.contains_key("to_ref_pos_emb.weight")
+        && !reference.contains_key("latent_context_module.layers.0.norm1.weight")
+    {
+        found
+            .push("no global reference tokens and no latent context module: not SceneMotion (RedMotion or Wayformer?)");
+    }
+    found
+}

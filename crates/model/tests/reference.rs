@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use burn::store::pytorch_reader::PytorchReader;
-use scenemotion_model::reference::{HostTensor, ReferenceLayout, Tensors, infer_config};
+use scenemotion_model::reference::{HostTensor, ReferenceLayout, Tensors, infer_config, unsupported_variants};
 use scenemotion_model::weights::{Container, WeightsError, load_named, named_tensors, read_reference};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion, TokenSet};
 
@@ -54,6 +54,7 @@ fn ours_to_reference_names_and_back_gives_every_bit() {
 #[test]
 fn the_reference_state_dict_fits_the_configuration_read_off_its_shapes() {
     let weights = read_reference(&fixture("scene_motion.pt"), None).unwrap();
+    assert!(unsupported_variants(&weights.tensors).is_empty());
     assert_eq!(weights.container, Container::StateDict);
     assert_eq!(weights.prefix, "");
     assert!(weights.ignored.is_empty());
@@ -92,6 +93,7 @@ fn tensors_that_do_not_fit_are_named() {
     let ours = ReferenceLayout::new(&fixture_config()).from_reference(&tensors).unwrap_err();
     assert_eq!(ours.missing, vec![("latent_context_module.layers.0.norm2.bias".to_owned(), vec![16])]);
     assert_eq!(ours.extra, vec![("motion_decoder._decoders.1.anchors.anchors".to_owned(), vec![1])]);
+    assert!(unsupported_variants(&tensors).iter().any(|v| v.contains("n_decoders > 1")));
     let tiny = ReferenceLayout::new(&ModelConfig::tiny()).from_reference(&tensors).unwrap_err();
     assert!(tiny.wrong_shape.contains(&("to_ref_pos_emb.weight".to_owned(), vec![16, 2], vec![32, 2])));
     // The tiny model has one motion layer, the fixture two.

@@ -2,7 +2,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use burn::prelude::Device;
-use scenemotion_model::reference::{ReferenceLayout, infer_config};
+use scenemotion_model::reference::{ReferenceLayout, infer_config, unsupported_variants};
 use scenemotion_model::summary::Summary;
 use scenemotion_model::weights::{self, Container, WeightsError};
 use scenemotion_model::{ModelConfig, SceneMotion};
@@ -155,6 +155,12 @@ fn import(from: &Path, out: &Path, config: Option<&PathBuf>, prefix: Option<&str
                 toml::to_string(c).expect("a config serialises")
             ),
             _ => String::new(),
+        };
+        let unsupported = unsupported_variants(&found.tensors);
+        let fits = if unsupported.is_empty() {
+            fits
+        } else {
+            format!("{fits}\n  the model was built with what scenemotion does not build: {}", unsupported.join("; "))
         };
         WeightsError::Mismatch { path: from.display().to_string(), mismatch: Box::new(mismatch), fits }
     })?;
