@@ -63,7 +63,8 @@ enum Command {
     Render(commands::render::Args),
     /// Runs' curves side by side (PNG) from their TensorBoard event files: one panel a metric.
     Plot(commands::plot::Args),
-    /// The SceneMotion model: parameter summary, safetensors export.
+    /// The SceneMotion model: parameter summary, safetensors export (our names or the authors'
+    /// PyTorch model's), import of the authors' weights, checkpoint verification.
     #[command(subcommand)]
     Model(commands::model::Model),
     /// The compute devices this build can use: CPU threads, and the adapters wgpu finds.
