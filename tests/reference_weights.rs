@@ -17,20 +17,20 @@ fn s(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
+/// `scenemotion model import --from FROM --out OUT [--config CONFIG]`.
+fn import_args<'a>(from: &'a Path, out: &'a Path, config: Option<&'a Path>) -> Vec<&'a str> {
+    let mut args = vec!["model", "import", "--from", s(from), "--out", s(out)];
+    if let Some(config) = config {
+        args.extend(["--config", s(config)]);
+    }
+    args
+}
+
 #[test]
 fn reference_weights_go_through_scenemotion_and_back_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let imported = dir.path().join("imported");
-    let out = run_ok(&[
-        "model",
-        "import",
-        "--from",
-        s(&fixture("scene_motion.ckpt")),
-        "--out",
-        s(&imported),
-        "--config",
-        s(&fixture("model.toml")),
-    ]);
+    let out = run_ok(&import_args(&fixture("scene_motion.ckpt"), &imported, Some(&fixture("model.toml"))));
     assert!(out.contains("a Lightning checkpoint, prefix `model.`): 120 tensors, 38289 parameters"), "{out}");
     assert!(out.contains("left out 2 tensors") && out.contains("pre_processing.1.history_step_ohe"), "{out}");
     assert!(run_ok(&["model", "verify", s(&imported)]).contains(": ok"));
@@ -47,16 +47,7 @@ fn reference_weights_go_through_scenemotion_and_back_bit_for_bit() {
     let ours = dir.path().join("ours.safetensors");
     run_ok(&["model", "export", "--checkpoint", s(&imported), "--out", s(&ours)]);
     let again = dir.path().join("again");
-    let out = run_ok(&[
-        "model",
-        "import",
-        "--from",
-        s(&reference),
-        "--out",
-        s(&again),
-        "--config",
-        s(&fixture("model.toml")),
-    ]);
+    let out = run_ok(&import_args(&reference, &again, Some(&fixture("model.toml"))));
     assert!(out.contains("(safetensors)"), "{out}");
     let ours_again = dir.path().join("ours-again.safetensors");
     run_ok(&["model", "export", "--checkpoint", s(&again), "--out", s(&ours_again)]);
@@ -64,14 +55,14 @@ fn reference_weights_go_through_scenemotion_and_back_bit_for_bit() {
 
     // The state dict itself imports to the same weights, its configuration read off it.
     let from_pt = dir.path().join("from-pt");
-    let out = run_ok(&["model", "import", "--from", s(&fixture("scene_motion.pt")), "--out", s(&from_pt)]);
+    let out = run_ok(&import_args(&fixture("scene_motion.pt"), &from_pt, None));
     assert!(out.contains("4 heads and the token counts are the paper's"), "{out}");
     let ours_pt = dir.path().join("ours-pt.safetensors");
     run_ok(&["model", "export", "--checkpoint", s(&from_pt), "--out", s(&ours_pt)]);
     assert!(std::fs::read(&ours).unwrap() == std::fs::read(&ours_pt).unwrap());
 
     // A folder that exists is not written over.
-    let again = run(&["model", "import", "--from", s(&fixture("scene_motion.pt")), "--out", s(&from_pt)]);
+    let again = run(&import_args(&fixture("scene_motion.pt"), &from_pt, None));
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(!again.status.success() && stderr.contains("exists already"), "{stderr}");
 }
@@ -79,21 +70,15 @@ fn reference_weights_go_through_scenemotion_and_back_bit_for_bit() {
 #[test]
 fn weights_that_do_not_fit_are_refused_with_the_configuration_they_fit() {
     let dir = tempfile::tempdir().unwrap();
-    let out = run(&[
-        "model",
-        "import",
-        "--from",
-        s(&fixture("scene_motion.ckpt")),
-        "--out",
-        s(&dir.path().join("x")),
-        "--config",
-        s(&workspace_root().join("configs/model-tiny.toml")),
-    ]);
+    let tiny = workspace_root().join("configs/model-tiny.toml");
+    let out = run(&import_args(&fixture("scene_motion.ckpt"), &dir.path().join("x"), Some(&tiny)));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(
-        stderr.contains("to_ref_pos_emb.weight is [16, 2], the model's is [32, 2]")
-            || stderr.contains("of another shape")
+        stderr.contains(
+            "95 of another shape: latent_context_module.layers.0.attn.in_proj_bias is [48], the model's is [96]"
+        ),
+        "{stderr}"
     );
     assert!(stderr.contains("not part of the model: motion_decoder._decoders.0.tf_anchor.layers.1."), "{stderr}");
     assert!(stderr.contains("they fit this model configuration") && stderr.contains("hidden = 16"), "{stderr}");
@@ -101,11 +86,11 @@ fn weights_that_do_not_fit_are_refused_with_the_configuration_they_fit() {
 
     let not_a_model = dir.path().join("other.safetensors");
     std::fs::write(&not_a_model, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":1}        ").unwrap();
-    let out = run(&["model", "import", "--from", s(&not_a_model), "--out", s(&dir.path().join("y"))]);
+    let out = run(&import_args(&not_a_model, &dir.path().join("y"), None));
     assert!(!out.status.success());
     let garbage = dir.path().join("garbage.pt");
     std::fs::write(&garbage, vec![0x5a; 100]).unwrap();
-    let out = run(&["model", "import", "--from", s(&garbage), "--out", s(&dir.path().join("z"))]);
+    let out = run(&import_args(&garbage, &dir.path().join("z"), None));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("not a PyTorch file or safetensors"), "{stderr}");
 }
@@ -127,16 +112,7 @@ fn an_imported_checkpoint_is_evaluated_submitted_rendered_benched_and_fine_tuned
         .replace("views_per_scene = 3", "views_per_scene = 8");
     std::fs::write(&config, text).unwrap();
     let imported = dir.path().join("imported");
-    run_ok(&[
-        "model",
-        "import",
-        "--from",
-        s(&fixture("scene_motion.ckpt")),
-        "--out",
-        s(&imported),
-        "--config",
-        s(&config),
-    ]);
+    run_ok(&import_args(&fixture("scene_motion.ckpt"), &imported, Some(&config)));
 
     let sample = womd_sample(&data);
     let report: serde_json::Value =

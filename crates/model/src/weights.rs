@@ -184,6 +184,63 @@ pub struct ReferenceWeights {
     pub converted_from: Option<String>,
 }
 
+/// Where a reference model's tensors are read from.
+enum Source {
+    /// Decoded at once, with the dtype they were stored in when not f32.
+    Safetensors(Tensors, Option<String>),
+    /// Read tensor by tensor.
+    Pytorch(PytorchReader),
+}
+
+impl Source {
+    fn open(path: &Path) -> Result<Self, WeightsError> {
+        let mut head = [0u8; 9];
+        let read = std::fs::File::open(path)
+            .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+            .map_err(|e| error(path, e))?;
+        // safetensors: an 8-byte header length, then the JSON header.
+        if read == 9 && head[8] == b'{' {
+            let bytes = std::fs::read(path).map_err(|e| error(path, e))?;
+            let (tensors, converted) = parse_safetensors(&bytes, path)?;
+            return Ok(Source::Safetensors(tensors, converted));
+        }
+        let reader =
+            PytorchReader::new(path).map_err(|e| error(path, format!("not a PyTorch file or safetensors: {e}")))?;
+        Ok(Source::Pytorch(reader))
+    }
+
+    fn names(&self) -> Vec<String> {
+        match self {
+            Source::Safetensors(tensors, _) => tensors.keys().cloned().collect(),
+            Source::Pytorch(reader) => reader.keys(),
+        }
+    }
+
+    /// A listed tensor as f32, and its stored dtype when not f32.
+    fn take(&mut self, name: &str, path: &Path) -> Result<(HostTensor, Option<String>), WeightsError> {
+        match self {
+            Source::Safetensors(tensors, converted) => {
+                Ok((tensors.remove(name).expect("a listed tensor"), converted.clone()))
+            }
+            Source::Pytorch(reader) => {
+                let tensor = reader.get(name).expect("a listed tensor");
+                let bytes = tensor.read().map_err(|e| error(path, e))?;
+                let values = match tensor.dtype() {
+                    DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes),
+                    DType::F16 => to_f32(&bytes, 2, |b| half::f16::from_ne_bytes([b[0], b[1]]).to_f32()),
+                    DType::BF16 => to_f32(&bytes, 2, |b| half::bf16::from_ne_bytes([b[0], b[1]]).to_f32()),
+                    DType::F64 => to_f32(&bytes, 8, |b| f64::from_ne_bytes(b.try_into().expect("8 bytes")) as f32),
+                    other => {
+                        return Err(error(path, format!("tensor `{name}` is {other:?}, not a floating-point type")));
+                    }
+                };
+                let converted = (tensor.dtype() != DType::F32).then(|| format!("{:?}", tensor.dtype()));
+                Ok((HostTensor { shape: tensor.shape().to_vec(), data: values }, converted))
+            }
+        }
+    }
+}
+
 /// A tensor name every reference model has, and no other module of the authors' Lightning
 /// module: it fixes the prefix.
 const MARKER: &str = "reduction_decoder.learned_embs.anchors";
@@ -192,32 +249,16 @@ const MARKER: &str = "reduction_decoder.learned_embs.anchors";
 /// safetensors. `prefix` is taken off the state dict's names (found where absent: the part
 /// before the one tensor named `...reduction_decoder.learned_embs.anchors`).
 pub fn read_reference(path: &Path, prefix: Option<&str>) -> Result<ReferenceWeights, WeightsError> {
-    let mut head = [0u8; 9];
-    let read = std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
-        .map_err(|e| error(path, e))?;
-    // safetensors: an 8-byte header length, then the JSON header.
-    let (container, names, converted_from, tensors) = if read == 9 && head[8] == b'{' {
-        let bytes = std::fs::read(path).map_err(|e| error(path, e))?;
-        let (tensors, converted) = parse_safetensors(&bytes, path)?;
-        (Container::Safetensors, tensors.keys().cloned().collect::<Vec<_>>(), converted, Some(tensors))
-    } else {
-        (Container::StateDict, Vec::new(), None, None)
-    };
-    let reader = match tensors {
-        Some(_) => None,
-        None => {
-            Some(PytorchReader::new(path).map_err(|e| error(path, format!("not a PyTorch file or safetensors: {e}")))?)
-        }
-    };
-    let mut all: Vec<String> = match &reader {
-        Some(r) => r.keys(),
-        None => names,
-    };
+    let source = Source::open(path)?;
+    let mut all = source.names();
     all.sort();
     // A Lightning checkpoint is a dictionary whose `state_dict` holds the module's tensors.
-    let lightning = reader.is_some() && all.iter().any(|n| n.starts_with("state_dict."));
-    let container = if lightning { Container::Lightning } else { container };
+    let lightning = matches!(source, Source::Pytorch(_)) && all.iter().any(|n| n.starts_with("state_dict."));
+    let container = match source {
+        Source::Safetensors(..) => Container::Safetensors,
+        Source::Pytorch(_) if lightning => Container::Lightning,
+        Source::Pytorch(_) => Container::StateDict,
+    };
     let in_state_dict: Vec<&str> = if lightning {
         all.iter().filter_map(|n| n.strip_prefix("state_dict.")).collect()
     } else {
@@ -256,40 +297,15 @@ pub fn read_reference(path: &Path, prefix: Option<&str>) -> Result<ReferenceWeig
     if kept.is_empty() {
         return Err(error(path, format!("no tensor of the state dict begins with the prefix `{prefix}`")));
     }
-    let full = |name: &str| if lightning { format!("state_dict.{name}") } else { name.to_owned() };
-    let (tensors, converted_from) = match (reader, tensors) {
-        (_, Some(mut tensors)) => {
-            let tensors =
-                kept.iter().map(|n| (n[prefix.len()..].to_owned(), tensors.remove(*n).expect("listed"))).collect();
-            (tensors, converted_from)
-        }
-        (Some(reader), None) => {
-            let mut converted = None;
-            let mut tensors = Tensors::new();
-            for name in &kept {
-                let tensor = reader.get(&full(name)).expect("listed");
-                let bytes = tensor.read().map_err(|e| error(path, e))?;
-                let values = match tensor.dtype() {
-                    DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes),
-                    DType::F16 => to_f32(&bytes, 2, |b| half::f16::from_ne_bytes([b[0], b[1]]).to_f32()),
-                    DType::BF16 => to_f32(&bytes, 2, |b| half::bf16::from_ne_bytes([b[0], b[1]]).to_f32()),
-                    DType::F64 => to_f32(&bytes, 8, |b| f64::from_ne_bytes(b.try_into().expect("8 bytes")) as f32),
-                    other => {
-                        return Err(error(path, format!("tensor `{name}` is {other:?}, not a floating-point type")));
-                    }
-                };
-                if tensor.dtype() != DType::F32 {
-                    converted = Some(format!("{:?}", tensor.dtype()));
-                }
-                tensors.insert(
-                    name[prefix.len()..].to_owned(),
-                    HostTensor { shape: tensor.shape().to_vec(), data: values },
-                );
-            }
-            (tensors, converted)
-        }
-        (None, None) => unreachable!("one of the two readers"),
-    };
+    let mut source = source;
+    let mut tensors = Tensors::new();
+    let mut converted_from = None;
+    for name in &kept {
+        let full = if lightning { format!("state_dict.{name}") } else { (*name).to_owned() };
+        let (tensor, dtype) = source.take(&full, path)?;
+        converted_from = converted_from.or(dtype);
+        tensors.insert(name[prefix.len()..].to_owned(), tensor);
+    }
     Ok(ReferenceWeights {
         container,
         prefix,

@@ -250,25 +250,39 @@ pub fn save(
     fs::create_dir_all(root).map_err(|e| failed(TrainError::io(root, e)))?;
     remove_partials(root).map_err(failed)?;
     let name = format!("step-{:08}", state.step);
-    let partial = root.join(format!("{PARTIAL_PREFIX}{name}"));
-    fs::create_dir(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
+    let dir = root.join(&name);
+    let bytes = write_and_rename(root, &name, &dir, state, config_toml, write_weights).map_err(failed)?;
+    prune(root, keep_last.max(1))?;
+    Ok((Checkpoint { dir, state: TrainState { format: FORMAT_VERSION, ..state.clone() } }, bytes))
+}
+
+/// Writes a checkpoint's files into a fresh partial folder in `parent` named after `name`,
+/// then renames it to `dir` (replacing a checkpoint of the same step from an earlier attempt)
+/// and syncs `parent`. A failed write removes the partial folder, freeing what the attempt took
+/// (a full disk) before the error stops the run. Returns the files' size in bytes.
+fn write_and_rename(
+    parent: &Path,
+    name: &str,
+    dir: &Path,
+    state: &TrainState,
+    config_toml: &str,
+    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<u64, TrainError> {
+    let partial = parent.join(format!("{PARTIAL_PREFIX}{name}"));
+    fs::create_dir(&partial).map_err(|e| TrainError::io(&partial, e))?;
     let bytes = match write_partial(&partial, state, config_toml, write_weights) {
         Ok(bytes) => bytes,
         Err(e) => {
-            // Free what the attempt took (a full disk) before the error stops the run.
             let _ = fs::remove_dir_all(&partial);
-            return Err(failed(e));
+            return Err(e);
         }
     };
-    let dir = root.join(&name);
     if dir.exists() {
-        // A checkpoint of the same step from an earlier attempt of this run: replace it.
-        fs::remove_dir_all(&dir).map_err(|e| failed(TrainError::io(&dir, e)))?;
+        fs::remove_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
     }
-    fs::rename(&partial, &dir).map_err(|e| failed(TrainError::io(&dir, e)))?;
-    sync_dir(root).map_err(failed)?;
-    prune(root, keep_last.max(1))?;
-    Ok((Checkpoint { dir, state: TrainState { format: FORMAT_VERSION, ..state.clone() } }, bytes))
+    fs::rename(&partial, dir).map_err(|e| TrainError::io(dir, e))?;
+    sync_dir(parent)?;
+    Ok(bytes)
 }
 
 /// Writes a checkpoint as the folder `dir` itself (which must not exist), through a temporary
@@ -293,17 +307,12 @@ pub fn save_as(
     };
     fs::create_dir_all(&parent).map_err(|e| failed(TrainError::io(&parent, e)))?;
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    // One left by an interrupted import.
     let partial = parent.join(format!("{PARTIAL_PREFIX}{name}"));
     if partial.exists() {
         fs::remove_dir_all(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
     }
-    fs::create_dir(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
-    if let Err(e) = write_partial(&partial, state, config_toml, write_weights) {
-        let _ = fs::remove_dir_all(&partial);
-        return Err(failed(e));
-    }
-    fs::rename(&partial, dir).map_err(|e| failed(TrainError::io(dir, e)))?;
-    sync_dir(&parent).map_err(failed)?;
+    write_and_rename(&parent, &name, dir, state, config_toml, write_weights).map_err(failed)?;
     Ok(Checkpoint { dir: dir.to_path_buf(), state: TrainState { format: FORMAT_VERSION, ..state.clone() } })
 }
 

@@ -87,6 +87,24 @@ fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
     FusedAdamW::new(config.optim.weight_decay).init()
 }
 
+/// The state of a run before its first step.
+fn fresh_state(config: &TrainConfig, weights_from: Option<String>) -> TrainState {
+    TrainState {
+        format: FORMAT_VERSION,
+        step: 0,
+        next: Some(Position::default().to_string()),
+        stage: stage_name(stage_of(config, 0)).into(),
+        epoch: 0,
+        seed: config.run.seed,
+        nonfinite_in_row: 0,
+        skipped_steps: 0,
+        scenes_trained: 0,
+        samples_trained: 0,
+        validated_epochs: 0,
+        weights_from,
+    }
+}
+
 /// The seed of step `step`'s dropout masks.
 fn step_seed(seed: u64, step: u64) -> u64 {
     scenemotion_rng::Rng::for_item(seed ^ 0x7a11_0000_0000_0000, step).next_u64()
@@ -99,20 +117,7 @@ impl Trainer {
         let device = device.clone().autodiff();
         device.seed(config.run.seed);
         let model = SceneMotion::new(&config.model, &device);
-        let state = TrainState {
-            format: FORMAT_VERSION,
-            step: 0,
-            next: Some(Position::default().to_string()),
-            stage: stage_name(stage_of(&config, 0)).into(),
-            epoch: 0,
-            seed: config.run.seed,
-            nonfinite_in_row: 0,
-            skipped_steps: 0,
-            scenes_trained: 0,
-            samples_trained: 0,
-            validated_epochs: 0,
-            weights_from: None,
-        };
+        let state = fresh_state(&config, None);
         let optimizer = optimizer(&config);
         Self::assemble(config, device, model, optimizer, state, metrics)
     }
@@ -644,20 +649,7 @@ pub fn save_weights_checkpoint(
     model: &SceneMotion,
     origin: &str,
 ) -> Result<Checkpoint, TrainError> {
-    let state = TrainState {
-        format: FORMAT_VERSION,
-        step: 0,
-        next: Some(Position::default().to_string()),
-        stage: stage_name(stage_of(config, 0)).into(),
-        epoch: 0,
-        seed: config.run.seed,
-        nonfinite_in_row: 0,
-        skipped_steps: 0,
-        scenes_trained: 0,
-        samples_trained: 0,
-        validated_epochs: 0,
-        weights_from: Some(origin.to_owned()),
-    };
+    let state = fresh_state(config, Some(origin.to_owned()));
     checkpoint::save_as(dir, &state, &config.to_toml(), |partial| {
         save_record(model, &partial.join(checkpoint::MODEL_FILE))?;
         save_optimizer(&optimizer(config), &partial.join(checkpoint::OPTIMIZER_FILE))

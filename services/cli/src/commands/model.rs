@@ -141,14 +141,14 @@ fn import(from: &Path, out: &Path, config: Option<&PathBuf>, prefix: Option<&str
     let found = weights::read_reference(from, prefix)?;
     let base = load_config(config)?;
     let inferred = infer_config(&found.tensors, &base);
+    // With --config, that configuration; without, the one read off the tensors, or, where none
+    // fits, the paper's, against which the refusal names what differs.
     let model_config = match (config, &inferred) {
-        (Some(_), _) => base.clone(),
         (None, Some(c)) => c.clone(),
-        // Nothing fits: the paper's configuration names what differs.
-        (None, None) => base.clone(),
+        _ => base.clone(),
     };
     let ours = ReferenceLayout::new(&model_config).from_reference(&found.tensors).map_err(|mismatch| {
-        let fits = match &inferred {
+        let mut fits = match &inferred {
             Some(c) if *c != model_config => format!(
                 "\n  they fit this model configuration{} (give it with --config):\n{}",
                 if *c == ModelConfig::default() { ", the paper's (configs/model-default.toml)" } else { "" },
@@ -157,11 +157,12 @@ fn import(from: &Path, out: &Path, config: Option<&PathBuf>, prefix: Option<&str
             _ => String::new(),
         };
         let unsupported = unsupported_variants(&found.tensors);
-        let fits = if unsupported.is_empty() {
-            fits
-        } else {
-            format!("{fits}\n  the model was built with what scenemotion does not build: {}", unsupported.join("; "))
-        };
+        if !unsupported.is_empty() {
+            fits.push_str(&format!(
+                "\n  the model was built with what scenemotion does not build: {}",
+                unsupported.join("; ")
+            ));
+        }
         WeightsError::Mismatch { path: from.display().to_string(), mismatch: Box::new(mismatch), fits }
     })?;
     let mut model = SceneMotion::new(&model_config, &Device::flex());
