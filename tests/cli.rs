@@ -1,6 +1,6 @@
 //! The data commands as a user runs them: synth, index, inspect, bench.
 
-use scenemotion_e2e::{assert_json_includes, run, run_ok, shared_data, womd_sample};
+use scenemotion_e2e::{assert_json_includes, run, run_ok, shared_data, womd_sample, workspace_root};
 use scenemotion_formats::index::{IndexedScenarios, read_index};
 use scenemotion_formats::tfrecord::scan_records;
 use scenemotion_formats::{ScenarioReader, decode_scenario, encode_scenario};
@@ -121,4 +121,24 @@ fn unusable_arguments_give_a_clear_error() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no file matches"));
     let out = run(&["synth", "--out", "/tmp/never", "--scenarios", "1", "--shards", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shards must be at least 1"));
+}
+
+#[test]
+fn f16_mixed_is_refused_on_the_cpu_backend_and_bad_gpu_settings_are_named() {
+    let stderr = |args: &[&str]| {
+        let out = run(args);
+        assert!(!out.status.success(), "scenemotion {args:?} should fail");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let bench = stderr(&["bench", "model", "--precision", "f16-mixed", "--focal", "2", "--train-scenes"]);
+    assert!(bench.contains("f16-mixed needs the wgpu backend"), "{bench}");
+    let dir = tempfile::tempdir().unwrap();
+    let smoke = workspace_root().join("configs/smoke.toml");
+    let out = format!("run.out={:?}", dir.path().display().to_string());
+    let train = stderr(&["train", "--config", smoke.to_str().unwrap(), &out, "backend.precision=\"f16-mixed\""]);
+    assert!(train.contains("backend.precision = \"f16-mixed\" needs backend.name = \"wgpu\""), "{train}");
+    let precision = stderr(&["bench", "model", "--precision", "f16", "--focal", "2"]);
+    assert!(precision.contains("expected `f32` or `f16-mixed`"), "{precision}");
+    let tiles = stderr(&["bench", "model", "--attention-tiles", "64", "--focal", "2"]);
+    assert!(tiles.contains("expected ROWSxCOLS"), "{tiles}");
 }

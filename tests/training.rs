@@ -51,6 +51,8 @@ const TRAINER_METRICS: &[&str] = &[
     "scenemotion_train_data_wait_ratio",
     "scenemotion_train_steps_total",
     "scenemotion_train_skipped_steps_total",
+    "scenemotion_train_overflow_skipped_steps_total",
+    "scenemotion_train_loss_scale",
     "scenemotion_train_scenes_total",
     "scenemotion_train_samples_total",
     "scenemotion_train_scenes_per_second",

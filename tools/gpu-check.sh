@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The one-call GPU check: the adapter (or exactly why there is none), then on it the model's
 # forward latency at 2 / 8 / 64 focal agents, `bench latency`, training steps of 1, 4 and 28
-# scenes with the device memory each needs, and a 50-step training run that writes a
-# checkpoint. Every figure goes to $OUT as JSON (summary.json lists each stage with its status,
-# time and file), each stage's log beside it. Each stage has its own time limit, and all of
-# them end within 8 minutes.
+# scenes with the device memory each needs, the same in f16-mixed (forward, 1 and 28 scenes),
+# the attention kernels' other block sizes, and 50-step training runs in f32 and f16-mixed
+# that write checkpoints. Every figure goes to $OUT as JSON (summary.json lists each stage with
+# its status, time and file), each stage's log beside it. Each stage has its own time limit,
+# and all of them end within 8 minutes.
 #
 # Usage, from the repository root: tools/gpu-check.sh [--quick] [--allow-software] [--scenario FILE]
 #   --quick            the smallest sizes (the tiny model: 2 focal agents, 1-scene steps and a
@@ -146,12 +147,12 @@ if ! stage devices 60 devices.json "$bin" devices --json "$out/devices.json" "${
 fi
 
 if [ $quick = 1 ]; then
-  focal=2 steps_sizes=(1) run_steps=2 run_batch=1 iterations=1
+  focal=2 steps_sizes=(1) mixed_steps_sizes=(1) run_steps=2 run_batch=1 iterations=1 other_tiles=(48x24)
   tiny=(--config configs/model-tiny.toml)
   # The tiny model's keys as overrides of the run config's [model].
   mapfile -t tiny_overrides < <(grep -E '^[a-z_]+ *=' configs/model-tiny.toml | sed -E 's/ *= */=/; s/ *#.*//; s/^/model./')
 else
-  focal=2,8,64 steps_sizes=(1 4 28) run_steps=50 run_batch=28 iterations=3
+  focal=2,8,64 steps_sizes=(1 4 28) mixed_steps_sizes=(1 28) run_steps=50 run_batch=28 iterations=3 other_tiles=(128x32 64x64)
   tiny=() tiny_overrides=()
 fi
 
@@ -164,12 +165,33 @@ for scenes in "${steps_sizes[@]}"; do
   stage "train-step-$scenes" $limit "bench-train-$scenes.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
     --focal --train-scenes "$scenes" --iterations "$iterations" --json "$out/bench-train-$scenes.json"
 done
+# The same in f16-mixed (matrix products and attention in f16, the rest in f32): forward
+# latency, and training steps at the smallest and largest batch.
+stage forward-f16-mixed 60 bench-forward-f16-mixed.json "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
+  --precision f16-mixed --focal "$focal" --train-scenes --iterations "$iterations" --json "$out/bench-forward-f16-mixed.json"
+for scenes in "${mixed_steps_sizes[@]}"; do
+  limit=40; [ "$scenes" -ge 28 ] && limit=110
+  stage "train-step-$scenes-f16-mixed" $limit "bench-train-$scenes-f16-mixed.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" \
+    --backend wgpu --precision f16-mixed --focal --train-scenes "$scenes" --iterations "$iterations" \
+    --json "$out/bench-train-$scenes-f16-mixed.json"
+done
+# The attention kernels' other blocks (the stages above ran the default, 64x32): forward at the
+# larger size and a 1-scene step, whose backward pass runs the dK/dV kernel.
+for tiles in "${other_tiles[@]}"; do
+  stage "tiles-$tiles" 25 "bench-tiles-$tiles.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
+    --focal "${focal##*,}" --train-scenes 1 --iterations 1 --attention-tiles "$tiles" --json "$out/bench-tiles-$tiles.json"
+done
 # The training run: generated scenes (nothing to download), in-process data, a checkpoint at the end.
 stage synth 20 "" "$bin" synth --out "$scratch/data" --scenarios $((run_batch * 8)) --shards 2
 stage train-run 120 train-run.json "$bin" train --config configs/train-paper.toml --resume none --json "$out/train-run.json" \
   "run.out=\"$scratch/run\"" "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" \
   "data.batch_scenes=$run_batch" "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" \
   "checkpoint.every_steps=$run_steps" "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" "${tiny_overrides[@]}"
+stage train-run-f16-mixed 120 train-run-f16-mixed.json "$bin" train --config configs/train-paper.toml --resume none \
+  --json "$out/train-run-f16-mixed.json" "run.out=\"$scratch/run-f16-mixed\"" \
+  "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" "data.batch_scenes=$run_batch" \
+  "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" "checkpoint.every_steps=$run_steps" \
+  "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" "backend.precision=\"f16-mixed\"" "${tiny_overrides[@]}"
 if checkpoint=$(ls -d "$scratch"/run/checkpoints/step-* 2> /dev/null | tail -n 1); then
   echo "checkpoint written: $(basename "$checkpoint"), $(du -sb "$checkpoint" | cut -f1) bytes"
 else

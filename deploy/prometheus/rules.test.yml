@@ -93,6 +93,26 @@ tests:
             exp_annotations:
               summary: "Rank 0 of run skipped steps for a NaN or infinite loss or gradient"
 
+  # An f16-mixed run: rank 0 skips a step for an overflow of its scaled gradients at minute 3
+  # (no alert), rank 1 one for a NaN loss at minute 3 (an alert).
+  - interval: 1m
+    input_series:
+      - series: 'scenemotion_train_skipped_steps_total{job="mixed", rank="0"}'
+        values: '0 0 0 1 1 1'
+      - series: 'scenemotion_train_overflow_skipped_steps_total{job="mixed", rank="0"}'
+        values: '0 0 0 1 1 1'
+      - series: 'scenemotion_train_skipped_steps_total{job="mixed", rank="1"}'
+        values: '0 0 0 1 1 1'
+      - series: 'scenemotion_train_overflow_skipped_steps_total{job="mixed", rank="1"}'
+        values: '0 0 0 0 0 0'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: ScenemotionNonFiniteLoss
+        exp_alerts:
+          - exp_labels: {severity: warning, job: mixed, rank: "1"}
+            exp_annotations:
+              summary: "Rank 1 of mixed skipped steps for a NaN or infinite loss or gradient"
+
   # Rank 0's steps take about 0.25 s for an hour, then about 1.5 s; rank 1's stay at 0.25 s.
   # Its all-reduce (about 1.5 s once the steps slow) takes most of each step.
   - interval: 1m

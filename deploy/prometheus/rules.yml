@@ -39,7 +39,12 @@ groups:
         annotations:
           summary: "Rank {{ $labels.rank }} of {{ $labels.job }} waits for data {{ $value | humanizePercentage }} of its step time: add workers"
       - alert: ScenemotionNonFiniteLoss
-        expr: increase(scenemotion_train_skipped_steps_total[10m]) > 0
+        # Less the steps f16-mixed skips for an overflow of its scaled gradients (expected; each
+        # halves the loss scale), where a trainer exports that counter.
+        expr: >
+          increase(scenemotion_train_skipped_steps_total[10m])
+          - (increase(scenemotion_train_overflow_skipped_steps_total[10m]) or 0 * increase(scenemotion_train_skipped_steps_total[10m]))
+          > 0
         labels: {severity: warning}
         annotations:
           summary: "Rank {{ $labels.rank }} of {{ $labels.job }} skipped steps for a NaN or infinite loss or gradient"

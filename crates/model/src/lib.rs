@@ -7,8 +7,8 @@
 //!   extension and autodiff glue, its CPU kernel and its GPU kernel;
 //! - `kernels`: what the kernels of several operations share.
 //!
-//! Beside them: the model's dimensions (`config`), weights on disk (`weights`) and the
-//! parameter summary (`summary`).
+//! Beside them: the model's dimensions (`config`), weights on disk (`weights`), the parameter
+//! summary (`summary`) and mixed precision (`precision`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
@@ -17,6 +17,7 @@ pub mod config;
 mod kernels;
 pub mod network;
 pub mod ops;
+pub mod precision;
 pub mod reference;
 pub mod summary;
 pub mod weights;

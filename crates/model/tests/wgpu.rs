@@ -3,6 +3,7 @@
 #![cfg(feature = "wgpu")]
 
 use burn::prelude::*;
+use burn::tensor::DType;
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
@@ -44,19 +45,56 @@ fn wgpu_and_cpu_give_the_same_outputs() {
     assert!(worst < 1e-3, "largest relative difference {worst}");
 }
 
-/// The fused attention kernels on wgpu give the outputs and gradients of flex's kernel on the
+/// The tiled attention kernels on wgpu give the outputs and gradients of flex's kernel on the
 /// real scenario's key masks (its eight views' tokens, as the reduction decoder reads them, and
-/// a ninth view that sees no key), at the model's 4 heads of 64 and its 128 queries; and the
-/// same inputs unmasked.
+/// a ninth view that sees no key), at the model's 4 heads of 64 and its 128 queries, and the
+/// same inputs unmasked; with the default blocks and with blocks that divide neither the 128
+/// queries nor the keys.
 #[test]
 fn attention_kernels_on_wgpu_match_the_cpu_on_the_real_scenario() {
     let _generator = take_the_generator();
+    for (masked, tiles) in [(true, "64x32"), (false, "64x32"), (true, "48x24"), (false, "48x24")] {
+        attention_on_the_real_scenario(1, 4, masked, tiles);
+    }
+}
+
+/// The same at 64 views (the real scenario's eight, eight times over, and one without keys),
+/// with blocks of 128 threads and tiles larger than the software Vulkan's shared memory holds
+/// (cut to what fits). Two heads of 64 here: at four, k and v (65 x 4 x 2,985 x 64 f32, 199 MB
+/// each) are past the largest buffer the software Vulkan allocates.
+#[test]
+fn attention_kernels_on_wgpu_match_the_cpu_at_64_views() {
+    let _generator = take_the_generator();
+    attention_on_the_real_scenario(8, 2, true, "128x256");
+}
+
+fn attention_on_the_real_scenario(repeats: usize, heads: usize, masked: bool, tiles: &str) {
+    attention_in(DType::F32, repeats, heads, masked, tiles);
+}
+
+/// q, k, v and the output's gradient as f16 on wgpu (the kernels compute in f32 and write f16),
+/// against flex in f32 on the same values (rounded to f16 first). The outputs and gradients are
+/// rounded to f16 once, a relative 2^-11 (4.9e-4); beyond that, D = rowsum(dO * O) is summed
+/// from the f16 output, which moves ds = p (dp - D) by up to 2^-11 of sum |dO O|.
+#[test]
+fn f16_attention_kernels_on_wgpu_match_the_cpu_on_the_real_scenario() {
+    let _generator = take_the_generator();
+    for masked in [true, false] {
+        attention_in(DType::F16, 1, 4, masked, "64x32");
+    }
+}
+
+/// Largest difference in the f16 test, relative to each value with magnitudes under 1 taken as 1.
+const F16_TOLERANCE: f32 = 2e-3;
+
+fn attention_in(dtype: DType, repeats: usize, heads: usize, masked: bool, tiles: &str) {
     use burn::tensor::Distribution;
+    use scenemotion_model::ops::attention::{GpuTiles, set_gpu_tiles};
 
     let cpu = Device::flex().autodiff();
     let bytes = batch_bytes(&real_scenario());
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &Device::flex()).unwrap();
-    let valid = Tensor::cat(vec![x.focal.valid, x.other.valid, x.light.valid, x.map.valid], 1);
+    let valid = Tensor::cat(vec![x.focal.valid, x.other.valid, x.light.valid, x.map.valid], 1).repeat_dim(0, repeats);
     let [views, lk] = valid.dims();
     let valid = Tensor::cat(
         vec![valid, Tensor::<2, Bool>::from_data(TensorData::new(vec![false; lk], [1, lk]), &Device::flex())],
@@ -64,40 +102,61 @@ fn attention_kernels_on_wgpu_match_the_cpu_on_the_real_scenario() {
     );
     let hidden = Tensor::<4, Bool>::from_data(valid.bool_not().reshape([views + 1, 1, 1, lk]).into_data(), &cpu);
 
-    let (batch, heads, lq, d) = (views + 1, 4, 128, 64);
+    let (batch, lq, d) = (views + 1, 128, 64);
     cpu.seed(3);
     let random = |shape: [usize; 4], std: f64| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &cpu);
     // Scores of a few units, as the model's scaled queries give.
     let (q, k, v) =
         (random([batch, heads, lq, d], 0.3), random([batch, heads, lk, d], 0.3), random([batch, heads, lk, d], 1.0));
     let weights = random([batch, heads, lq, d], 1.0);
-    for masked in [true, false] {
-        let hidden = masked.then(|| hidden.clone());
-        let on_cpu = attention_and_gradients(&cpu, [&q, &k, &v], &weights, hidden.as_ref());
-        let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
-        let on_gpu = attention_and_gradients(&gpu, [&q, &k, &v], &weights, hidden.as_ref());
-        if masked {
-            // The view that sees no key: output 0 and no gradient to its queries.
-            let last = views * heads * lq * d;
-            assert!(on_gpu[0][last..].iter().all(|&x| x == 0.0), "output of queries without keys");
-            assert!(on_gpu[1][last..].iter().all(|&x| x == 0.0), "dq of queries without keys");
-        }
-        assert_same(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu);
+    let to_f16 = |t: Tensor<4>| {
+        let shape = t.dims();
+        let rounded = values_f32(t).into_iter().map(|x| half::f16::from_f32(x).to_f32()).collect::<Vec<_>>();
+        Tensor::<4>::from_data(TensorData::new(rounded, shape), &cpu)
+    };
+    let (q, k, v, weights) = match dtype {
+        DType::F16 => (to_f16(q), to_f16(k), to_f16(v), to_f16(weights)),
+        _ => (q, k, v, weights),
+    };
+    let hidden = masked.then_some(hidden);
+    let on_cpu = attention_and_gradients(&cpu, [&q, &k, &v], &weights, hidden.as_ref(), DType::F32);
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
+    set_gpu_tiles(tiles.parse().unwrap());
+    let on_gpu = attention_and_gradients(&gpu, [&q, &k, &v], &weights, hidden.as_ref(), dtype);
+    set_gpu_tiles(GpuTiles::DEFAULT);
+    eprintln!(
+        "{views} views and one without keys, {heads} heads, {lk} keys, masked {masked}, tiles {tiles}, {dtype:?}"
+    );
+    if masked {
+        // The view that sees no key: output 0 and no gradient to its queries.
+        let last = views * heads * lq * d;
+        assert!(on_gpu[0][last..].iter().all(|&x| x == 0.0), "output of queries without keys");
+        assert!(on_gpu[1][last..].iter().all(|&x| x == 0.0), "dq of queries without keys");
+    }
+    match dtype {
+        DType::F16 => assert_within(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu, F16_TOLERANCE),
+        _ => assert_same(&["output", "dq", "dk", "dv"], &on_cpu, &on_gpu),
     }
 }
 
-/// Output and the gradients of q, k and v of `sum(attention * weights)` on `device`.
+fn values_f32(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// Output and the gradients of q, k and v of `sum(attention * weights)` on `device`, with every
+/// input in `dtype` (the values returned as f32).
 fn attention_and_gradients(
     device: &Device,
     [q, k, v]: [&Tensor<4>; 3],
     weights: &Tensor<4>,
     hidden: Option<&Tensor<4, Bool>>,
+    dtype: burn::tensor::DType,
 ) -> [Vec<f32>; 4] {
     use burn::backend::Dispatch;
     use scenemotion_model::ops::attention::AttentionBackend;
 
-    let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).require_grad();
-    let (q, k, v) = (on(q), on(k), on(v));
+    let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), device).cast(dtype);
+    let (q, k, v) = (on(q).require_grad(), on(k).require_grad(), on(v).require_grad());
     let (qd, kd, vd) = (q.clone().into_dispatch(), k.clone().into_dispatch(), v.clone().into_dispatch());
     let out = Tensor::<4>::from_dispatch(match hidden {
         Some(hidden) => <Dispatch as AttentionBackend>::masked_attention(
@@ -108,8 +167,9 @@ fn attention_and_gradients(
         ),
         None => <Dispatch as AttentionBackend>::unmasked_attention(qd, kd, vd),
     });
-    let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
-    let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+    assert_eq!(out.dtype(), dtype, "the output's type");
+    let grads = (out.clone() * on(weights)).sum().backward();
+    let values = |t: Tensor<4>| t.cast(burn::tensor::DType::F32).into_data().try_to_vec::<f32>().unwrap();
     [values(out), values(q.grad(&grads).unwrap()), values(k.grad(&grads).unwrap()), values(v.grad(&grads).unwrap())]
 }
 
@@ -371,9 +431,91 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
 
 /// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
 fn assert_same(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>]) {
+    assert_within(names, on_cpu, on_gpu, 1e-4);
+}
+
+/// Every value within `tolerance` of the CPU's, relative to it (magnitudes under 1 taken as 1).
+fn assert_within(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>], tolerance: f32) {
     for (name, (a, b)) in names.iter().zip(on_cpu.iter().zip(on_gpu)) {
         assert_eq!(a.len(), b.len(), "{name}: lengths");
         let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
-        assert!(worst < 1e-4, "{name}: largest relative difference {worst}");
+        eprintln!("{name}: largest relative difference {worst:.2e}");
+        assert!(worst < tolerance, "{name}: largest relative difference {worst}");
     }
+}
+
+/// f16-mixed against f32 on wgpu, on the real scenario: the paper's model's trajectories and
+/// loss, and the tiny model's parameter gradients (the paper's backward pass takes minutes on
+/// the software Vulkan). f16 keeps 11 significant bits (a relative 4.9e-4 a rounding); each
+/// product's operands are rounded once and its result once, through 18 layers whose residual
+/// sums and normalisation stay f32, so the outputs move by about 1e-3 of their scale. Measured:
+/// trajectories 7.6e-4 of their scale, the loss 2.5e-5, the gradient 9.2e-4 of its norm (at
+/// loss scale 2^10: 2^11 and up overflow f16 at this untrained model); the bounds are five
+/// times that.
+#[test]
+fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
+    let _generator = take_the_generator();
+    use scenemotion_model::network::loss::{Winner, loss};
+    use scenemotion_model::precision::{Precision, set_precision};
+
+    let bytes = batch_bytes(&real_scenario());
+    let batch = BatchRef::parse(bytes.as_slice()).unwrap();
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
+    let relative = |a: &[f32], b: &[f32]| {
+        let scale = a.iter().fold(0f32, |m, x| m.max(x.abs()));
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    };
+
+    let config = ModelConfig { dropout: 0.0, ..ModelConfig::default() };
+    gpu.seed(6);
+    let model = SceneMotion::new(&config, &gpu);
+    let forward = |precision: Precision| {
+        set_precision(precision);
+        let x = Inputs::from_batch(&batch, &gpu).unwrap();
+        let out = model.forward(&x, &config);
+        let total = loss(&out, &x.targets, Winner::Joint).total.into_scalar::<f32>();
+        (out.trajectories.into_data().try_to_vec::<f32>().unwrap(), total)
+    };
+    let (trajectories, total) = forward(Precision::F32);
+    let (mixed_trajectories, mixed_total) = forward(Precision::F16Mixed);
+    let (trajectory_error, loss_error) =
+        (relative(&trajectories, &mixed_trajectories), (total - mixed_total).abs() / total.abs());
+    eprintln!(
+        "paper model, f16-mixed against f32: trajectories {trajectory_error:.2e} of their scale, loss {loss_error:.2e}"
+    );
+
+    let tiny = ModelConfig { dropout: 0.0, ..ModelConfig::tiny() };
+    let model = SceneMotion::new(&tiny, &gpu);
+    // The loss times a scale, so that small gradients survive f16, and the gradients unscaled.
+    let gradients = |precision: Precision, scale: f32| {
+        set_precision(precision);
+        let x = Inputs::from_batch(&batch, &gpu).unwrap();
+        let total = loss(&model.forward(&x, &tiny), &x.targets, Winner::Joint).total.mul_scalar(scale);
+        let grads = burn::optim::GradientsParams::from_grads(total.backward(), &model);
+        let mut values = parameter_gradients(&model, &grads);
+        values.iter_mut().flatten().for_each(|g| *g /= scale);
+        values
+    };
+    let exact = gradients(Precision::F32, 1.0);
+    // As the trainer's loss scale: halved from 2^16 while the scaled gradients overflow f16.
+    let mut scale = 65_536.0;
+    let mixed = loop {
+        let mixed = gradients(Precision::F16Mixed, scale);
+        if mixed.iter().flatten().all(|g| g.is_finite()) || scale < 1.0 {
+            break mixed;
+        }
+        scale /= 2.0;
+    };
+    set_precision(Precision::F32);
+    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let (all, all_mixed) = (exact.concat(), mixed.concat());
+    let difference: Vec<f32> = all.iter().zip(&all_mixed).map(|(a, b)| a - b).collect();
+    let gradient_error = norm(&difference) / norm(&all);
+    eprintln!(
+        "tiny model, f16-mixed at loss scale {scale} against f32: the gradient differs by {gradient_error:.2e} of its norm"
+    );
+
+    assert!(trajectory_error < 4e-3, "trajectories differ by {trajectory_error:.2e} of their scale");
+    assert!(loss_error < 2e-4, "the loss differs by {loss_error:.2e}");
+    assert!(gradient_error < 5e-3, "the gradient differs by {gradient_error:.2e} of its norm");
 }

@@ -59,6 +59,9 @@ pub struct TrainState {
     /// starts at step 0 with its own config (fine-tuning).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weights_from: Option<String>,
+    /// f16-mixed runs' dynamic loss scale; absent in f32 runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scaler: Option<crate::loss_scale::LossScaler>,
 }
 
 impl TrainState {

@@ -165,6 +165,18 @@ pub struct BackendConfig {
     pub name: String,
     /// GPU index for `wgpu`; by default the local rank (one GPU per trainer of a machine).
     pub device_index: Option<usize>,
+    /// The GPU attention kernels' blocks, `ROWSxCOLS`: threads (queries or keys) per workgroup
+    /// and rows of each tile staged in shared memory. Not read by the CPU backend.
+    pub attention_tiles: scenemotion_model::ops::attention::GpuTiles,
+    /// `f32`, or `f16-mixed`: matrix products and attention in f16, the rest (the weights, the
+    /// optimizer's moments, normalisation, softmax statistics, the loss, clipping) in f32,
+    /// with dynamic loss scaling. wgpu only.
+    pub precision: scenemotion_model::precision::Precision,
+    /// The loss scale of f16-mixed's first step (torch.amp's GradScaler starts at 2^16).
+    pub loss_scale_start: f32,
+    /// The scale doubles after this many steps in a row without an overflow; an overflow halves
+    /// it and skips the step.
+    pub loss_scale_growth_steps: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -263,7 +275,14 @@ impl Default for MetricsConfig {
 
 impl Default for BackendConfig {
     fn default() -> Self {
-        BackendConfig { name: "cpu".into(), device_index: None }
+        BackendConfig {
+            name: "cpu".into(),
+            device_index: None,
+            attention_tiles: Default::default(),
+            precision: Default::default(),
+            loss_scale_start: 65_536.0,
+            loss_scale_growth_steps: 2_000,
+        }
     }
 }
 
@@ -288,6 +307,20 @@ impl TrainConfig {
     pub fn check(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.to_string()));
         self.model.check().map_err(|e| TrainError::Config(e.to_string()))?;
+        if self.backend.precision == scenemotion_model::precision::Precision::F16Mixed {
+            if self.backend.name != "wgpu" {
+                return Err(TrainError::Config(format!(
+                    "backend.precision = \"f16-mixed\" needs backend.name = \"wgpu\": the `{}` backend computes in f32 only",
+                    self.backend.name
+                )));
+            }
+            let start = self.backend.loss_scale_start;
+            if !(start.is_finite() && start >= 1.0) || self.backend.loss_scale_growth_steps == 0 {
+                return bad(
+                    "backend.loss_scale_start must be finite and at least 1, and backend.loss_scale_growth_steps at least 1",
+                );
+            }
+        }
         if self.data.batch_scenes == 0 || self.validation.batch_scenes == 0 {
             return bad("batch_scenes must be at least 1");
         }

@@ -160,6 +160,13 @@ impl FlatGradients {
         norm
     }
 
+    /// Divides every gradient by a loss scale (multiplies by its inverse, exactly so for the
+    /// powers of two the scaler uses).
+    pub fn unscale(&mut self, scale: f32) {
+        let inverse = 1.0 / scale;
+        self.values.iter_mut().for_each(|v| *v *= inverse);
+    }
+
     /// The gradients for the optimizer, on the device they came from.
     pub fn into_params(self) -> GradientsParams {
         let mut grads = GradientsParams::new();

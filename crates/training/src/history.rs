@@ -64,6 +64,9 @@ impl History {
             ("train/data_wait_share", r.data_wait.as_secs_f64() / seconds),
             ("train/collective_wait_share", r.collective_wait.as_secs_f64() / seconds),
         ];
+        if let Some(scale) = r.loss_scale {
+            values.push(("train/loss_scale", f64::from(scale)));
+        }
         let nll = nll_tag(r.stage, "train");
         if !r.skipped {
             values.extend([

@@ -1,6 +1,7 @@
 //! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
 //! clipping and averaging (`grads`), checkpoints (`checkpoint`), validation (`validate`), the
-//! run's TensorBoard history (`history`) and the training loop (`trainer`).
+//! run's TensorBoard history (`history`), f16-mixed's dynamic loss scale (`loss_scale`) and the
+//! training loop (`trainer`).
 //!
 //! Invariants: a run is a pure function of its config and its data: batches come in plan
 //! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
@@ -11,6 +12,7 @@ pub mod config;
 pub mod distributed;
 pub mod grads;
 pub mod history;
+pub mod loss_scale;
 pub mod trainer;
 pub mod validate;
 

@@ -10,6 +10,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use scenemotion_model::network::loss::{LossCounts, Winner, loss_normalised};
 use scenemotion_model::ops::adamw::FusedAdamW;
+use scenemotion_model::precision::{Precision, set_precision};
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
@@ -19,6 +20,7 @@ use crate::checkpoint::{self, Checkpoint, FORMAT_VERSION, TrainState};
 use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
 use crate::history::{self, History};
+use crate::loss_scale::LossScaler;
 use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
 
@@ -36,6 +38,10 @@ pub struct StepReport {
     pub gradient_norm: f64,
     /// The loss or the gradient was not finite: no update was made.
     pub skipped: bool,
+    /// Of those, skipped because f16-mixed's scaled gradients overflowed.
+    pub overflow: bool,
+    /// f16-mixed's loss scale after the step.
+    pub loss_scale: Option<f32>,
     pub scenes: usize,
     pub data_wait: Duration,
     /// Time in collectives (loss counts, the loss, the gradient all-reduce).
@@ -102,6 +108,8 @@ fn fresh_state(config: &TrainConfig, weights_from: Option<String>) -> TrainState
         samples_trained: 0,
         validated_epochs: 0,
         weights_from,
+        loss_scaler: (config.backend.precision == Precision::F16Mixed)
+            .then(|| LossScaler::new(config.backend.loss_scale_start)),
     }
 }
 
@@ -246,6 +254,7 @@ impl Trainer {
     /// summed, so the update is that of one batch holding them all.
     pub fn step(&mut self, batches: &[scenemotion_samples::BatchRef<'_>]) -> Result<StepReport, TrainError> {
         let started = Instant::now();
+        set_precision(self.config.backend.precision);
         let first = batches.first().ok_or_else(|| TrainError::Config("a step needs a batch".into()))?;
         let position = Position { epoch: first.epoch, batch: first.batch_index };
         let stage = stage_of(&self.config, position.epoch);
@@ -289,7 +298,12 @@ impl Trainer {
             if !t.is_finite() {
                 break;
             }
-            let grads = GradientsParams::from_grads(parts.total.backward(), &self.model);
+            // f16-mixed: the scaled loss's gradients, so that small ones survive f16.
+            let objective = match &self.state.loss_scaler {
+                Some(scaler) => parts.total.mul_scalar(scaler.scale),
+                None => parts.total,
+            };
+            let grads = GradientsParams::from_grads(objective.backward(), &self.model);
             if inputs.len() == 1 {
                 single = Some(grads);
             } else {
@@ -319,6 +333,8 @@ impl Trainer {
         }
         let mut gradient_norm = f64::NAN;
         let mut skipped = true;
+        // The loss scale at which the scaled gradients overflowed (f16-mixed).
+        let mut overflow = None;
         if total.is_finite() {
             let flat = match (&self.dp, single, summed) {
                 (Some(dp), Some(grads), _) => {
@@ -341,8 +357,16 @@ impl Trainer {
                 (Some(_), None, None) => None,
             };
             if let Some(mut flat) = flat {
+                if let Some(scaler) = &self.state.loss_scaler {
+                    flat.unscale(scaler.scale);
+                }
                 gradient_norm = flat.clip(self.config.optim.clip_norm);
                 skipped = !gradient_norm.is_finite();
+                if let Some(scaler) = &mut self.state.loss_scaler {
+                    // Every rank holds the same summed gradients, so every rank decides alike.
+                    overflow = skipped.then_some(scaler.scale);
+                    scaler.update(!skipped, self.config.backend.loss_scale_growth_steps);
+                }
                 if !skipped {
                     let model = self.model.clone();
                     self.model = self.optimizer.step(learning_rate, model, flat.into_params());
@@ -352,7 +376,12 @@ impl Trainer {
         let bytes_sent = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent()) - bytes_before;
         let scenes: usize = batches.iter().map(|b| b.scenes).sum();
         self.state.step += 1;
-        if skipped {
+        if let Some(scale) = overflow {
+            // Expected now and then in f16-mixed: not the guard's business.
+            self.state.skipped_steps += 1;
+            let halved = self.state.loss_scaler.map_or(f32::NAN, |s| s.scale);
+            tracing::warn!(step = self.state.step, batch = %position, loss = total, "gradients overflowed at loss scale {scale}: step skipped, scale now {halved}");
+        } else if skipped {
             self.state.skipped_steps += 1;
             self.state.nonfinite_in_row += 1;
             tracing::warn!(step = self.state.step, batch = %position, loss = total, gradient_norm, "non-finite loss or gradient: step skipped");
@@ -371,6 +400,8 @@ impl Trainer {
             learning_rate,
             gradient_norm,
             skipped,
+            overflow: overflow.is_some(),
+            loss_scale: self.state.loss_scaler.map(|s| s.scale),
             scenes,
             data_wait: Duration::ZERO,
             communication,
@@ -561,6 +592,10 @@ impl Trainer {
             m.next_epoch.set(next.epoch as i64);
             m.next_batch.set(next.batch as i64);
         }
+        m.loss_scale.set(r.loss_scale.map_or(1.0, f64::from));
+        if r.overflow {
+            m.overflow_steps.inc();
+        }
         if r.skipped {
             m.skipped_steps.inc();
         } else {
@@ -579,6 +614,7 @@ impl Trainer {
     /// Validates the current weights with the loss of the current stage.
     pub fn validate(&mut self, set: &mut ValidationSet) -> Result<ValidationReport, TrainError> {
         let started = Instant::now();
+        set_precision(self.config.backend.precision);
         let model = self.model.valid();
         let device = self.device.clone().inner();
         let stage = stage_of(&self.config, self.state.epoch.min(self.config.epochs() - 1));

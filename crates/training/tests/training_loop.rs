@@ -1,84 +1,15 @@
 //! The training loop on generated scenes with the tiny model: exact resume, the non-finite
 //! guard, gradient clipping and checkpoint retention.
 
-use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
-use burn::module::{Module, ModuleVisitor, Param};
-use burn::prelude::Tensor;
-
-use scenemotion_formats::Scenario;
-use scenemotion_samples::order::{Sampling, Share};
-use scenemotion_samples::{AlignedBytes, Array, Augmentation, Dims, Layout, MemoryScenes, Ranking};
+use scenemotion_samples::{AlignedBytes, Array, Dims, Layout};
 use scenemotion_training::checkpoint;
 use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
-use scenemotion_transport::{BatchSource, InProcess, Plan, Position, ReceivedBatch, TransportError};
+use scenemotion_transport::{BatchSource, InProcess, Position, ReceivedBatch, TransportError};
 
-/// burn seeds its CPU backend's generator process-wide: tests that train take turns.
-static ONE_TRAINER_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn scenes(n: u64) -> &'static [Scenario] {
-    Box::leak((0..n).map(|i| scenemotion_synth::generate(11, i)).collect::<Vec<_>>().into_boxed_slice())
-}
-
-fn config(out: &Path, extra: &[&str]) -> TrainConfig {
-    let mut overrides = vec![
-        format!("run.out={:?}", out.display().to_string()),
-        "run.seed=5".into(),
-        "data.train=[\"generated\"]".into(),
-        "data.batch_scenes=2".into(),
-        "data.sampling=\"shuffle\"".into(),
-        "schedule.joint_epochs=2".into(),
-        "schedule.marginal_epochs=1".into(),
-        "checkpoint.every_steps=0".into(),
-        "optim.lr=1e-3".into(),
-        "optim.halve_every_epochs=1".into(),
-    ];
-    overrides.extend(extra.iter().map(|s| s.to_string()));
-    let tiny =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/model-tiny.toml")).unwrap();
-    let model: String = tiny.lines().filter(|l| !l.starts_with('#')).map(|l| format!("{l}\n")).collect();
-    // Dropout on, so that resuming must also reproduce the random masks.
-    TrainConfig::parse(&format!("[model]\n{model}"), &[overrides, vec!["model.dropout=0.1".into()]].concat()).unwrap()
-}
-
-fn plan(config: &TrainConfig, scenes: usize) -> Plan {
-    Plan {
-        seed: config.run.seed,
-        epochs: config.epochs(),
-        sampling: Sampling::Shuffle,
-        share: Share { rank: 0, world_size: 1, batch_scenes: config.data.batch_scenes },
-        dims: Dims::WOMD,
-        augmentation: Some(Augmentation::PAPER),
-        scenes,
-    }
-}
-
-fn source(config: &TrainConfig, data: &'static [Scenario], from: Position) -> InProcess {
-    let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
-    InProcess::new(plan(config, data.len()), Box::new(scenes), from)
-}
-
-/// Every weight's bits, in module order (parameter ids differ between runs, values must not).
-fn weights(trainer: &Trainer) -> Vec<u32> {
-    struct Bits(Vec<u32>);
-    impl ModuleVisitor for Bits {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.0.extend(param.val().into_data().iter::<f32>().map(f32::to_bits));
-        }
-    }
-    let mut bits = Bits(Vec::new());
-    trainer.model().visit(&mut bits);
-    bits.0
-}
-
-fn losses(trainer: &mut Trainer, source: &mut dyn BatchSource) -> Vec<(u64, u64)> {
-    let mut seen = Vec::new();
-    trainer
-        .run(source, None, &AtomicBool::new(false), &mut |r: &StepReport| seen.push((r.step, r.loss.to_bits())))
-        .unwrap();
-    seen
-}
+mod common;
+use common::{ONE_TRAINER_AT_A_TIME, config, losses, plan, scenes, source, weights};
 
 #[test]
 fn a_run_stopped_and_resumed_continues_bit_for_bit() {

@@ -10,6 +10,7 @@ use crate::ops::attention::AttentionBackend;
 use crate::ops::dense::{dense, with_weights};
 use crate::ops::dropout::dropout;
 use crate::ops::norm::normalise;
+use crate::precision::{operand, result};
 
 use crate::ModelConfig;
 
@@ -57,7 +58,7 @@ impl Attention {
             None => Tensor::zeros([hidden], &q.device()),
         };
         let q = split(with_weights(q, self.query.weight.val().mul_scalar(scale), bias, false), lq);
-        let (k, v) = (split(k, lk), split(v, lk));
+        let (q, k, v) = (operand(q), operand(split(k, lk)), operand(split(v, lk)));
         let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
         let context = Tensor::<4>::from_dispatch(match mask {
             Some(mask) => {
@@ -65,7 +66,7 @@ impl Attention {
             }
             None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
         });
-        let context = context.swap_dims(1, 2).reshape([b, lq, hidden]);
+        let context = result(context).swap_dims(1, 2).reshape([b, lq, hidden]);
         let out = dense(&self.output, context, false);
         match mask {
             // Zero the output of a query whose keys are all masked.

@@ -7,6 +7,7 @@ use anyhow::Context;
 use burn::prelude::Device;
 use scenemotion_evaluation::Model;
 use scenemotion_model::ModelConfig;
+use scenemotion_model::precision::{Precision, set_precision};
 
 /// The device a backend name stands for.
 pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
@@ -31,6 +32,17 @@ pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
         }
         other => anyhow::bail!("unknown backend `{other}`: expected `cpu` or `wgpu`"),
     }
+}
+
+/// Sets this process's precision; f16-mixed needs the GPU backend.
+pub fn use_precision(backend: &str, precision: Precision) -> anyhow::Result<()> {
+    if precision == Precision::F16Mixed && backend != "wgpu" {
+        anyhow::bail!(
+            "precision f16-mixed needs the wgpu backend (`--backend wgpu`): the `{backend}` backend computes in f32 only"
+        );
+    }
+    set_precision(precision);
+    Ok(())
 }
 
 /// The model of a checkpoint on a backend's device.

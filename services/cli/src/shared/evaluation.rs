@@ -18,6 +18,7 @@ use scenemotion_metrics::av2::{Av2Accumulator, Av2Report, Av2Truth};
 use scenemotion_metrics::interactions::AgentForecast;
 use scenemotion_metrics::{Accumulator, REPORTED_TYPES, Report};
 use scenemotion_model::network::predict::ScenePrediction;
+use scenemotion_model::precision::Precision;
 use scenemotion_model::{ModelConfig, SceneMotion};
 use scenemotion_training::validate::OfficialMetrics;
 
@@ -140,10 +141,14 @@ pub struct ModelChoice {
     /// `cpu` or `wgpu`.
     #[arg(long, default_value = "cpu")]
     backend: String,
+    /// `f32`, or `f16-mixed` (matrix products and attention in f16, the rest in f32; wgpu only).
+    #[arg(long, default_value_t = Precision::F32)]
+    precision: Precision,
 }
 
 impl ModelChoice {
     pub fn forecaster(&self) -> anyhow::Result<Forecaster> {
+        crate::shared::device::use_precision(&self.backend, self.precision)?;
         match (&self.checkpoint, self.model.as_deref()) {
             (Some(checkpoint), _) => Ok(Forecaster::Model(Box::new(load_checkpoint(checkpoint, &self.backend)?))),
             (None, Some("constant-velocity")) => Ok(Forecaster::ConstantVelocity),

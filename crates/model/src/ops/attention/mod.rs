@@ -15,10 +15,85 @@ use burn::backend::ops::{AttentionModuleOptions, ModuleOps};
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn_flex::FlexTensor;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 mod cpu;
 #[cfg(feature = "wgpu")]
 mod gpu;
+
+/// The blocks of the GPU kernels (FlashAttention-2's structure): a workgroup of `rows` threads
+/// takes that many queries (forward, dQ) or keys (dK, dV), one each, and stages `cols` keys (or
+/// queries) at a time in shared memory. Written `ROWSxCOLS`, as `64x32`. A device with fewer
+/// threads per workgroup or less shared memory runs the largest blocks it can within these.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct GpuTiles {
+    pub rows: u32,
+    pub cols: u32,
+}
+
+impl GpuTiles {
+    /// 64 threads a workgroup; tiles of 32 rows of 64 + 64 values, 16.6 KB of shared memory.
+    pub const DEFAULT: GpuTiles = GpuTiles { rows: 64, cols: 32 };
+    /// The most threads a workgroup that any of wgpu's APIs allows.
+    const MOST: u32 = 1024;
+}
+
+impl Default for GpuTiles {
+    fn default() -> Self {
+        GpuTiles::DEFAULT
+    }
+}
+
+impl std::fmt::Display for GpuTiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.rows, self.cols)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("attention tiles `{given}`: expected ROWSxCOLS, each from 1 to 1024 (as 64x32)")]
+pub struct GpuTilesError {
+    given: String,
+}
+
+impl std::str::FromStr for GpuTiles {
+    type Err = GpuTilesError;
+
+    fn from_str(given: &str) -> Result<Self, Self::Err> {
+        let error = || GpuTilesError { given: given.to_owned() };
+        let (rows, cols) = given.split_once('x').ok_or_else(error)?;
+        let size = |s: &str| s.trim().parse::<u32>().ok().filter(|n| (1..=GpuTiles::MOST).contains(n));
+        Ok(GpuTiles { rows: size(rows).ok_or_else(error)?, cols: size(cols).ok_or_else(error)? })
+    }
+}
+
+impl TryFrom<String> for GpuTiles {
+    type Error = GpuTilesError;
+
+    fn try_from(given: String) -> Result<Self, Self::Error> {
+        given.parse()
+    }
+}
+
+impl From<GpuTiles> for String {
+    fn from(tiles: GpuTiles) -> String {
+        tiles.to_string()
+    }
+}
+
+/// The tiles every GPU attention kernel of this process uses from now on (rows in the high
+/// half, columns in the low).
+static GPU_TILES: AtomicU64 = AtomicU64::new(((GpuTiles::DEFAULT.rows as u64) << 32) | GpuTiles::DEFAULT.cols as u64);
+
+pub fn set_gpu_tiles(tiles: GpuTiles) {
+    GPU_TILES.store(((tiles.rows as u64) << 32) | tiles.cols as u64, Ordering::Relaxed);
+}
+
+pub fn gpu_tiles() -> GpuTiles {
+    let packed = GPU_TILES.load(Ordering::Relaxed);
+    GpuTiles { rows: (packed >> 32) as u32, cols: packed as u32 }
+}
 
 /// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
 /// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
@@ -36,8 +111,13 @@ pub trait AttentionBackend: Backend {
 
     /// The same with every key visible.
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::float_matmul(attention_weights::<Self>(q, k, None), v)
+        composed_unmasked::<Self>(q, k, v)
     }
+}
+
+/// Unmasked attention out of tensor operations.
+fn composed_unmasked<B: Backend>(q: FloatTensor<B>, k: FloatTensor<B>, v: FloatTensor<B>) -> FloatTensor<B> {
+    B::float_matmul(attention_weights::<B>(q, k, None), v)
 }
 
 /// Masked attention out of tensor operations.
@@ -111,7 +191,8 @@ fn hidden_keys(hidden: &FlexTensor) -> Option<Vec<u8>> {
 /// The callers scale q.
 const UNSCALED: AttentionModuleOptions = AttentionModuleOptions { scale: Some(1.0), softcap: None, is_causal: false };
 
-/// Our kernels (`gpu`) where the mask is per key, tensor operations otherwise.
+/// Our kernels (`gpu`) where the mask is per key and the inputs are f32 or f16, tensor
+/// operations otherwise.
 #[cfg(feature = "wgpu")]
 impl AttentionBackend for burn::backend::Cube {
     fn masked_attention(
@@ -120,14 +201,17 @@ impl AttentionBackend for burn::backend::Cube {
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
-        match gpu::key_validity(hidden.clone()) {
+        match gpu::key_validity(hidden.clone()).filter(|_| gpu::takes(&q, &k, &v)) {
             Some(valid) => gpu::attention(q, k, v, Some(valid)),
             None => composed_attention::<Self>(q, k, v, hidden),
         }
     }
 
     fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        gpu::attention(q, k, v, None)
+        match gpu::takes(&q, &k, &v) {
+            true => gpu::attention(q, k, v, None),
+            false => composed_unmasked::<Self>(q, k, v),
+        }
     }
 }
 
@@ -201,6 +285,9 @@ impl AttentionGradients for burn::backend::Cube {
         grad_out: FloatTensor<Self>,
         hidden: Option<BoolTensor<Self>>,
     ) -> [FloatTensor<Self>; 3] {
+        if !gpu::takes(&q, &k, &v) {
+            return composed_gradients::<Self>(q, k, v, out, grad_out, hidden);
+        }
         match hidden {
             None => gpu::gradients(q, k, v, out, grad_out, None),
             Some(hidden) => match gpu::key_validity(hidden.clone()) {

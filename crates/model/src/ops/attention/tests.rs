@@ -85,3 +85,25 @@ fn fused_attention_matches_attention_from_tensor_operations() {
         }
     }
 }
+
+#[test]
+fn gpu_tiles_are_read_as_rows_by_columns_and_anything_else_is_refused() {
+    use scenemotion_model::ops::attention::GpuTiles;
+
+    assert_eq!("64x32".parse::<GpuTiles>().unwrap(), GpuTiles { rows: 64, cols: 32 });
+    assert_eq!("1x1024".parse::<GpuTiles>().unwrap(), GpuTiles { rows: 1, cols: 1024 });
+    assert_eq!(GpuTiles::DEFAULT.to_string().parse::<GpuTiles>().unwrap(), GpuTiles::DEFAULT);
+    for bad in ["64", "64x", "x32", "0x32", "64x2048", "64*32", "ax32", ""] {
+        let error = bad.parse::<GpuTiles>().unwrap_err().to_string();
+        assert!(error.contains(&format!("`{bad}`")) && error.contains("ROWSxCOLS"), "{bad}: {error}");
+    }
+    // In a run config, as a string.
+    #[derive(serde::Deserialize)]
+    struct Backend {
+        attention_tiles: GpuTiles,
+    }
+    let backend: Backend = toml::from_str("attention_tiles = \"128x16\"").unwrap();
+    assert_eq!(backend.attention_tiles, GpuTiles { rows: 128, cols: 16 });
+    let error = toml::from_str::<Backend>("attention_tiles = \"128\"").err().unwrap().to_string();
+    assert!(error.contains("ROWSxCOLS"), "{error}");
+}

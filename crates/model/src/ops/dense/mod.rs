@@ -13,6 +13,7 @@ use burn::prelude::*;
 use burn::tensor::activation;
 
 use crate::kernels::cpu_tensors::contiguous;
+use crate::precision::{Precision, operand, precision, result};
 
 mod cpu;
 #[cfg(feature = "wgpu")]
@@ -172,7 +173,7 @@ pub fn dense<const D: usize>(linear: &Linear, x: Tensor<D>, relu: bool) -> Tenso
     match &linear.bias {
         Some(bias) => with_weights(x, linear.weight.val(), bias.val(), relu),
         None => {
-            let out = linear.forward(x);
+            let out = result(burn::tensor::module::linear(operand(x), operand(linear.weight.val()), None));
             if relu { activation::relu(out) } else { out }
         }
     }
@@ -180,6 +181,13 @@ pub fn dense<const D: usize>(linear: &Linear, x: Tensor<D>, relu: bool) -> Tenso
 
 /// `x W + b`, then ReLU when `relu`, as one operation: W [in, out], b [out].
 pub fn with_weights<const D: usize>(x: Tensor<D>, weight: Tensor<2>, bias: Tensor<1>, relu: bool) -> Tensor<D> {
+    if precision() == Precision::F16Mixed {
+        // The product in f16 operands, its bias and ReLU in f32 (burn's operations: the fused
+        // ones take f32).
+        let product = result(burn::tensor::module::linear(operand(x), operand(weight), None));
+        let out = product + bias.unsqueeze::<D>();
+        return if relu { activation::relu(out) } else { out };
+    }
     Tensor::from_dispatch(<Dispatch as DenseBackend>::dense(
         x.into_dispatch(),
         weight.into_dispatch(),

@@ -10,6 +10,8 @@ use burn::optim::GradientsParams;
 use scenemotion_formats::Scenario;
 use scenemotion_model::network::loss::{Winner, loss};
 use scenemotion_model::ops::adamw::FusedAdamW;
+use scenemotion_model::ops::attention::{GpuTiles, set_gpu_tiles};
+use scenemotion_model::precision::Precision;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
@@ -39,6 +41,13 @@ pub struct Args {
     /// GPU index for `wgpu`.
     #[arg(long, default_value_t = 0)]
     device_index: usize,
+    /// The GPU attention kernels' blocks, ROWSxCOLS: threads (queries or keys) per workgroup and
+    /// rows of each tile staged in shared memory.
+    #[arg(long, default_value_t = GpuTiles::DEFAULT)]
+    attention_tiles: GpuTiles,
+    /// `f32`, or `f16-mixed` (matrix products and attention in f16, the rest in f32; wgpu only).
+    #[arg(long, default_value_t = Precision::F32)]
+    precision: Precision,
     /// Also write every figure to this file as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -83,8 +92,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let config = load_config(args.config.as_ref())?;
     let s = first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
-    println!("scenario {} ({} tracks), backend {}, {threads} CPU threads", s.scenario_id, s.tracks.len(), args.backend);
+    let tiles =
+        if args.backend == "cpu" { String::new() } else { format!(", attention tiles {}", args.attention_tiles) };
+    println!(
+        "scenario {} ({} tracks), backend {}{tiles}, {threads} CPU threads",
+        s.scenario_id,
+        s.tracks.len(),
+        args.backend
+    );
     let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
+    set_gpu_tiles(args.attention_tiles);
+    crate::shared::device::use_precision(&args.backend, args.precision)?;
     device.seed(0);
     let model = SceneMotion::new(&config, &device);
     let mut forward_figures = Vec::new();
@@ -170,6 +188,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let figures = serde_json::json!({
             "backend": args.backend,
+            "attention_tiles": args.attention_tiles,
+            "precision": args.precision,
             "scenario": s.scenario_id,
             "tracks": s.tracks.len(),
             "iterations": args.iterations,
