@@ -41,10 +41,7 @@ groups:
       - alert: ScenemotionNonFiniteLoss
         # Less the steps f16-mixed skips for an overflow of its scaled gradients (expected; each
         # halves the loss scale), where a trainer exports that counter.
-        expr: >
-          increase(scenemotion_train_skipped_steps_total[10m])
-          - (increase(scenemotion_train_overflow_skipped_steps_total[10m]) or 0 * increase(scenemotion_train_skipped_steps_total[10m]))
-          > 0
+        expr: increase(scenemotion_train_skipped_steps_total[10m]) - (increase(scenemotion_train_overflow_skipped_steps_total[10m]) or 0 * increase(scenemotion_train_skipped_steps_total[10m])) > 0
         labels: {severity: warning}
         annotations:
           summary: "Rank {{ $labels.rank }} of {{ $labels.job }} skipped steps for a NaN or infinite loss or gradient"
