@@ -19,6 +19,12 @@ impl LossScaler {
         LossScaler { scale: start, clean_steps: 0 }
     }
 
+    /// Below 1 after overflows: the gradients overflow f16 even unscaled, which is divergence
+    /// (the non-finite guard counts such steps), not a scale still to be found.
+    pub fn diverging(&self) -> bool {
+        self.scale < 1.0
+    }
+
     /// Takes in whether this step's unscaled gradients were finite.
     pub fn update(&mut self, finite: bool, growth_steps: u64) {
         if finite {
@@ -50,5 +56,10 @@ mod tests {
             s.update(true, 3);
         }
         assert_eq!(s, LossScaler { scale: 65_536.0, clean_steps: 0 });
+        assert!(!s.diverging());
+        let mut low = LossScaler::new(1.0);
+        assert!(!low.diverging());
+        low.update(false, 3);
+        assert!(low.diverging(), "overflowing at scale 1 is divergence");
     }
 }

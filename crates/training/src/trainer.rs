@@ -377,9 +377,13 @@ impl Trainer {
         let scenes: usize = batches.iter().map(|b| b.scenes).sum();
         self.state.step += 1;
         if let Some(scale) = overflow {
-            // Expected now and then in f16-mixed: not the guard's business.
+            // Expected now and then in f16-mixed: not the guard's business, unless the
+            // gradients overflow even unscaled (a scale below 1), which is divergence.
             self.state.skipped_steps += 1;
             let halved = self.state.loss_scaler.map_or(f32::NAN, |s| s.scale);
+            if self.state.loss_scaler.is_some_and(|s| s.diverging()) {
+                self.state.nonfinite_in_row += 1;
+            }
             tracing::warn!(step = self.state.step, batch = %position, loss = total, "gradients overflowed at loss scale {scale}: step skipped, scale now {halved}");
         } else if skipped {
             self.state.skipped_steps += 1;
