@@ -42,6 +42,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     a["vendor_id"].as_u64().unwrap_or_default(),
                     a["device_id"].as_u64().unwrap_or_default(),
                 );
+                println!(
+                    "  kernels compiled to {} ({}); cooperative-matrix shapes: none; f16 in shaders (f16-mixed): {}; largest storage binding {} MB",
+                    a["compiler"].as_str().unwrap_or_default().to_uppercase(),
+                    a["compiler_reason"].as_str().unwrap_or_default(),
+                    if a["shader_f16"].as_bool().unwrap_or_default() { "yes" } else { "no" },
+                    a["max_storage_buffer_binding_bytes"].as_u64().unwrap_or_default() >> 20,
+                );
             }
         }
     }
@@ -87,6 +94,15 @@ fn wgpu_adapters() -> Vec<serde_json::Value> {
                 "vendor_id": info.vendor,
                 "device_id": info.device,
                 "max_buffer_size_bytes": adapter.limits().max_buffer_size,
+                "max_storage_buffer_binding_bytes": adapter.limits().max_storage_buffer_binding_size,
+                // f16-mixed needs f16 arithmetic in shaders.
+                "shader_f16": adapter.features().contains(wgpu::Features::SHADER_F16),
+                // This build compiles every kernel to WGSL (burn's SPIR-V route, its `vulkan`
+                // feature, is not built), and only that route registers cooperative-matrix
+                // (tensor-core) tile shapes.
+                "compiler": "wgsl",
+                "compiler_reason": "this build has no `vulkan` feature (burn's SPIR-V route): kernels go through WGSL and naga",
+                "cooperative_matrix_shapes": [],
             })
         })
         .collect()
