@@ -25,10 +25,6 @@ pub enum Precision {
     F16Mixed,
 }
 
-impl Precision {
-    pub const NAMES: [&'static str; 2] = ["f32", "f16-mixed"];
-}
-
 impl std::fmt::Display for Precision {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
