@@ -150,7 +150,7 @@ fn attention_and_gradients(
     [q, k, v]: [&Tensor<4>; 3],
     weights: &Tensor<4>,
     hidden: Option<&Tensor<4, Bool>>,
-    dtype: burn::tensor::DType,
+    dtype: DType,
 ) -> [Vec<f32>; 4] {
     use burn::backend::Dispatch;
     use scenemotion_model::ops::attention::AttentionBackend;
@@ -169,7 +169,7 @@ fn attention_and_gradients(
     });
     assert_eq!(out.dtype(), dtype, "the output's type");
     let grads = (out.clone() * on(weights)).sum().backward();
-    let values = |t: Tensor<4>| t.cast(burn::tensor::DType::F32).into_data().try_to_vec::<f32>().unwrap();
+    let values = |t: Tensor<4>| values_f32(t.cast(DType::F32));
     [values(out), values(q.grad(&grads).unwrap()), values(k.grad(&grads).unwrap()), values(v.grad(&grads).unwrap())]
 }
 

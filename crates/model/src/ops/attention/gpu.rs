@@ -36,6 +36,31 @@ use burn_cubecl::ops::numeric::empty_device_dtype;
 /// The log-sum-exp of a query with no visible key: exp(s - NO_KEY) is 0 for every score.
 const NO_KEY: f32 = 3.0e38;
 
+/// `width` zeros in registers.
+#[cube]
+fn zeroed(#[comptime] width: usize) -> Array<f32> {
+    let mut a = Array::<f32>::new(width);
+    #[unroll]
+    for t in 0..width {
+        a[t] = 0.0_f32;
+    }
+    a
+}
+
+/// Row `row` of a contiguous [rows, width] tensor in registers, as f32; zeros for a thread past
+/// the last row.
+#[cube]
+fn row_of<E: Float>(source: &Tensor<E>, row: usize, active: bool, #[comptime] width: usize) -> Array<f32> {
+    let mut a = zeroed(width);
+    if active {
+        #[unroll]
+        for t in 0..width {
+            a[t] = f32::cast_from(source[row * width + t]);
+        }
+    }
+    a
+}
+
 /// Copies the `cols` rows of `width` values from `start` of a [rows_total, width] block at
 /// `base` (rows past `end` as zeros) into `tile`, every thread of the cube taking its share.
 #[cube]
@@ -117,22 +142,8 @@ fn forward_kernel<E: Float>(
     while bh < batch_heads {
         let b = bh / q.shape(1);
         let row = bh * seq_q + i;
-        let mut query = Array::<f32>::new(head_dim);
-        let mut acc = Array::<f32>::new(val_dim);
-        #[unroll]
-        for t in 0..head_dim {
-            query[t] = 0.0_f32;
-        }
-        if active {
-            #[unroll]
-            for t in 0..head_dim {
-                query[t] = f32::cast_from(q[row * head_dim + t]);
-            }
-        }
-        #[unroll]
-        for t in 0..val_dim {
-            acc[t] = 0.0_f32;
-        }
+        let query = row_of::<E>(q, row, active, head_dim);
+        let mut acc = zeroed(val_dim);
         let mut max = f32::new(-1.0e30_f32);
         let mut sum = 0.0_f32;
         let mut start = 0usize;
@@ -223,29 +234,12 @@ fn dq_kernel<E: Float>(
     while bh < batch_heads {
         let b = bh / q.shape(1);
         let row = bh * seq_q + i;
-        let mut query = Array::<f32>::new(head_dim);
-        let mut grad = Array::<f32>::new(val_dim);
-        let mut acc = Array::<f32>::new(head_dim);
-        #[unroll]
-        for t in 0..head_dim {
-            query[t] = 0.0_f32;
-            acc[t] = 0.0_f32;
-        }
-        #[unroll]
-        for t in 0..val_dim {
-            grad[t] = 0.0_f32;
-        }
+        let query = row_of::<E>(q, row, active, head_dim);
+        let grad = row_of::<E>(grad_out, row, active, val_dim);
+        let mut acc = zeroed(head_dim);
         let mut lse = f32::new(NO_KEY);
         let mut d = 0.0_f32;
         if active {
-            #[unroll]
-            for t in 0..head_dim {
-                query[t] = f32::cast_from(q[row * head_dim + t]);
-            }
-            #[unroll]
-            for t in 0..val_dim {
-                grad[t] = f32::cast_from(grad_out[row * val_dim + t]);
-            }
             lse = stats[row * 2];
             d = stats[row * 2 + 1];
         }
@@ -322,33 +316,15 @@ fn dkv_kernel<E: Float>(
     while bh < batch_heads {
         let b = bh / q.shape(1);
         let key_row = bh * seq_k + j;
-        let mut key = Array::<f32>::new(head_dim);
-        let mut value = Array::<f32>::new(val_dim);
-        let mut acc_k = Array::<f32>::new(head_dim);
-        let mut acc_v = Array::<f32>::new(val_dim);
-        #[unroll]
-        for t in 0..head_dim {
-            key[t] = 0.0_f32;
-            acc_k[t] = 0.0_f32;
-        }
-        #[unroll]
-        for t in 0..val_dim {
-            value[t] = 0.0_f32;
-            acc_v[t] = 0.0_f32;
-        }
+        let key = row_of::<E>(k, key_row, active, head_dim);
+        let value = row_of::<E>(v, key_row, active, val_dim);
+        let mut acc_k = zeroed(head_dim);
+        let mut acc_v = zeroed(val_dim);
         let mut seen = false;
         if active {
             seen = true;
             if masked {
                 seen = side[validity + b * seq_k + j] > 0.5_f32;
-            }
-            #[unroll]
-            for t in 0..head_dim {
-                key[t] = f32::cast_from(k[key_row * head_dim + t]);
-            }
-            #[unroll]
-            for t in 0..val_dim {
-                value[t] = f32::cast_from(v[key_row * val_dim + t]);
             }
         }
         let mut start = 0usize;

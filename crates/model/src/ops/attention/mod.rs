@@ -201,7 +201,7 @@ impl AttentionBackend for burn::backend::Cube {
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
     ) -> FloatTensor<Self> {
-        match gpu::key_validity(hidden.clone()).filter(|_| gpu::takes(&q, &k, &v)) {
+        match gpu::takes(&q, &k, &v).then(|| gpu::key_validity(hidden.clone())).flatten() {
             Some(valid) => gpu::attention(q, k, v, Some(valid)),
             None => composed_attention::<Self>(q, k, v, hidden),
         }
