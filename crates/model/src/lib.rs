@@ -8,12 +8,15 @@
 //! - `kernels`: what the kernels of several operations share.
 //!
 //! Beside them: the model's dimensions (`config`), weights on disk (`weights`), the parameter
-//! summary (`summary`) and mixed precision (`precision`).
+//! summary (`summary`), mixed precision (`precision`) and, with wgpu, the route a GPU device's
+//! kernels take (`gpu`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
 
 pub mod config;
+#[cfg(feature = "wgpu")]
+pub mod gpu;
 mod kernels;
 pub mod network;
 pub mod ops;

@@ -1,5 +1,6 @@
-//! The wgpu path computes what the CPU path computes (run with `--features wgpu`; on a machine
-//! without a GPU, Mesa's software Vulkan serves).
+//! The wgpu path computes what the CPU path computes (run with `--features wgpu`, or `vulkan` for
+//! the SPIR-V route; on a machine without a GPU, Mesa's software Vulkan serves, where the SPIR-V
+//! route runs only the kernels without shared memory: docs/gpu.md).
 #![cfg(feature = "wgpu")]
 
 use burn::prelude::*;
@@ -19,6 +20,16 @@ static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn take_the_generator() -> std::sync::MutexGuard<'static, ()> {
     GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The `vulkan` feature compiles to SPIR-V on a Vulkan adapter that has what that needs (the
+/// software Vulkan has); without it every kernel goes through WGSL.
+#[test]
+fn the_device_runs_on_the_route_of_the_build() {
+    let device = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
+    let route = scenemotion_model::gpu::route(&device).expect("a wgpu device has a route");
+    let expected = if cfg!(feature = "vulkan") { "spirv" } else { "wgsl" };
+    assert_eq!(route.compiler(), expected, "runtime {} on {}", route.runtime, route.adapter);
 }
 
 #[test]

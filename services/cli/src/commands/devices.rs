@@ -1,6 +1,8 @@
 //! The compute devices this build can use: the CPU backend, and every adapter wgpu finds on
-//! each graphics API (a GPU's driver, or Mesa's software Vulkan), with the indices that
-//! `--device-index` and `backend.device_index` take.
+//! each graphics API (a GPU's driver, or Mesa's software Vulkan) with the compiler route its
+//! kernels take and why, and the indices that `--device-index` and `backend.device_index` take,
+//! each with the route its runtime took, the cooperative-matrix shapes it found and whether the
+//! device is refused.
 
 use std::path::PathBuf;
 
@@ -43,8 +45,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     a["device_id"].as_u64().unwrap_or_default(),
                 );
                 println!(
-                    "  kernels compiled to {} ({}); cooperative-matrix shapes: none; f16 in shaders (f16-mixed): {}; largest storage binding {} MB",
-                    a["compiler"].as_str().unwrap_or_default().to_uppercase(),
+                    "  kernels compiled to {} ({}); f16 in shaders (f16-mixed): {}; largest storage binding {} MB",
+                    if a["compiler"] == "spirv" { "SPIR-V" } else { "WGSL" },
                     a["compiler_reason"].as_str().unwrap_or_default(),
                     if a["shader_f16"].as_bool().unwrap_or_default() { "yes" } else { "no" },
                     a["max_storage_buffer_binding_bytes"].as_u64().unwrap_or_default() >> 20,
@@ -53,8 +55,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let indices = device_indices();
-    for (index, name) in indices.iter().enumerate() {
-        println!("--device-index {index}: {name}");
+    for (index, device) in indices.iter().enumerate() {
+        println!(
+            "--device-index {index}: {}, runtime {}, cooperative-matrix (tensor-core) shapes: {}{}",
+            device["device"].as_str().unwrap_or_default(),
+            device["runtime"].as_str().unwrap_or_default(),
+            match device["cooperative_matrix_shapes"].as_array() {
+                Some(shapes) if !shapes.is_empty() =>
+                    shapes.iter().filter_map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+                _ => "none".to_string(),
+            },
+            device["refused"].as_str().map(|why| format!("; refused: {why}")).unwrap_or_default(),
+        );
     }
     if let Some(path) = &args.json {
         let report = serde_json::json!({
@@ -85,6 +97,7 @@ fn wgpu_adapters() -> Vec<serde_json::Value> {
         .iter()
         .map(|adapter| {
             let info = adapter.get_info();
+            let route = crate::shared::vulkan::spirv_support(adapter);
             serde_json::json!({
                 "name": info.name,
                 "device_type": format!("{:?}", info.device_type),
@@ -97,12 +110,14 @@ fn wgpu_adapters() -> Vec<serde_json::Value> {
                 "max_storage_buffer_binding_bytes": adapter.limits().max_storage_buffer_binding_size,
                 // f16-mixed needs f16 arithmetic in shaders.
                 "shader_f16": adapter.features().contains(wgpu::Features::SHADER_F16),
-                // This build compiles every kernel to WGSL (burn's SPIR-V route, its `vulkan`
-                // feature, is not built), and only that route registers cooperative-matrix
-                // (tensor-core) tile shapes.
-                "compiler": "wgsl",
-                "compiler_reason": "this build has no `vulkan` feature (burn's SPIR-V route): kernels go through WGSL and naga",
-                "cooperative_matrix_shapes": [],
+                "compiler": if route.is_ok() { "spirv" } else { "wgsl" },
+                "compiler_reason": match &route {
+                    Ok(support) => support.describe(),
+                    Err(missing) => missing.clone(),
+                },
+                // Without it cubecl-spirv's shared-memory kernels are invalid SPIR-V, and the
+                // device is refused (docs/gpu.md).
+                "workgroup_memory_explicit_layout": route.as_ref().ok().map(|s| s.explicit_workgroup_layout),
             })
         })
         .collect()
@@ -113,17 +128,28 @@ fn wgpu_adapters() -> Vec<serde_json::Value> {
     Vec::new()
 }
 
-/// What each `--device-index` addresses: the burn devices of the graphics API wgpu settles on.
+/// What each `--device-index` addresses (the burn devices of the graphics API wgpu settles on),
+/// each opened to read the route its runtime took and the cooperative-matrix shapes it found.
 #[cfg(feature = "wgpu")]
-fn device_indices() -> Vec<String> {
+fn device_indices() -> Vec<serde_json::Value> {
     burn::prelude::Device::enumerate(burn::tensor::DeviceType::Wgpu)
         .into_vec()
         .iter()
-        .map(|device| format!("{device:?}"))
+        .map(|device| {
+            let route = scenemotion_model::gpu::route(device);
+            serde_json::json!({
+                "device": format!("{device:?}"),
+                "runtime": route.as_ref().map(|r| r.runtime),
+                "compiler": route.as_ref().map(|r| r.compiler()),
+                "cooperative_matrix_shapes": route.map(|r| r.cooperative_matrix).unwrap_or_default(),
+                // Why training and inference refuse this device, if they do.
+                "refused": crate::shared::vulkan::check_usable(device).err().map(|e| e.to_string()),
+            })
+        })
         .collect()
 }
 
 #[cfg(not(feature = "wgpu"))]
-fn device_indices() -> Vec<String> {
+fn device_indices() -> Vec<serde_json::Value> {
     Vec::new()
 }

@@ -19,11 +19,13 @@ pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
         "wgpu" => {
             let devices = Device::enumerate(burn::tensor::DeviceType::Wgpu).into_vec();
             let found = devices.len();
-            devices.into_iter().nth(index).ok_or_else(|| {
+            let device = devices.into_iter().nth(index).ok_or_else(|| {
                 anyhow::anyhow!(
                     "no wgpu device {index}: wgpu finds {found} on this machine (a GPU driver, or Mesa's software Vulkan, provides them)"
                 )
-            })
+            })?;
+            crate::shared::vulkan::check_usable(&device)?;
+            Ok(device)
         }
         #[cfg(not(feature = "wgpu"))]
         "wgpu" => {
@@ -32,6 +34,17 @@ pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
         }
         other => anyhow::bail!("unknown backend `{other}`: expected `cpu` or `wgpu`"),
     }
+}
+
+/// The runtime a device's kernels run on: `wgpu<spirv>` or `wgpu<wgsl>` for a GPU device (which
+/// this opens), `flex` for the CPU backend.
+pub fn runtime_name(device: &Device) -> &'static str {
+    #[cfg(feature = "wgpu")]
+    if let Some(route) = scenemotion_model::gpu::route(device) {
+        return route.runtime;
+    }
+    let _ = device;
+    "flex"
 }
 
 /// Sets this process's precision; f16-mixed needs the GPU backend.

@@ -10,6 +10,8 @@ pub mod inputs;
 pub mod memory;
 pub mod stop;
 pub mod training;
+#[cfg(feature = "wgpu")]
+pub mod vulkan;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

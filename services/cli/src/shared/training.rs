@@ -196,6 +196,7 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
     let device =
         crate::shared::device::device_for(&config.backend.name, config.backend.device_index.unwrap_or(rv.local_rank))?;
+    tracing::info!(rank = rv.rank, "device {device:?} on runtime {}", crate::shared::device::runtime_name(&device));
     scenemotion_model::ops::attention::set_gpu_tiles(config.backend.attention_tiles);
     let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", rv.rank.to_string())])?;
     let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use scenemotion_model::precision::Precision;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
@@ -29,6 +30,9 @@ pub struct Args {
     /// `cpu` or `wgpu`.
     #[arg(long, default_value = "cpu")]
     backend: String,
+    /// `f32`, or `f16-mixed` (matrix products and attention in f16, the rest in f32; wgpu only).
+    #[arg(long, default_value_t = Precision::F32)]
+    precision: Precision,
     /// Also write every figure to this file as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -39,6 +43,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    crate::shared::device::use_precision(&args.backend, args.precision)?;
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
             let m = crate::shared::device::load_checkpoint(c, &args.backend)?;
@@ -54,10 +59,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let s = crate::shared::inputs::first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     println!(
-        "scenario {} ({} tracks), backend {}, {threads} CPU threads; views, forward and post-processing, {} iterations after 2 warm-up",
+        "scenario {} ({} tracks), backend {} (runtime {}, {}), {threads} CPU threads; views, forward and post-processing, {} iterations after 2 warm-up",
         s.scenario_id,
         s.tracks.len(),
         args.backend,
+        crate::shared::device::runtime_name(&device),
+        args.precision,
         args.iterations
     );
     let mut figures = Vec::new();
@@ -86,6 +93,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let report = serde_json::json!({
             "backend": args.backend,
+            "runtime": crate::shared::device::runtime_name(&device),
+            "precision": args.precision,
             "scenario": s.scenario_id,
             "iterations": args.iterations,
             "predict_step": figures,

@@ -94,13 +94,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let tiles =
         if args.backend == "cpu" { String::new() } else { format!(", attention tiles {}", args.attention_tiles) };
+    let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
+    let runtime = crate::shared::device::runtime_name(&device);
     println!(
-        "scenario {} ({} tracks), backend {}{tiles}, {threads} CPU threads",
+        "scenario {} ({} tracks), backend {} (runtime {runtime}){tiles}, {threads} CPU threads",
         s.scenario_id,
         s.tracks.len(),
         args.backend
     );
-    let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
     set_gpu_tiles(args.attention_tiles);
     crate::shared::device::use_precision(&args.backend, args.precision)?;
     device.seed(0);
@@ -188,6 +189,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let figures = serde_json::json!({
             "backend": args.backend,
+            "runtime": runtime,
             "attention_tiles": args.attention_tiles,
             "precision": args.precision,
             "scenario": s.scenario_id,
