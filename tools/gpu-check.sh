@@ -1,21 +1,24 @@
 #!/usr/bin/env bash
-# The one-call GPU check: the adapter (or exactly why there is none), then on it the model's
-# forward latency at 2 / 8 / 64 focal agents, `bench latency`, training steps of 1, 4 and 28
-# scenes with the device memory each needs, the same in f16-mixed (forward, 1 and 28 scenes),
-# the attention kernels' other block sizes, and 50-step training runs in f32 and f16-mixed
-# that write checkpoints. Every figure goes to $OUT as JSON (summary.json lists each stage with
-# its status, time and file), each stage's log beside it. Each stage has its own time limit,
-# and all of them end within 8 minutes.
+# The one-call GPU check: the adapter (or exactly why there is none) with the compiler route its
+# kernels take and the cooperative-matrix (tensor-core) shapes it offers; then on it the matrix
+# {route} x {f32, f16-mixed}: forward latency at 2 / 8 / 64 focal agents and training steps of 1
+# and 28 scenes with the device memory each needs; then, in the best of those modes, `bench
+# latency`, the attention kernels' other block sizes and a 50-step training run that writes a
+# checkpoint; and one table of it all (table.txt). Every figure goes to $OUT as JSON
+# (summary.json lists each stage with its status, time and file), each stage's log beside it.
+# Each stage has its own time limit, and all of them end within 9 minutes.
 #
 # Usage, from the repository root: tools/gpu-check.sh [--quick] [--allow-software] [--scenario FILE]
 #   --quick            the smallest sizes (the tiny model: 2 focal agents, 1-scene steps and a
 #                      2-step run), for a software Vulkan
 #   --allow-software   accept a software adapter (Mesa's lavapipe) when no GPU is found
 #   --scenario FILE    a WOMD file whose first scenario the benches use (default: a generated one)
-# Environment: SCENEMOTION_BIN (default target/dist/scenemotion, else scenemotion on PATH; a
-#   binary compressed with gzip, xz or zstd, named .gz, .xz or .zst, is unpacked first),
-#   OUT (default gpu-check-out). The training run's data and checkpoint go to a scratch folder
-#   that is removed at the end: $OUT holds figures and logs only.
+# Environment: SCENEMOTION_BIN, the GPU build (`--features vulkan`: SPIR-V on Vulkan adapters;
+#   default target/dist/scenemotion, else scenemotion on PATH); SCENEMOTION_WGSL_BIN, optional,
+#   a build with `--features wgpu` only, whose WGSL route is measured beside it; either may be
+#   compressed with gzip, xz or zstd (named .gz, .xz or .zst) and is unpacked first. OUT (default
+#   gpu-check-out). The training run's data and checkpoint go to a scratch folder that is
+#   removed at the end: $OUT holds figures and logs only.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -34,21 +37,26 @@ mkdir -p "$out"
 out=$(cd "$out" && pwd)
 scratch=$(mktemp -d)
 trap 'rm -rf "$scratch"' EXIT
-bin=${SCENEMOTION_BIN:-target/dist/scenemotion}
-case $bin in
-  *.gz | *.xz | *.zst)
-    unpack=(gzip -dc); [ "${bin##*.}" = xz ] && unpack=(xz -dc); [ "${bin##*.}" = zst ] && unpack=(zstd -dcq)
-    "${unpack[@]}" "$bin" > "$scratch/scenemotion" && chmod +x "$scratch/scenemotion" \
-      || { echo "could not unpack $bin with ${unpack[0]}" >&2; exit 2; }
-    echo "unpacked $bin ($(stat -c %s "$bin") bytes) with ${unpack[0]}"
-    bin=$scratch/scenemotion
-    ;;
-esac
+# unpacked BINARY NAME: BINARY, or where it was unpacked to when compressed.
+unpacked() {
+  local packed=$1 unpack=(gzip -dc)
+  case $packed in
+    *.gz | *.xz | *.zst)
+      [ "${packed##*.}" = xz ] && unpack=(xz -dc); [ "${packed##*.}" = zst ] && unpack=(zstd -dcq)
+      "${unpack[@]}" "$packed" > "$scratch/$2" && chmod +x "$scratch/$2" \
+        || { echo "could not unpack $packed with ${unpack[0]}" >&2; return 1; }
+      echo "unpacked $packed ($(stat -c %s "$packed") bytes) with ${unpack[0]}" >&2
+      echo "$scratch/$2"
+      ;;
+    *) echo "$packed" ;;
+  esac
+}
+bin=$(unpacked "${SCENEMOTION_BIN:-target/dist/scenemotion}" scenemotion) || exit 2
 [ -x "$bin" ] || bin=$(command -v scenemotion || true)
 [ -n "$bin" ] && [ -x "$bin" ] || { echo "no scenemotion binary: set SCENEMOTION_BIN or build with deploy/container/build.sh" >&2; exit 2; }
 export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-$(mktemp -d)}
 started=$(date +%s)
-deadline=$((started + 470))
+deadline=$((started + 530))
 stages=()
 failed=0
 
@@ -147,56 +155,125 @@ if ! stage devices 60 devices.json "$bin" devices --json "$out/devices.json" "${
 fi
 
 if [ $quick = 1 ]; then
-  focal=2 steps_sizes=(1) mixed_steps_sizes=(1) run_steps=2 run_batch=1 iterations=1 other_tiles=(48x24)
+  focal=2 train_scenes=1 run_steps=2 run_batch=1 iterations=1 other_tiles=(48x24)
   tiny=(--config configs/model-tiny.toml)
-  # The tiny model's keys as overrides of the run config's [model].
+  # The tiny model's keys as overrides of the run config's [model]; and, for its 2-step run in
+  # f16-mixed, a first loss scale its gradients survive (from about 2^10 up they overflow f16,
+  # and both steps would be skipped).
   mapfile -t tiny_overrides < <(grep -E '^[a-z_]+ *=' configs/model-tiny.toml | sed -E 's/ *= */=/; s/ *#.*//; s/^/model./')
+  tiny_overrides+=("backend.loss_scale_start=256.0")
 else
-  focal=2,8,64 steps_sizes=(1 4 28) mixed_steps_sizes=(1 28) run_steps=50 run_batch=28 iterations=3 other_tiles=(128x32 64x64)
+  focal=2,8,64 train_scenes=1,28 run_steps=50 run_batch=28 iterations=3 other_tiles=(128x32 64x64)
   tiny=() tiny_overrides=()
 fi
 
-stage forward 60 bench-forward.json "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu --focal "$focal" --train-scenes \
-  --iterations "$iterations" --json "$out/bench-forward.json"
-stage latency 50 bench-latency.json "$bin" bench latency "${scenario[@]}" "${tiny[@]}" --backend wgpu --focal "$focal" \
-  --iterations $((iterations * 3)) --json "$out/bench-latency.json"
-for scenes in "${steps_sizes[@]}"; do
-  limit=40; [ "$scenes" -ge 4 ] && limit=50; [ "$scenes" -ge 28 ] && limit=110
-  stage "train-step-$scenes" $limit "bench-train-$scenes.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
-    --focal --train-scenes "$scenes" --iterations "$iterations" --json "$out/bench-train-$scenes.json"
+# The routes: the GPU build's (SPIR-V where the adapter has what it needs), and a WGSL-only
+# build's on the same adapter when SCENEMOTION_WGSL_BIN names one. Each route's compiler is what
+# its runtime reports for device 0 (the first "compiler" in devices.json is device index 0's).
+# A route the binary refuses on this device (SPIR-V without the explicit workgroup layout, see
+# docs/gpu.md) is reported and left out; the check fails only when no route is left.
+route_of() { grep -o '"compiler": "[a-z]*"' "$1" 2> /dev/null | head -n 1 | cut -d'"' -f4; }
+refusal_of() { grep -o '"refused": "[^"]*"' "$1" 2> /dev/null | head -n 1 | cut -d'"' -f4; }
+routes=() route_bins=() route_devices=()
+add_route() { # add_route BINARY DEVICES_JSON
+  local route refusal
+  route=$(route_of "$2") refusal=$(refusal_of "$2")
+  route=${route:-unknown}
+  if [ -n "$refusal" ]; then
+    echo "route $route of $1: refused on this device: $refusal"
+    stages+=("{\"stage\": \"route-$route\", \"status\": \"refused\", \"reason\": \"$(echo "$refusal" | sed 's/"/\\"/g')\"}")
+  elif [ ${#routes[@]} -gt 0 ] && [ "$route" = "${routes[0]}" ]; then
+    echo "route $route of $1: the same as the GPU build's, measured once"
+  else
+    routes+=("$route") route_bins+=("$1") route_devices+=("$2")
+  fi
+}
+add_route "$bin" "$out/devices.json"
+if [ -n "${SCENEMOTION_WGSL_BIN:-}" ]; then
+  wgsl_bin=$(unpacked "$SCENEMOTION_WGSL_BIN" wgsl) || exit 2
+  stage devices-wgsl 60 devices-wgsl.json "$wgsl_bin" devices --json "$out/devices-wgsl.json" "${require[@]}" \
+    && add_route "$wgsl_bin" "$out/devices-wgsl.json"
+fi
+if [ ${#routes[@]} -eq 0 ]; then
+  echo "no route runs on this device (set SCENEMOTION_WGSL_BIN to a build with --features wgpu alone)"
+  printf '{"ok": false, "diagnosis": "every route refused", "stages": [%s]}\n' "$(IFS=,; echo "${stages[*]}")" > "$out/summary.json"
+  exit 1
+fi
+echo "routes: ${routes[*]}"
+
+# The matrix, route x precision: forward latency at each focal-agent count and training steps
+# (forward, backward, AdamW) with their device memory, in one process each, so that each pays
+# for compiling its kernels once.
+for i in "${!routes[@]}"; do
+  for precision in f32 f16-mixed; do
+    name=${routes[$i]}-$precision
+    stage "$name" 150 "bench-$name.json" "${route_bins[$i]}" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
+      --precision "$precision" --focal "$focal" --train-scenes "$train_scenes" --iterations "$iterations" \
+      --json "$out/bench-$name.json"
+  done
 done
-# The same in f16-mixed (matrix products and attention in f16, the rest in f32): forward
-# latency, and training steps at the smallest and largest batch.
-stage forward-f16-mixed 60 bench-forward-f16-mixed.json "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
-  --precision f16-mixed --focal "$focal" --train-scenes --iterations "$iterations" --json "$out/bench-forward-f16-mixed.json"
-for scenes in "${mixed_steps_sizes[@]}"; do
-  limit=40; [ "$scenes" -ge 28 ] && limit=110
-  stage "train-step-$scenes-f16-mixed" $limit "bench-train-$scenes-f16-mixed.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" \
-    --backend wgpu --precision f16-mixed --focal --train-scenes "$scenes" --iterations "$iterations" \
-    --json "$out/bench-train-$scenes-f16-mixed.json"
-done
-# The attention kernels' other blocks (the stages above ran the default, 64x32): forward at the
-# larger size and a 1-scene step, whose backward pass runs the dK/dV kernel.
+
+# The best mode: the most scenes per second at the largest training batch.
+best=$(for i in "${!routes[@]}"; do for precision in f32 f16-mixed; do
+  f=$out/bench-${routes[$i]}-$precision.json
+  [ -s "$f" ] && echo "$(grep -o '"scenes_per_second": [0-9.e+-]*' "$f" | tail -n 1 | awk '{print $2}') $i $precision"
+done; done | sort -g -r | head -n 1)
+best_index=$(echo "$best" | awk '{print $2}') best_precision=$(echo "$best" | awk '{print $3}')
+best_index=${best_index:-0} best_precision=${best_precision:-f32}
+best_bin=${route_bins[$best_index]}
+echo "best mode: ${routes[$best_index]}, $best_precision"
+
+stage latency 50 bench-latency.json "$best_bin" bench latency "${scenario[@]}" "${tiny[@]}" --backend wgpu \
+  --precision "$best_precision" --focal "$focal" --iterations $((iterations * 3)) --json "$out/bench-latency.json"
+# The attention kernels' other blocks (the matrix ran the default, 64x32), in the best mode:
+# forward at the largest size and a 1-scene step, whose backward pass runs the dK/dV kernel.
 for tiles in "${other_tiles[@]}"; do
-  stage "tiles-$tiles" 25 "bench-tiles-$tiles.json" "$bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
-    --focal "${focal##*,}" --train-scenes 1 --iterations 1 --attention-tiles "$tiles" --json "$out/bench-tiles-$tiles.json"
+  stage "tiles-$tiles" 40 "bench-tiles-$tiles.json" "$best_bin" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
+    --precision "$best_precision" --focal "${focal##*,}" --train-scenes 1 --iterations 1 --attention-tiles "$tiles" \
+    --json "$out/bench-tiles-$tiles.json"
 done
-# The training run: generated scenes (nothing to download), in-process data, a checkpoint at the end.
+# The training run in the best mode: generated scenes (nothing to download), in-process data, a
+# checkpoint at the end.
 stage synth 20 "" "$bin" synth --out "$scratch/data" --scenarios $((run_batch * 8)) --shards 2
-stage train-run 120 train-run.json "$bin" train --config configs/train-paper.toml --resume none --json "$out/train-run.json" \
+stage train-run 120 train-run.json "$best_bin" train --config configs/train-paper.toml --resume none --json "$out/train-run.json" \
   "run.out=\"$scratch/run\"" "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" \
   "data.batch_scenes=$run_batch" "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" \
-  "checkpoint.every_steps=$run_steps" "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" "${tiny_overrides[@]}"
-stage train-run-f16-mixed 120 train-run-f16-mixed.json "$bin" train --config configs/train-paper.toml --resume none \
-  --json "$out/train-run-f16-mixed.json" "run.out=\"$scratch/run-f16-mixed\"" \
-  "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" "data.batch_scenes=$run_batch" \
-  "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" "checkpoint.every_steps=$run_steps" \
-  "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" "backend.precision=\"f16-mixed\"" "${tiny_overrides[@]}"
+  "checkpoint.every_steps=$run_steps" "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" \
+  "backend.precision=\"$best_precision\"" "${tiny_overrides[@]}"
 if checkpoint=$(ls -d "$scratch"/run/checkpoints/step-* 2> /dev/null | tail -n 1); then
   echo "checkpoint written: $(basename "$checkpoint"), $(du -sb "$checkpoint" | cut -f1) bytes"
 else
   echo "no checkpoint was written"; failed=1
 fi
+
+# One table: the adapter, each route measured with its cooperative-matrix shapes, and the matrix's figures.
+table() {
+  local adapter
+  adapter=$(grep -o '"name": "[^"]*"' "$out/devices.json" | head -n 1 | cut -d'"' -f4)
+  echo "adapter: ${adapter:-unknown} ($(grep -o '"device_type": "[^"]*"' "$out/devices.json" | head -n 1 | cut -d'"' -f4))"
+  for i in "${!routes[@]}"; do
+    local devices=${route_devices[$i]}
+    local shapes
+    shapes=$(awk '/"cooperative_matrix_shapes"/ { on = 1; if ($0 ~ /\[\]/) on = 0; next } on && /\]/ { on = 0 }
+      on { gsub(/^ *"|",?$/, ""); printf "%s%s", sep, $0; sep = "; " }' "$devices" | head -c 600)
+    echo "route ${routes[$i]}: runtime $(grep -o '"runtime": "[^"]*"' "$devices" | head -n 1 | cut -d'"' -f4), cooperative-matrix shapes: ${shapes:-none}"
+  done
+  printf '%-16s %-30s %-12s %-12s %-10s %-14s\n' "mode" "forward ms ($focal agents)" "step 1 ms" "step max ms" "scenes/s" "reserved GB"
+  for i in "${!routes[@]}"; do
+    for precision in f32 f16-mixed; do
+      local f=$out/bench-${routes[$i]}-$precision.json
+      [ -s "$f" ] || { printf '%-16s %s\n' "${routes[$i]}-$precision" "no figures (see ${routes[$i]}-$precision.log)"; continue; }
+      awk -v mode="${routes[$i]}-$precision" '
+        /"forward"/ { section = "forward" } /"training_step"/ { section = "step" }
+        section == "forward" && /"median_ms"/ { gsub(/[^0-9.e+-]/, "", $2); fwd = fwd sep sprintf("%.1f", $2); sep = " / " }
+        section == "step" && /"median_ms"/ { gsub(/[^0-9.e+-]/, "", $2); steps[++n] = sprintf("%.1f", $2) }
+        section == "step" && /"scenes_per_second"/ { gsub(/[^0-9.e+-]/, "", $2); rate = sprintf("%.1f", $2) }
+        section == "step" && /"device_reserved_peak_bytes"/ { gsub(/[^0-9.e+-]/, "", $2); gb = ($2 == "" ? "-" : sprintf("%.2f", $2 / 1e9)) }
+        END { printf "%-16s %-30s %-12s %-12s %-10s %-14s\n", mode, fwd, steps[1], steps[n], rate, gb }' "$f"
+    done
+  done
+}
+table | tee "$out/table.txt"
 
 total=$(( $(date +%s) - started ))
 printf '{"quick": %s, "seconds": %s, "ok": %s, "stages": [%s]}\n' \
