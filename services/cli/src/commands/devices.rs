@@ -86,14 +86,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Every adapter of every graphics API wgpu was built with, asked once on this thread.
+/// Every adapter of every graphics API wgpu was built with, described.
 #[cfg(feature = "wgpu")]
 fn wgpu_adapters() -> Vec<serde_json::Value> {
     use cubecl::wgpu::wgpu;
-    let descriptor = wgpu::InstanceDescriptor::new_without_display_handle();
-    let backends = descriptor.backends;
-    let instance = wgpu::Instance::new(descriptor);
-    cubecl::future::block_on(instance.enumerate_adapters(backends))
+    crate::shared::vulkan::adapters()
         .iter()
         .map(|adapter| {
             let info = adapter.get_info();

@@ -11,6 +11,14 @@
 
 use cubecl::wgpu::wgpu;
 
+/// Every adapter of every graphics API wgpu was built with, asked once on this thread.
+pub fn adapters() -> Vec<wgpu::Adapter> {
+    let descriptor = wgpu::InstanceDescriptor::new_without_display_handle();
+    let backends = descriptor.backends;
+    let instance = wgpu::Instance::new(descriptor);
+    cubecl::future::block_on(instance.enumerate_adapters(backends))
+}
+
 /// An adapter on which the runtime compiles to SPIR-V.
 pub struct SpirvSupport {
     /// VK_KHR_workgroup_memory_explicit_layout with its feature on.
@@ -97,11 +105,7 @@ pub fn check_usable(device: &burn::prelude::Device) -> anyhow::Result<()> {
     if route.compiler() != "spirv" {
         return Ok(());
     }
-    let descriptor = wgpu::InstanceDescriptor::new_without_display_handle();
-    let backends = descriptor.backends;
-    let instance = wgpu::Instance::new(descriptor);
-    let adapters = cubecl::future::block_on(instance.enumerate_adapters(backends));
-    let lacking = adapters
+    let lacking = adapters()
         .iter()
         .filter(|a| a.get_info().name == route.adapter)
         .any(|a| spirv_support(a).is_ok_and(|s| !s.explicit_workgroup_layout));

@@ -58,12 +58,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let s = crate::shared::inputs::first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
+    let runtime = crate::shared::device::runtime_name(&device);
     println!(
-        "scenario {} ({} tracks), backend {} (runtime {}, {}), {threads} CPU threads; views, forward and post-processing, {} iterations after 2 warm-up",
+        "scenario {} ({} tracks), backend {} (runtime {runtime}, {}), {threads} CPU threads; views, forward and post-processing, {} iterations after 2 warm-up",
         s.scenario_id,
         s.tracks.len(),
         args.backend,
-        crate::shared::device::runtime_name(&device),
         args.precision,
         args.iterations
     );
@@ -93,7 +93,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let report = serde_json::json!({
             "backend": args.backend,
-            "runtime": crate::shared::device::runtime_name(&device),
+            "runtime": runtime,
             "precision": args.precision,
             "scenario": s.scenario_id,
             "iterations": args.iterations,
