@@ -115,6 +115,35 @@ fn bench_decode_prints_throughput() {
 }
 
 #[test]
+fn bench_allreduce_checks_every_run_of_every_layout_and_prints_the_spread() {
+    let out = run_ok(&[
+        "bench",
+        "allreduce",
+        "--transport",
+        "shm,tcp",
+        "--ranks",
+        "2",
+        "--megabytes",
+        "2",
+        "--bucket-mb",
+        "0.5",
+        "--runs",
+        "2",
+        "--iterations",
+        "2",
+    ]);
+    // Each rank checks its sums and a wrong one fails the command, so every line is a checked run.
+    for transport in ["Shm", "Tcp"] {
+        for layout in ["one buffer", "4 buckets of 0.5 MB"] {
+            assert!(out.contains(&format!("{transport}, 2 ranks, {layout}: bound")), "{out}");
+        }
+    }
+    assert_eq!(out.matches("  run ").count(), 8, "{out}");
+    assert_eq!(out.matches("medians over 2 runs").count(), 4, "{out}");
+    assert!(out.contains("vector extensions"), "{out}");
+}
+
+#[test]
 fn unusable_arguments_give_a_clear_error() {
     let out = run(&["index", "/nonexistent/*.tfrecord", "--out", "/tmp/x.arrow"]);
     assert!(!out.status.success());

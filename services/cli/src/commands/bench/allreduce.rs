@@ -3,9 +3,14 @@
 //! bound 2 (N - 1) / N * S / B, with B this machine's measured memory-copy bandwidth.
 //!
 //! The command starts one copy of itself per rank (`SCENEMOTION_BENCH_RANK` marks them, with the
-//! torchrun-style variables of a job); each rank prints its timings as one JSON line.
+//! torchrun-style variables of a job); each rank prints its timings as one JSON line. Every job
+//! runs `--runs` times, each time with fresh processes, and each run is printed beside the
+//! round trip of a cache line between two of the machine's CPUs measured just before and after
+//! it: on a virtual machine the host may move its virtual CPUs between cores that share a cache
+//! and cores that do not, and shared memory crosses between ranks several times slower then.
 
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -31,6 +36,13 @@ pub struct Args {
     /// Shared-memory piece per rank in KB (the trainer's default: 256, which measured best here).
     #[arg(long, default_value_t = 256)]
     shm_piece_kb: usize,
+    /// Also reduce the buffer in buckets of this many MB, submitted back to back as the trainer
+    /// does (its `distributed.bucket_mb`, 25 by default); 0: the whole buffer only.
+    #[arg(long, default_value_t = 25.0)]
+    bucket_mb: f64,
+    /// Runs of every measurement, each with fresh rank processes.
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
 }
 
 const CHILD: &str = "SCENEMOTION_BENCH_RANK";
@@ -53,6 +65,98 @@ fn elements(args: &Args) -> usize {
     (args.megabytes * 1e6 / 4.0) as usize
 }
 
+/// Elements of a bucket when the buffer is reduced in buckets (as the trainer converts MB).
+fn bucket_elements(args: &Args) -> Option<usize> {
+    let n = (args.bucket_mb * 1e6 / 4.0) as usize;
+    (n > 0 && n < elements(args)).then_some(n)
+}
+
+/// One cache line, alone on its line.
+#[repr(align(64))]
+struct Line(AtomicU64);
+
+/// Pins the calling thread to `cpu`; false where the system refuses.
+fn pin(cpu: usize) -> bool {
+    // SAFETY: a zeroed cpu_set_t is an empty set; the calls read and write only the set given.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    }
+}
+
+/// The CPUs this process may run on.
+fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: as in `pin`.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Vec::new();
+        }
+        (0..libc::CPU_SETSIZE as usize).filter(|&c| libc::CPU_ISSET(c, &set)).collect()
+    }
+}
+
+/// The round trip of a cache line between the first two CPUs this process may run on, in
+/// seconds (two threads pinned to them hand one counter back and forth), with the CPUs; None
+/// with fewer than two CPUs, where pinning is refused, or when it takes over a second.
+fn cache_line_round_trip() -> Option<(usize, usize, f64)> {
+    const WARM_UP: u64 = 1_000;
+    const ROUNDS: u64 = 20_000;
+    let (a, b) = match allowed_cpus()[..] {
+        [a, b, ..] => (a, b),
+        _ => return None,
+    };
+    let line = Line(AtomicU64::new(0));
+    let give_up = AtomicBool::new(false);
+    let deadline = Instant::now() + Duration::from_secs(1);
+    // Waits until the line holds `value`; false once either side gave up.
+    let await_value = |value: u64| {
+        let mut spins = 0u32;
+        while line.0.load(Ordering::Acquire) != value {
+            std::hint::spin_loop();
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(4096) && (give_up.load(Ordering::Relaxed) || Instant::now() > deadline) {
+                give_up.store(true, Ordering::Relaxed);
+                return false;
+            }
+        }
+        true
+    };
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            if !pin(b) {
+                give_up.store(true, Ordering::Relaxed);
+                return;
+            }
+            for i in 0..WARM_UP + ROUNDS {
+                if !await_value(2 * i + 1) {
+                    return;
+                }
+                line.0.store(2 * i + 2, Ordering::Release);
+            }
+        });
+        let timer = s.spawn(|| {
+            if !pin(a) {
+                give_up.store(true, Ordering::Relaxed);
+                return None;
+            }
+            let mut started = Instant::now();
+            for i in 0..WARM_UP + ROUNDS {
+                if i == WARM_UP {
+                    started = Instant::now();
+                }
+                line.0.store(2 * i + 1, Ordering::Release);
+                if !await_value(2 * i + 2) {
+                    return None;
+                }
+            }
+            Some(started.elapsed().as_secs_f64() / ROUNDS as f64)
+        });
+        timer.join().ok().flatten().map(|t| (a, b, t))
+    })
+}
+
 /// One rank (a child process): joins the job its environment names and times the all-reduces.
 fn rank(args: &Args) -> anyhow::Result<()> {
     let rv = Rendezvous::from_env()?.context("a bench rank needs RANK, WORLD_SIZE and MASTER_PORT")?;
@@ -66,25 +170,32 @@ fn rank(args: &Args) -> anyhow::Result<()> {
     };
     let c = Collective::connect(&rv, options)?;
     let n = elements(args);
-    let mut data = vec![rv.rank as f32; n];
+    let per_bucket = bucket_elements(args).unwrap_or(n);
+    let mut buckets: Vec<Vec<f32>> =
+        (0..n).step_by(per_bucket).map(|a| vec![rv.rank as f32; per_bucket.min(n - a)]).collect();
     let mut times = Vec::new();
     for i in 0..=args.iterations {
         c.barrier()?;
         let t = Instant::now();
-        data = c.all_reduce_sum(data).wait()?;
+        let pending: Vec<_> = buckets.drain(..).map(|b| c.all_reduce_sum(b)).collect();
+        buckets = pending.into_iter().map(|p| p.wait()).collect::<Result<_, _>>()?;
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());
         }
     }
     let w = rv.world_size;
     let expected = (0..w).map(|r| r as f32).sum::<f32>() * (w as f32).powi(args.iterations as i32);
-    anyhow::ensure!(data[0] == expected && data[n - 1] == expected, "wrong sum {} (expected {expected})", data[0]);
+    for b in &buckets {
+        let (first, last) = (b[0], b[b.len() - 1]);
+        anyhow::ensure!(first == expected && last == expected, "wrong sum {first}, {last} (expected {expected})");
+    }
     println!("{}", serde_json::json!({ "links": format!("{:?}", c.links), "seconds": times }));
     Ok(())
 }
 
-/// Runs `n` rank processes over `transport`; the slowest rank's time of each iteration.
-fn job(args: &Args, n: usize, transport: Transport) -> anyhow::Result<(String, Vec<Duration>)> {
+/// Runs `n` rank processes over `transport`, with buckets of `bucket_mb` (0: one buffer); the
+/// slowest rank's time of each iteration.
+fn job(args: &Args, n: usize, transport: Transport, bucket_mb: f64) -> anyhow::Result<(String, Vec<Duration>)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let exe = std::env::current_exe()?;
     let transport = match transport {
@@ -98,6 +209,7 @@ fn job(args: &Args, n: usize, transport: Transport) -> anyhow::Result<(String, V
                 .args(["bench", "allreduce", "--transport", transport])
                 .args(["--megabytes", &args.megabytes.to_string(), "--iterations", &args.iterations.to_string()])
                 .args(["--chunk-kb", &args.chunk_kb.to_string(), "--shm-piece-kb", &args.shm_piece_kb.to_string()])
+                .args(["--bucket-mb", &bucket_mb.to_string()])
                 .env(CHILD, "1")
                 .env("RANK", r.to_string())
                 .env("LOCAL_RANK", r.to_string())
@@ -131,31 +243,60 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if std::env::var_os(CHILD).is_some() {
         return rank(&args);
     }
+    anyhow::ensure!(args.runs >= 1 && args.iterations >= 1, "--runs and --iterations must be at least 1");
     let bytes = elements(&args) * 4;
     let bandwidth = copy_bandwidth(bytes);
+    println!("{}", super::processor());
     println!(
-        "buffer {:.1} MB ({} f32), one process per rank; TCP ring chunks of {} KB",
+        "buffer {:.1} MB ({} f32), one process per rank; TCP ring chunks of {} KB, shared-memory pieces of {} KB",
         bytes as f64 / 1e6,
         elements(&args),
-        args.chunk_kb
+        args.chunk_kb,
+        args.shm_piece_kb
     );
     println!("memory-copy bandwidth B (one core): {:.2} GB/s", bandwidth / 1e9);
+    let mut layouts = vec![(0.0, "one buffer".to_owned())];
+    if let Some(per) = bucket_elements(&args) {
+        layouts.push((args.bucket_mb, format!("{} buckets of {} MB", elements(&args).div_ceil(per), args.bucket_mb)));
+    }
     for &transport in &args.transport {
         for &n in &args.ranks {
             anyhow::ensure!(n >= 2, "an all-reduce needs at least 2 ranks");
-            let (links, slowest) = job(&args, n, transport)?;
-            let median = slowest[slowest.len() / 2].as_secs_f64();
-            let factor = 2.0 * (n as f64 - 1.0) / n as f64;
-            let bound = factor * bytes as f64 / bandwidth;
-            println!(
-                "{transport:?} ({links}), {n} ranks: median {:.1} ms (best {:.1} ms); algorithm bandwidth {:.2} GB/s, bus bandwidth {:.2} GB/s; bound 2(N-1)/N*S/B = {:.1} ms ({:.1}x of it)",
-                median * 1e3,
-                slowest[0].as_secs_f64() * 1e3,
-                bytes as f64 / median / 1e9,
-                factor * bytes as f64 / median / 1e9,
-                bound * 1e3,
-                median / bound
-            );
+            for (bucket_mb, layout) in &layouts {
+                let factor = 2.0 * (n as f64 - 1.0) / n as f64;
+                let bound = factor * bytes as f64 / bandwidth;
+                println!("{transport:?}, {n} ranks, {layout}: bound 2(N-1)/N*S/B = {:.1} ms", bound * 1e3);
+                let mut medians = Vec::new();
+                for run in 1..=args.runs {
+                    let before = cache_line_round_trip();
+                    let (links, slowest) = job(&args, n, transport, *bucket_mb)?;
+                    let round_trip = match (before, cache_line_round_trip()) {
+                        (Some((a, b, t0)), Some((_, _, t1))) => format!(
+                            "CPUs {a} and {b} hand a cache line back and forth in {:.0} ns before the run, {:.0} ns after",
+                            t0 * 1e9,
+                            t1 * 1e9
+                        ),
+                        _ => "no cache-line round trip (fewer than 2 CPUs to pin)".to_owned(),
+                    };
+                    let median = slowest[slowest.len() / 2].as_secs_f64();
+                    medians.push(median);
+                    println!(
+                        "  run {run} ({links}): median {:.1} ms (best {:.1} ms), bus bandwidth {:.2} GB/s, {:.1}x the bound; {round_trip}",
+                        median * 1e3,
+                        slowest[0].as_secs_f64() * 1e3,
+                        factor * bytes as f64 / median / 1e9,
+                        median / bound
+                    );
+                }
+                let (low, high) = medians.iter().fold((f64::INFINITY, 0f64), |(l, h), &m| (l.min(m), h.max(m)));
+                println!(
+                    "  medians over {} runs: {:.1}-{:.1} ms (the slowest run {:.2}x the fastest)",
+                    medians.len(),
+                    low * 1e3,
+                    high * 1e3,
+                    high / low
+                );
+            }
         }
     }
     Ok(())

@@ -51,6 +51,47 @@ pub fn run(bench: Bench) -> anyhow::Result<()> {
     }
 }
 
+/// The processor and the vector extensions its matrix kernels can take, printed with every
+/// bench's figures (the CPU figures differ by kind of processor).
+fn processor() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").and_then(|rest| rest.split_once(':')).map(|(_, m)| m.trim()))
+        .unwrap_or(std::env::consts::ARCH);
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("processor: {model}, {cpus} CPUs; vector extensions: {}", vector_extensions())
+}
+
+#[cfg(target_arch = "x86_64")]
+fn vector_extensions() -> String {
+    let probed = [
+        ("avx2", is_x86_feature_detected!("avx2")),
+        ("fma", is_x86_feature_detected!("fma")),
+        ("f16c", is_x86_feature_detected!("f16c")),
+        ("avx512f", is_x86_feature_detected!("avx512f")),
+        ("avx512bw", is_x86_feature_detected!("avx512bw")),
+        ("avx512vl", is_x86_feature_detected!("avx512vl")),
+    ];
+    let with: Vec<&str> = probed.iter().filter(|(_, on)| *on).map(|(name, _)| *name).collect();
+    let without: Vec<&str> = probed.iter().filter(|(_, on)| !*on).map(|(name, _)| *name).collect();
+    match without.is_empty() {
+        true => with.join(" "),
+        false => format!("{} (no {})", with.join(" "), without.join(" ")),
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+fn vector_extensions() -> String {
+    let sve = std::arch::is_aarch64_feature_detected!("sve");
+    format!("neon{}", if sve { " sve" } else { " (no sve)" })
+}
+
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+fn vector_extensions() -> String {
+    "not probed on this architecture".to_owned()
+}
+
 /// Runs `pass` until `seconds` have passed (after one warm-up pass); returns passes and time.
 fn repeat(seconds: f64, mut pass: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<(u64, Duration)> {
     pass()?;

@@ -96,6 +96,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if args.backend == "cpu" { String::new() } else { format!(", attention tiles {}", args.attention_tiles) };
     let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
     let runtime = crate::shared::device::runtime_name(&device);
+    println!("{}", super::processor());
     println!(
         "scenario {} ({} tracks), backend {} (runtime {runtime}){tiles}, {threads} CPU threads",
         s.scenario_id,
