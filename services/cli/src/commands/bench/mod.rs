@@ -75,10 +75,7 @@ fn vector_extensions() -> String {
     ];
     let with: Vec<&str> = probed.iter().filter(|(_, on)| *on).map(|(name, _)| *name).collect();
     let without: Vec<&str> = probed.iter().filter(|(_, on)| !*on).map(|(name, _)| *name).collect();
-    match without.is_empty() {
-        true => with.join(" "),
-        false => format!("{} (no {})", with.join(" "), without.join(" ")),
-    }
+    if without.is_empty() { with.join(" ") } else { format!("{} (no {})", with.join(" "), without.join(" ")) }
 }
 
 #[cfg(target_arch = "aarch64")]
