@@ -227,9 +227,10 @@ pub fn assert_same_weights(a: &Weights, b: &Weights, what: &str) {
     }
 }
 
-/// A free TCP port on loopback (free when asked; good enough for tests).
+/// A free port for a listener a process under test binds later, outside the kernel's range of
+/// ephemeral ports so that no other test's sockets take it first.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+    scenemotion_collective::free_fixed_port().expect("a free port")
 }
 
 /// Overrides of `configs/smoke.toml` that make its model tiny, for quick runs in tests.

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use scenemotion_e2e::{run_ok, scenemotion_bin};
+use scenemotion_e2e::{free_port, run_ok, scenemotion_bin};
 use scenemotion_formats::index::IndexedScenarios;
 use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Dims, Ranking};
@@ -79,10 +79,6 @@ fn worker_command(index: &Path, job: &str, worker: usize, from: Position, log: &
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(log).unwrap());
     command
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 fn http_get(addr: &str, path: &str) -> String {

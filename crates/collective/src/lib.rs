@@ -28,7 +28,7 @@ pub mod rendezvous;
 mod ring;
 mod shm;
 
-pub use rendezvous::Rendezvous;
+pub use rendezvous::{Rendezvous, free_fixed_port};
 
 use std::sync::mpsc;
 use std::thread::JoinHandle;

@@ -102,6 +102,52 @@ impl Rendezvous {
     }
 }
 
+/// A port for a listener that another process binds later (a store, a metrics endpoint): free
+/// on every address now, and outside the range the kernel hands out for `bind(0)` and
+/// `connect`. A port asked of the kernel and released is soon handed to some other socket (a
+/// rank's own data listener, any outgoing connection) before the listener binds it; one
+/// outside that range is taken only by a deliberate bind. Successive calls in one process
+/// return different ports.
+pub fn free_fixed_port() -> std::io::Result<u16> {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static CALLS: AtomicU32 = AtomicU32::new(0);
+    let (low, high) = ephemeral_range();
+    // The larger of the two stretches of non-privileged ports beside the kernel's range.
+    let (below, above) = (low.saturating_sub(1024), 65535 - high);
+    let (first, count) = if below >= above { (1024, below) } else { (high + 1, above) };
+    if count == 0 {
+        return Err(std::io::Error::other(format!("no port outside the kernel's range {low}-{high}")));
+    }
+    // Concurrent processes start apart; calls within one walk on from there.
+    static START: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+    let start = *START.get_or_init(|| {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+        std::process::id().wrapping_mul(7919) ^ nanos
+    });
+    for _ in 0..count.min(4096) {
+        let step = u64::from(CALLS.fetch_add(1, Ordering::Relaxed)) * 37;
+        let offset = ((u64::from(start) + step) % u64::from(count)) as u32;
+        let port = (first + offset) as u16;
+        if std::net::TcpListener::bind(("0.0.0.0", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    Err(std::io::Error::new(
+        std::io::ErrorKind::AddrInUse,
+        format!("every port tried in {first}-{} is in use", first + count - 1),
+    ))
+}
+
+/// The kernel's range of ephemeral ports (Linux's default where it cannot be read).
+fn ephemeral_range() -> (u32, u32) {
+    let read = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range").ok();
+    let parsed = read.and_then(|text| {
+        let mut bounds = text.split_whitespace().map(|b| b.parse::<u32>().ok());
+        Some((bounds.next()??, bounds.next()??))
+    });
+    parsed.filter(|(low, high)| low <= high && *high <= 65535).unwrap_or((32768, 60999))
+}
+
 /// The first host of a Slurm node list: `gpu[03-05,07],cpu1` gives `gpu03`.
 pub fn first_host(nodelist: &str) -> Result<String, CollectiveError> {
     let bad = || CollectiveError::Rendezvous(format!("cannot read the Slurm node list {nodelist:?}"));
@@ -126,6 +172,15 @@ mod tests {
     fn from(vars: &[(&str, &str)]) -> Result<Option<Rendezvous>, CollectiveError> {
         let map: HashMap<String, String> = vars.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         Rendezvous::from_vars(|name| map.get(name).cloned())
+    }
+
+    #[test]
+    fn store_ports_lie_outside_the_kernels_range_and_differ_between_calls() {
+        let (low, high) = ephemeral_range();
+        let ports: Vec<u16> = (0..50).map(|_| free_fixed_port().unwrap()).collect();
+        assert!(ports.iter().all(|&p| p >= 1024 && !(low..=high).contains(&u32::from(p))), "{ports:?}");
+        let distinct: std::collections::HashSet<u16> = ports.iter().copied().collect();
+        assert_eq!(distinct.len(), ports.len(), "{ports:?}");
     }
 
     #[test]

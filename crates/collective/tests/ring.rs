@@ -9,7 +9,7 @@ use scenemotion_collective::{Collective, CollectiveError, Links, Options, Rendez
 const TRANSPORTS: [Transport; 2] = [Transport::Tcp, Transport::Shm];
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    scenemotion_collective::free_fixed_port().unwrap()
 }
 
 fn options(token: &str) -> Options {

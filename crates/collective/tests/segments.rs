@@ -35,7 +35,7 @@ fn a_job_leaves_no_segment_and_removes_those_of_dead_sessions() {
     std::fs::write(&stale, &header).unwrap();
     std::fs::set_permissions(&stale, std::fs::Permissions::from_mode(0o600)).unwrap();
 
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = scenemotion_collective::free_fixed_port().unwrap();
     let ranks: Vec<_> = (0..2)
         .map(|rank| {
             std::thread::spawn(move || {

@@ -85,7 +85,7 @@ const OVERFLOWING_SCALE: &str = "backend.loss_scale_start=1099511627776.0";
 fn an_overflow_skips_the_step_alike_on_two_ranks_and_halves_the_scale() {
     let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let data = scenes(4);
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = scenemotion_collective::free_fixed_port().unwrap();
     let ranks: Vec<_> = (0..2)
         .map(|rank| {
             std::thread::spawn(move || {

@@ -104,10 +104,6 @@ fn random_token() -> anyhow::Result<String> {
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
 /// Forwards a child's output line by line with a prefix, until the child closes it.
 fn forward(prefix: String, stream: impl std::io::Read + Send + 'static, to_stdout: bool) -> JoinHandle<()> {
     std::thread::spawn(move || {
@@ -240,7 +236,7 @@ impl Job {
     }
 
     fn start_all(&mut self) -> anyhow::Result<Vec<Process>> {
-        self.master_port = free_port()?;
+        self.master_port = scenemotion_collective::free_fixed_port()?;
         let from = self.checkpoint_position()?;
         let mut procs = Vec::new();
         for r in 0..self.args.trainers {

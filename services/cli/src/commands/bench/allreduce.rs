@@ -196,7 +196,7 @@ fn rank(args: &Args) -> anyhow::Result<()> {
 /// Runs `n` rank processes over `transport`, with buckets of `bucket_mb` (0: one buffer); the
 /// slowest rank's time of each iteration.
 fn job(args: &Args, n: usize, transport: Transport, bucket_mb: f64) -> anyhow::Result<(String, Vec<Duration>)> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let port = scenemotion_collective::free_fixed_port()?;
     let exe = std::env::current_exe()?;
     let transport = match transport {
         Transport::Tcp => "tcp",
