@@ -144,6 +144,44 @@ fn bench_allreduce_checks_every_run_of_every_layout_and_prints_the_spread() {
 }
 
 #[test]
+fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let tiny = workspace_root().join("configs/model-tiny.toml");
+    let out = run_ok(&[
+        "bench",
+        "model",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--focal",
+        "2",
+        "--train-scenes",
+        "1",
+        "--iterations",
+        "2",
+        "--runs",
+        "3",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(out.contains("vector extensions"), "{out}");
+    for figure in ["forward, 1 scene,  2 focal agents", "training step (forward, backward, AdamW), 1 scene(s)"] {
+        let line = out.lines().find(|l| l.starts_with(figure)).unwrap_or_else(|| panic!("no {figure:?} in {out}"));
+        assert!(line.contains(", 3 run medians ") && line.contains(" ms (spread "), "{line}");
+    }
+    let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(figures["runs"], 3);
+    for figure in [&figures["forward"][0], &figures["training_step"][0]] {
+        let medians: Vec<f64> =
+            figure["run_medians_ms"].as_array().unwrap().iter().map(|m| m.as_f64().unwrap()).collect();
+        assert_eq!(medians.len(), 3, "{figure}");
+        let median = figure["median_ms"].as_f64().unwrap();
+        let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
+        assert!(low > 0.0 && low <= median && median <= high, "the median of all runs lies among theirs: {figure}");
+    }
+}
+
+#[test]
 fn unusable_arguments_give_a_clear_error() {
     let out = run(&["index", "/nonexistent/*.tfrecord", "--out", "/tmp/x.arrow"]);
     assert!(!out.status.success());

@@ -1,7 +1,8 @@
 //! Forward latency for one scene with 2, 8 and 64 focal agents, and training-step time
 //! (forward, backward, AdamW) with its memory for 1 and 4 scenes (or any list), on the CPU or
 //! a GPU: peak resident memory on the CPU, the device allocator's peak reservation (and the
-//! most its live tensors used when read) on a GPU.
+//! most its live tensors used when read) on a GPU. With `--runs`, every figure comes with the
+//! spread of its runs' medians.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -32,9 +33,13 @@ pub struct Args {
     /// Scenes of the training-step runs (the flag alone: none).
     #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,4")]
     train_scenes: Vec<usize>,
-    /// Timed iterations after one warm-up.
+    /// Timed iterations of a run, after one warm-up per size.
     #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     iterations: usize,
+    /// Runs of `--iterations` each, back to back: every figure is then printed with the spread
+    /// of its runs' medians, which tells a slow spell of the machine from a slow change.
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    runs: usize,
     /// `cpu` (flex) or `wgpu` (needs a build with the `wgpu` feature).
     #[arg(long, default_value = "cpu")]
     backend: String,
@@ -88,6 +93,32 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// One figure's timed iterations, `iterations` per run, in the order they ran.
+struct Timings<'a> {
+    times: &'a [f64],
+    iterations: usize,
+}
+
+impl Timings<'_> {
+    fn median(&self) -> f64 {
+        median(self.times.to_vec())
+    }
+
+    fn run_medians(&self) -> Vec<f64> {
+        self.times.chunks(self.iterations).map(|run| median(run.to_vec())).collect()
+    }
+
+    /// ", run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, else nothing.
+    fn spread(&self) -> String {
+        let medians = self.run_medians();
+        if medians.len() < 2 {
+            return String::new();
+        }
+        let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
+        format!(", {} run medians {low:.1}-{high:.1} ms (spread {:.1} %)", medians.len(), (high / low - 1.0) * 100.0)
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = load_config(args.config.as_ref())?;
     let s = first_scenario(&args.inputs)?;
@@ -112,7 +143,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
         let mut times = Vec::new();
-        for i in 0..=args.iterations {
+        for i in 0..=args.runs * args.iterations {
             let started = Instant::now();
             let out = model.forward(&x, &config);
             out.trajectories.into_data();
@@ -121,9 +152,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
         let mean = times.iter().sum::<f64>() / times.len() as f64;
-        let median = median(times);
-        println!("forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms");
-        forward_figures.push(serde_json::json!({ "focal_agents": focal, "mean_ms": mean, "median_ms": median }));
+        let timings = Timings { times: &times, iterations: args.iterations };
+        let median = timings.median();
+        println!(
+            "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}",
+            timings.spread()
+        );
+        forward_figures.push(serde_json::json!({
+            "focal_agents": focal,
+            "mean_ms": mean,
+            "median_ms": median,
+            "run_medians_ms": timings.run_medians(),
+        }));
     }
     drop(model);
     let mut step_figures = Vec::new();
@@ -141,7 +181,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
         let mut peaks = DevicePeaks::default().read(&train_device);
         let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
-        for i in 0..=args.iterations {
+        for i in 0..=args.runs * args.iterations {
             let started = Instant::now();
             let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
             // Waiting for the forward pass here costs a GPU a little overlap, and tells the
@@ -162,7 +202,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 optimizer_times.push(optimizer_ms);
             }
         }
-        let (step_ms, adamw_ms) = (median(times), median(optimizer_times));
+        let timings = Timings { times: &times, iterations: args.iterations };
+        let (step_ms, adamw_ms) = (timings.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
             Some(p) => format!(
@@ -173,13 +214,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
         };
         println!(
-            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms), {scenes_per_second:.2} scenes/s, {memory}",
+            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}, {scenes_per_second:.2} scenes/s, {memory}",
             config.views_per_scene,
+            timings.spread(),
         );
         step_figures.push(serde_json::json!({
             "scenes": scenes,
             "views": scenes * config.views_per_scene,
             "median_ms": step_ms,
+            "run_medians_ms": timings.run_medians(),
             "adamw_median_ms": adamw_ms,
             "scenes_per_second": scenes_per_second,
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
@@ -196,6 +239,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "scenario": s.scenario_id,
             "tracks": s.tracks.len(),
             "iterations": args.iterations,
+            "runs": args.runs,
             "forward": forward_figures,
             "training_step": step_figures,
         });
