@@ -139,6 +139,7 @@ fn bench_allreduce_checks_every_run_of_every_layout_and_prints_the_spread() {
         }
     }
     assert_eq!(out.matches("  run ").count(), 8, "{out}");
+    assert_eq!(out.matches("the bound, host steal ").count(), 8, "{out}");
     assert_eq!(out.matches("medians over 2 runs").count(), 4, "{out}");
     assert!(out.contains("vector extensions"), "{out}");
 }
@@ -168,6 +169,9 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
     for figure in ["forward, 1 scene,  2 focal agents", "training step (forward, backward, AdamW), 1 scene(s)"] {
         let line = out.lines().find(|l| l.starts_with(figure)).unwrap_or_else(|| panic!("no {figure:?} in {out}"));
         assert!(line.contains(", 3 run medians ") && line.contains(" ms (spread "), "{line}");
+        // The host's steal over each of the 3 runs ("?" where a run was shorter than a tick).
+        let steal = line.split(", host steal ").nth(1).unwrap_or_else(|| panic!("no host steal in {line}"));
+        assert_eq!(steal.split(" / ").count(), 3, "{line}");
     }
     let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(figures["runs"], 3);
@@ -175,6 +179,7 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
         let medians: Vec<f64> =
             figure["run_medians_ms"].as_array().unwrap().iter().map(|m| m.as_f64().unwrap()).collect();
         assert_eq!(medians.len(), 3, "{figure}");
+        assert_eq!(figure["run_steal_percent"].as_array().map(Vec::len), Some(3), "{figure}");
         let median = figure["median_ms"].as_f64().unwrap();
         let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
         assert!(low > 0.0 && low <= median && median <= high, "the median of all runs lies among theirs: {figure}");

@@ -8,6 +8,7 @@
 //! round trip of a cache line between two of the machine's CPUs measured just before and after
 //! it: on a virtual machine the host may move its virtual CPUs between cores that share a cache
 //! and cores that do not, and shared memory crosses between ranks several times slower then.
+//! Each run also prints the share of the CPU time the host gave to its other guests (steal).
 
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -269,7 +270,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 let mut medians = Vec::new();
                 for run in 1..=args.runs {
                     let before = cache_line_round_trip();
+                    let ticks = super::CpuTicks::now();
                     let (links, slowest) = job(&args, n, transport, *bucket_mb)?;
+                    let steal = super::steal_since(ticks)
+                        .map_or_else(|| "host steal unknown".to_owned(), |s| format!("host steal {s:.0} %"));
                     let round_trip = match (before, cache_line_round_trip()) {
                         (Some((a, b, t0)), Some((_, _, t1))) => format!(
                             "CPUs {a} and {b} hand a cache line back and forth in {:.0} ns before the run, {:.0} ns after",
@@ -281,7 +285,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     let median = slowest[slowest.len() / 2].as_secs_f64();
                     medians.push(median);
                     println!(
-                        "  run {run} ({links}): median {:.1} ms (best {:.1} ms), bus bandwidth {:.2} GB/s, {:.1}x the bound; {round_trip}",
+                        "  run {run} ({links}): median {:.1} ms (best {:.1} ms), bus bandwidth {:.2} GB/s, {:.1}x the bound, {steal}; {round_trip}",
                         median * 1e3,
                         slowest[0].as_secs_f64() * 1e3,
                         factor * bytes as f64 / median / 1e9,

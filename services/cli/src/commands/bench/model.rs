@@ -93,10 +93,40 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// One figure's timed iterations, `iterations` per run, in the order they ran.
+/// The host's steal over each run of a figure's timed iterations, 1 to runs x iterations (0 is
+/// the warm-up).
+struct RunSteal {
+    iterations: usize,
+    ticks: Option<super::CpuTicks>,
+    steal: Vec<Option<f64>>,
+}
+
+impl RunSteal {
+    fn new(iterations: usize) -> Self {
+        RunSteal { iterations, ticks: None, steal: Vec::new() }
+    }
+
+    /// Before iteration `i`: a run starts at every `iterations`-th timed one.
+    fn before(&mut self, i: usize) {
+        if i > 0 && (i - 1) % self.iterations == 0 {
+            self.ticks = super::CpuTicks::now();
+        }
+    }
+
+    /// After iteration `i`: a run ends.
+    fn after(&mut self, i: usize) {
+        if i > 0 && i % self.iterations == 0 {
+            self.steal.push(super::steal_since(self.ticks));
+        }
+    }
+}
+
+/// One figure's timed iterations, `iterations` per run, in the order they ran, and the
+/// host's steal over each run.
 struct Timings<'a> {
     times: &'a [f64],
     iterations: usize,
+    steal: &'a [Option<f64>],
 }
 
 impl Timings<'_> {
@@ -108,14 +138,22 @@ impl Timings<'_> {
         self.times.chunks(self.iterations).map(|run| median(run.to_vec())).collect()
     }
 
-    /// ", run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, else nothing.
+    /// ", 3 run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, then the host's
+    /// steal over each run (", host steal 0 / 31 / 2 %").
     fn spread(&self) -> String {
         let medians = self.run_medians();
-        if medians.len() < 2 {
-            return String::new();
+        let mut text = String::new();
+        if medians.len() > 1 {
+            let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
+            text += &format!(
+                ", {} run medians {low:.1}-{high:.1} ms (spread {:.1} %)",
+                medians.len(),
+                (high / low - 1.0) * 100.0
+            );
         }
-        let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
-        format!(", {} run medians {low:.1}-{high:.1} ms (spread {:.1} %)", medians.len(), (high / low - 1.0) * 100.0)
+        let steal: Vec<String> =
+            self.steal.iter().map(|s| s.map_or_else(|| "?".to_owned(), |s| format!("{s:.0}"))).collect();
+        text + &format!(", host steal {} %", steal.join(" / "))
     }
 }
 
@@ -142,17 +180,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for &focal in &args.focal {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
-        let mut times = Vec::new();
+        let (mut times, mut runs) = (Vec::new(), RunSteal::new(args.iterations));
         for i in 0..=args.runs * args.iterations {
+            runs.before(i);
             let started = Instant::now();
             let out = model.forward(&x, &config);
             out.trajectories.into_data();
             if i > 0 {
                 times.push(started.elapsed().as_secs_f64() * 1e3);
             }
+            runs.after(i);
         }
         let mean = times.iter().sum::<f64>() / times.len() as f64;
-        let timings = Timings { times: &times, iterations: args.iterations };
+        let timings = Timings { times: &times, iterations: args.iterations, steal: &runs.steal };
         let median = timings.median();
         println!(
             "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}",
@@ -163,6 +203,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "mean_ms": mean,
             "median_ms": median,
             "run_medians_ms": timings.run_medians(),
+            "run_steal_percent": runs.steal,
         }));
     }
     drop(model);
@@ -181,7 +222,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
         let mut peaks = DevicePeaks::default().read(&train_device);
         let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
+        let mut runs = RunSteal::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
+            runs.before(i);
             let started = Instant::now();
             let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
             // Waiting for the forward pass here costs a GPU a little overlap, and tells the
@@ -201,8 +244,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 times.push(started.elapsed().as_secs_f64() * 1e3);
                 optimizer_times.push(optimizer_ms);
             }
+            runs.after(i);
         }
-        let timings = Timings { times: &times, iterations: args.iterations };
+        let timings = Timings { times: &times, iterations: args.iterations, steal: &runs.steal };
         let (step_ms, adamw_ms) = (timings.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
@@ -223,6 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "views": scenes * config.views_per_scene,
             "median_ms": step_ms,
             "run_medians_ms": timings.run_medians(),
+            "run_steal_percent": runs.steal,
             "adamw_median_ms": adamw_ms,
             "scenes_per_second": scenes_per_second,
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
