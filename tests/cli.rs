@@ -169,9 +169,12 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
     for figure in ["forward, 1 scene,  2 focal agents", "training step (forward, backward, AdamW), 1 scene(s)"] {
         let line = out.lines().find(|l| l.starts_with(figure)).unwrap_or_else(|| panic!("no {figure:?} in {out}"));
         assert!(line.contains(", 3 run medians ") && line.contains(" ms (spread "), "{line}");
-        // The host's steal over each of the 3 runs ("?" where a run was shorter than a tick).
-        let steal = line.split(", host steal ").nth(1).unwrap_or_else(|| panic!("no host steal in {line}"));
+        // Per run, the host's steal ("?" where a run was shorter than a tick) and the cache-line
+        // round trip between two CPUs.
+        let placement = line.split(", host steal ").nth(1).unwrap_or_else(|| panic!("no host steal in {line}"));
+        let (steal, round_trip) = placement.split_once(" %, cache-line round trip ").expect("a round trip");
         assert_eq!(steal.split(" / ").count(), 3, "{line}");
+        assert_eq!(round_trip.split(" ns").next().unwrap().split(" / ").count(), 3, "{line}");
     }
     let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(figures["runs"], 3);
@@ -180,6 +183,7 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
             figure["run_medians_ms"].as_array().unwrap().iter().map(|m| m.as_f64().unwrap()).collect();
         assert_eq!(medians.len(), 3, "{figure}");
         assert_eq!(figure["run_steal_percent"].as_array().map(Vec::len), Some(3), "{figure}");
+        assert_eq!(figure["run_round_trip_ns"].as_array().map(Vec::len), Some(3), "{figure}");
         let median = figure["median_ms"].as_f64().unwrap();
         let (low, high) = medians.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &m| (l.min(m), h.max(m)));
         assert!(low > 0.0 && low <= median && median <= high, "the median of all runs lies among theirs: {figure}");

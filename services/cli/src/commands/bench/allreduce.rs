@@ -11,7 +11,6 @@
 //! Each run also prints the share of the CPU time the host gave to its other guests (steal).
 
 use std::process::{Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -70,92 +69,6 @@ fn elements(args: &Args) -> usize {
 fn bucket_elements(args: &Args) -> Option<usize> {
     let n = (args.bucket_mb * 1e6 / 4.0) as usize;
     (n > 0 && n < elements(args)).then_some(n)
-}
-
-/// One cache line, alone on its line.
-#[repr(align(64))]
-struct Line(AtomicU64);
-
-/// Pins the calling thread to `cpu`; false where the system refuses.
-fn pin(cpu: usize) -> bool {
-    // SAFETY: a zeroed cpu_set_t is an empty set; the calls read and write only the set given.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu, &mut set);
-        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
-    }
-}
-
-/// The CPUs this process may run on.
-fn allowed_cpus() -> Vec<usize> {
-    // SAFETY: as in `pin`.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return Vec::new();
-        }
-        (0..libc::CPU_SETSIZE as usize).filter(|&c| libc::CPU_ISSET(c, &set)).collect()
-    }
-}
-
-/// The round trip of a cache line between the first two CPUs this process may run on, in
-/// seconds (two threads pinned to them hand one counter back and forth), with the CPUs; None
-/// with fewer than two CPUs, where pinning is refused, or when it takes over a second.
-fn cache_line_round_trip() -> Option<(usize, usize, f64)> {
-    const WARM_UP: u64 = 1_000;
-    const ROUNDS: u64 = 20_000;
-    let (a, b) = match allowed_cpus()[..] {
-        [a, b, ..] => (a, b),
-        _ => return None,
-    };
-    let line = Line(AtomicU64::new(0));
-    let give_up = AtomicBool::new(false);
-    let deadline = Instant::now() + Duration::from_secs(1);
-    // Waits until the line holds `value`; false once either side gave up.
-    let await_value = |value: u64| {
-        let mut spins = 0u32;
-        while line.0.load(Ordering::Acquire) != value {
-            std::hint::spin_loop();
-            spins = spins.wrapping_add(1);
-            if spins.is_multiple_of(4096) && (give_up.load(Ordering::Relaxed) || Instant::now() > deadline) {
-                give_up.store(true, Ordering::Relaxed);
-                return false;
-            }
-        }
-        true
-    };
-    std::thread::scope(|s| {
-        s.spawn(|| {
-            if !pin(b) {
-                give_up.store(true, Ordering::Relaxed);
-                return;
-            }
-            for i in 0..WARM_UP + ROUNDS {
-                if !await_value(2 * i + 1) {
-                    return;
-                }
-                line.0.store(2 * i + 2, Ordering::Release);
-            }
-        });
-        let timer = s.spawn(|| {
-            if !pin(a) {
-                give_up.store(true, Ordering::Relaxed);
-                return None;
-            }
-            let mut started = Instant::now();
-            for i in 0..WARM_UP + ROUNDS {
-                if i == WARM_UP {
-                    started = Instant::now();
-                }
-                line.0.store(2 * i + 1, Ordering::Release);
-                if !await_value(2 * i + 2) {
-                    return None;
-                }
-            }
-            Some(started.elapsed().as_secs_f64() / ROUNDS as f64)
-        });
-        timer.join().ok().flatten().map(|t| (a, b, t))
-    })
 }
 
 /// One rank (a child process): joins the job its environment names and times the all-reduces.
@@ -269,12 +182,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 println!("{transport:?}, {n} ranks, {layout}: bound 2(N-1)/N*S/B = {:.1} ms", bound * 1e3);
                 let mut medians = Vec::new();
                 for run in 1..=args.runs {
-                    let before = cache_line_round_trip();
-                    let ticks = super::CpuTicks::now();
+                    let before = super::placement::cache_line_round_trip();
+                    let ticks = super::placement::CpuTicks::now();
                     let (links, slowest) = job(&args, n, transport, *bucket_mb)?;
-                    let steal = super::steal_since(ticks)
+                    let steal = super::placement::steal_since(ticks)
                         .map_or_else(|| "host steal unknown".to_owned(), |s| format!("host steal {s:.0} %"));
-                    let round_trip = match (before, cache_line_round_trip()) {
+                    let round_trip = match (before, super::placement::cache_line_round_trip()) {
                         (Some((a, b, t0)), Some((_, _, t1))) => format!(
                             "CPUs {a} and {b} hand a cache line back and forth in {:.0} ns before the run, {:.0} ns after",
                             t0 * 1e9,

@@ -12,6 +12,7 @@ use crate::shared::inputs::expand;
 mod allreduce;
 mod latency;
 mod model;
+mod placement;
 mod transport;
 
 #[derive(clap::Subcommand)]
@@ -61,45 +62,6 @@ fn processor() -> String {
         .unwrap_or(std::env::consts::ARCH);
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     format!("processor: {model}, {cpus} CPUs; vector extensions: {}", vector_extensions())
-}
-
-/// The machine's CPU time so far in clock ticks, summed over its CPUs (`/proc/stat`): all of
-/// it, and what the hypervisor gave to others while this machine had work ("steal").
-#[derive(Clone, Copy)]
-struct CpuTicks {
-    total: u64,
-    steal: u64,
-}
-
-impl CpuTicks {
-    /// None where `/proc/stat` cannot be read (not Linux).
-    fn now() -> Option<Self> {
-        let stat = std::fs::read_to_string("/proc/stat").ok()?;
-        let fields: Vec<u64> = stat
-            .lines()
-            .next()?
-            .strip_prefix("cpu ")?
-            .split_whitespace()
-            .map(|f| f.parse().ok())
-            .collect::<Option<_>>()?;
-        // user nice system idle iowait irq softirq steal (guest time is inside user already).
-        let counted = fields.get(..8)?;
-        Some(CpuTicks { total: counted.iter().sum(), steal: counted[7] })
-    }
-
-    /// The share of the CPU time since `earlier` that the host took, in percent; None when
-    /// either reading is missing or no tick passed.
-    fn stolen_since(self, earlier: Option<Self>) -> Option<f64> {
-        let earlier = earlier?;
-        let total = self.total.checked_sub(earlier.total).filter(|&t| t > 0)?;
-        Some(100.0 * self.steal.saturating_sub(earlier.steal) as f64 / total as f64)
-    }
-}
-
-/// The host's share of the CPU time since `earlier`, in percent: a run slowed by the host's
-/// other guests tells itself apart from a slow change.
-fn steal_since(earlier: Option<CpuTicks>) -> Option<f64> {
-    CpuTicks::now().and_then(|now| now.stolen_since(earlier))
 }
 
 #[cfg(target_arch = "x86_64")]

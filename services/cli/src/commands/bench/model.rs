@@ -16,6 +16,7 @@ use scenemotion_model::precision::Precision;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
+use super::placement;
 use crate::shared::device::load_config;
 use crate::shared::inputs::first_scenario;
 use crate::shared::memory::peak_rss;
@@ -93,40 +94,43 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// The host's steal over each run of a figure's timed iterations, 1 to runs x iterations (0 is
-/// the warm-up).
-struct RunSteal {
+/// Where the host ran each run of a figure's timed iterations, 1 to runs x iterations (0 is
+/// the warm-up): the cache-line round trip between two CPUs as the run starts, and the host's
+/// steal over the run.
+struct RunPlacement {
     iterations: usize,
-    ticks: Option<super::CpuTicks>,
+    ticks: Option<placement::CpuTicks>,
+    round_trip_ns: Vec<Option<f64>>,
     steal: Vec<Option<f64>>,
 }
 
-impl RunSteal {
+impl RunPlacement {
     fn new(iterations: usize) -> Self {
-        RunSteal { iterations, ticks: None, steal: Vec::new() }
+        RunPlacement { iterations, ticks: None, round_trip_ns: Vec::new(), steal: Vec::new() }
     }
 
     /// Before iteration `i`: a run starts at every `iterations`-th timed one.
     fn before(&mut self, i: usize) {
-        if i > 0 && (i - 1) % self.iterations == 0 {
-            self.ticks = super::CpuTicks::now();
+        if i > 0 && (i - 1).is_multiple_of(self.iterations) {
+            self.round_trip_ns.push(placement::cache_line_round_trip().map(|(_, _, t)| t * 1e9));
+            self.ticks = placement::CpuTicks::now();
         }
     }
 
     /// After iteration `i`: a run ends.
     fn after(&mut self, i: usize) {
-        if i > 0 && i % self.iterations == 0 {
-            self.steal.push(super::steal_since(self.ticks));
+        if i > 0 && i.is_multiple_of(self.iterations) {
+            self.steal.push(placement::steal_since(self.ticks));
         }
     }
 }
 
-/// One figure's timed iterations, `iterations` per run, in the order they ran, and the
-/// host's steal over each run.
+/// One figure's timed iterations, `iterations` per run, in the order they ran, and where the
+/// host ran each run.
 struct Timings<'a> {
     times: &'a [f64],
     iterations: usize,
-    steal: &'a [Option<f64>],
+    placement: &'a RunPlacement,
 }
 
 impl Timings<'_> {
@@ -138,8 +142,9 @@ impl Timings<'_> {
         self.times.chunks(self.iterations).map(|run| median(run.to_vec())).collect()
     }
 
-    /// ", 3 run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, then the host's
-    /// steal over each run (", host steal 0 / 31 / 2 %").
+    /// ", 3 run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, then per run
+    /// the host's steal and the cache-line round trip (", host steal 0 / 31 / 2 %, cache-line
+    /// round trip 90 / 510 / 88 ns"; "?" where unknown).
     fn spread(&self) -> String {
         let medians = self.run_medians();
         let mut text = String::new();
@@ -151,9 +156,15 @@ impl Timings<'_> {
                 (high / low - 1.0) * 100.0
             );
         }
-        let steal: Vec<String> =
-            self.steal.iter().map(|s| s.map_or_else(|| "?".to_owned(), |s| format!("{s:.0}"))).collect();
-        text + &format!(", host steal {} %", steal.join(" / "))
+        let each = |values: &[Option<f64>]| {
+            values
+                .iter()
+                .map(|v| v.map_or_else(|| "?".to_owned(), |v| format!("{v:.0}")))
+                .collect::<Vec<_>>()
+                .join(" / ")
+        };
+        let p = self.placement;
+        text + &format!(", host steal {} %, cache-line round trip {} ns", each(&p.steal), each(&p.round_trip_ns))
     }
 }
 
@@ -180,7 +191,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for &focal in &args.focal {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
-        let (mut times, mut runs) = (Vec::new(), RunSteal::new(args.iterations));
+        let (mut times, mut runs) = (Vec::new(), RunPlacement::new(args.iterations));
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
@@ -192,7 +203,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             runs.after(i);
         }
         let mean = times.iter().sum::<f64>() / times.len() as f64;
-        let timings = Timings { times: &times, iterations: args.iterations, steal: &runs.steal };
+        let timings = Timings { times: &times, iterations: args.iterations, placement: &runs };
         let median = timings.median();
         println!(
             "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}",
@@ -204,6 +215,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "median_ms": median,
             "run_medians_ms": timings.run_medians(),
             "run_steal_percent": runs.steal,
+            "run_round_trip_ns": runs.round_trip_ns,
         }));
     }
     drop(model);
@@ -222,7 +234,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
         let mut peaks = DevicePeaks::default().read(&train_device);
         let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
-        let mut runs = RunSteal::new(args.iterations);
+        let mut runs = RunPlacement::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
@@ -246,7 +258,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             runs.after(i);
         }
-        let timings = Timings { times: &times, iterations: args.iterations, steal: &runs.steal };
+        let timings = Timings { times: &times, iterations: args.iterations, placement: &runs };
         let (step_ms, adamw_ms) = (timings.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
@@ -268,6 +280,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "median_ms": step_ms,
             "run_medians_ms": timings.run_medians(),
             "run_steal_percent": runs.steal,
+            "run_round_trip_ns": runs.round_trip_ns,
             "adamw_median_ms": adamw_ms,
             "scenes_per_second": scenes_per_second,
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
