@@ -94,19 +94,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Where the host ran each run of a figure's timed iterations, 1 to runs x iterations (0 is
-/// the warm-up): the cache-line round trip between two CPUs as the run starts, and the host's
-/// steal over the run.
-struct RunPlacement {
+/// One figure's timed iterations, 1 to runs x iterations (0 is the warm-up), in the order they
+/// ran, and where the host ran each run: the cache-line round trip between two CPUs as the run
+/// starts, and the host's steal over the run.
+struct Runs {
     iterations: usize,
+    times_ms: Vec<f64>,
     ticks: Option<placement::CpuTicks>,
     round_trip_ns: Vec<Option<f64>>,
     steal: Vec<Option<f64>>,
 }
 
-impl RunPlacement {
+impl Runs {
     fn new(iterations: usize) -> Self {
-        RunPlacement { iterations, ticks: None, round_trip_ns: Vec::new(), steal: Vec::new() }
+        Runs { iterations, times_ms: Vec::new(), ticks: None, round_trip_ns: Vec::new(), steal: Vec::new() }
     }
 
     /// Before iteration `i`: a run starts at every `iterations`-th timed one.
@@ -117,29 +118,23 @@ impl RunPlacement {
         }
     }
 
-    /// After iteration `i`: a run ends.
-    fn after(&mut self, i: usize) {
-        if i > 0 && i.is_multiple_of(self.iterations) {
+    /// After iteration `i`, which took `ms`: kept unless it was the warm-up; a run may end.
+    fn after(&mut self, i: usize, ms: f64) {
+        if i == 0 {
+            return;
+        }
+        self.times_ms.push(ms);
+        if i.is_multiple_of(self.iterations) {
             self.steal.push(placement::steal_since(self.ticks));
         }
     }
-}
 
-/// One figure's timed iterations, `iterations` per run, in the order they ran, and where the
-/// host ran each run.
-struct Timings<'a> {
-    times: &'a [f64],
-    iterations: usize,
-    placement: &'a RunPlacement,
-}
-
-impl Timings<'_> {
     fn median(&self) -> f64 {
-        median(self.times.to_vec())
+        median(self.times_ms.clone())
     }
 
     fn run_medians(&self) -> Vec<f64> {
-        self.times.chunks(self.iterations).map(|run| median(run.to_vec())).collect()
+        self.times_ms.chunks(self.iterations).map(|run| median(run.to_vec())).collect()
     }
 
     /// ", 3 run medians 310.2-317.9 ms (spread 2.5 %)" with more than one run, then per run
@@ -163,8 +158,7 @@ impl Timings<'_> {
                 .collect::<Vec<_>>()
                 .join(" / ")
         };
-        let p = self.placement;
-        text + &format!(", host steal {} %, cache-line round trip {} ns", each(&p.steal), each(&p.round_trip_ns))
+        text + &format!(", host steal {} %, cache-line round trip {} ns", each(&self.steal), each(&self.round_trip_ns))
     }
 }
 
@@ -191,29 +185,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for &focal in &args.focal {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &device)?;
-        let (mut times, mut runs) = (Vec::new(), RunPlacement::new(args.iterations));
+        let mut runs = Runs::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
             let out = model.forward(&x, &config);
             out.trajectories.into_data();
-            if i > 0 {
-                times.push(started.elapsed().as_secs_f64() * 1e3);
-            }
-            runs.after(i);
+            runs.after(i, started.elapsed().as_secs_f64() * 1e3);
         }
-        let mean = times.iter().sum::<f64>() / times.len() as f64;
-        let timings = Timings { times: &times, iterations: args.iterations, placement: &runs };
-        let median = timings.median();
+        let mean = runs.times_ms.iter().sum::<f64>() / runs.times_ms.len() as f64;
+        let median = runs.median();
         println!(
             "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}",
-            timings.spread()
+            runs.spread()
         );
         forward_figures.push(serde_json::json!({
             "focal_agents": focal,
             "mean_ms": mean,
             "median_ms": median,
-            "run_medians_ms": timings.run_medians(),
+            "run_medians_ms": runs.run_medians(),
             "run_steal_percent": runs.steal,
             "run_round_trip_ns": runs.round_trip_ns,
         }));
@@ -231,10 +221,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let scenarios = vec![s.clone(); scenes];
         let bytes = batch(&scenarios, config.views_per_scene)?;
         let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
-        let (mut times, mut optimizer_times) = (Vec::new(), Vec::new());
+        let mut optimizer_times = Vec::new();
         let mut peaks = DevicePeaks::default().read(&train_device);
         let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
-        let mut runs = RunPlacement::new(args.iterations);
+        let mut runs = Runs::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
@@ -253,13 +243,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
             sample(&mut peaks);
             if i > 0 {
-                times.push(started.elapsed().as_secs_f64() * 1e3);
                 optimizer_times.push(optimizer_ms);
             }
-            runs.after(i);
+            runs.after(i, started.elapsed().as_secs_f64() * 1e3);
         }
-        let timings = Timings { times: &times, iterations: args.iterations, placement: &runs };
-        let (step_ms, adamw_ms) = (timings.median(), median(optimizer_times));
+        let (step_ms, adamw_ms) = (runs.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
             Some(p) => format!(
@@ -272,13 +260,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!(
             "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}, {scenes_per_second:.2} scenes/s, {memory}",
             config.views_per_scene,
-            timings.spread(),
+            runs.spread(),
         );
         step_figures.push(serde_json::json!({
             "scenes": scenes,
             "views": scenes * config.views_per_scene,
             "median_ms": step_ms,
-            "run_medians_ms": timings.run_medians(),
+            "run_medians_ms": runs.run_medians(),
             "run_steal_percent": runs.steal,
             "run_round_trip_ns": runs.round_trip_ns,
             "adamw_median_ms": adamw_ms,
