@@ -166,6 +166,15 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
         json.to_str().unwrap(),
     ]);
     assert!(out.contains("vector extensions"), "{out}");
+    // The default build takes the AVX-512 kernels wherever the processor has them.
+    #[cfg(target_arch = "x86_64")]
+    let kernels = match (is_x86_feature_detected!("avx512f"), is_x86_feature_detected!("fma")) {
+        (true, _) => "AVX-512",
+        (false, true) => "AVX2",
+        (false, false) => "scalar",
+    };
+    #[cfg(target_arch = "x86_64")]
+    assert!(out.contains(&format!("; CPU kernels: {kernels}\n")), "{out}");
     for figure in ["forward, 1 scene,  2 focal agents", "training step (forward, backward, AdamW), 1 scene(s)"] {
         let line = out.lines().find(|l| l.starts_with(figure)).unwrap_or_else(|| panic!("no {figure:?} in {out}"));
         assert!(line.contains(", 3 run medians ") && line.contains(" ms (spread "), "{line}");
@@ -178,6 +187,8 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
     }
     let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(figures["runs"], 3);
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(figures["cpu_kernels"], kernels);
     for figure in [&figures["forward"][0], &figures["training_step"][0]] {
         let medians: Vec<f64> =
             figure["run_medians_ms"].as_array().unwrap().iter().map(|m| m.as_f64().unwrap()).collect();

@@ -6,16 +6,19 @@ MODEL.md's feature widths, and fed random inputs of the paper's token counts (it
 not depend on the masks). The training step's loss is a stand-in of the same shape of work
 (every output in it), followed by backward, gradient clipping and AdamW.
 
-    python tools/reference_bench.py --future-motion PATH --hptr PATH [--threads 2] [--profile]
+    python tools/reference_bench.py --future-motion PATH --hptr PATH [--threads 2] [--isa avx2] [--profile]
+
+`--isa avx2` keeps ATen, MKL and oneDNN to their AVX2 kernels on a processor with AVX-512, to
+compare with a `scenemotion` built without its `avx512` feature: the code path of an AVX2
+machine, though not its speed. (MKL may take its AVX2 kernels on AMD processors in any case.)
 
 Needs what tests/fixtures/reference/make_fixture.py needs.
 """
 
 import argparse
+import os
 import sys
 import time
-
-import torch
 
 
 def model():
@@ -61,6 +64,7 @@ def median(times):
 
 def main():
     torch.set_num_threads(ARGS.threads)
+    print(f"PyTorch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}, {ARGS.threads} threads")
     m = model()
     m.eval()
     for agents in ARGS.focal:
@@ -103,7 +107,12 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--focal", type=int, nargs="*", default=[2, 8])
     parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--isa", choices=["native", "avx2"], default="native", help="the widest vector instructions PyTorch's kernels may take")
     parser.add_argument("--profile", action="store_true", help="also print PyTorch's profile of one training step")
     ARGS = parser.parse_args()
+    if ARGS.isa == "avx2":
+        os.environ.update(ATEN_CPU_CAPABILITY="avx2", MKL_ENABLE_INSTRUCTIONS="AVX2", ONEDNN_MAX_CPU_ISA="AVX2")
+    # Only now: ATen, MKL and oneDNN read those variables when they load.
+    import torch
     sys.path[:0] = [ARGS.future_motion, ARGS.hptr]
     main()

@@ -26,6 +26,7 @@ pub mod summary;
 pub mod weights;
 
 pub use config::ModelConfig;
+pub use kernels::cpu_gemm::vector_kernels as cpu_vector_kernels;
 pub use network::input::{Inputs, TokenSet};
 pub use network::scene_motion::{Output, SceneMotion};
 

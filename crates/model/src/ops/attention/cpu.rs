@@ -312,10 +312,12 @@ fn dims(t: &FlexTensor) -> Option<[usize; 4]> {
 }
 
 /// Replaces a row of scores by `exp(score + bias - max)` and returns their sum (0 when every
-/// key is masked, the row then all zeros). Picks the widest vector instructions the CPU has.
+/// key is masked, the row then all zeros). Picks the widest vector instructions the CPU has
+/// (and the build allows: see the `avx512` feature).
 fn exponentiate_row(row: &mut [f32], bias: Option<&[f32]>) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
+        #[cfg(feature = "avx512")]
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F.
             return unsafe { exponentiate_row_avx512(row, bias) };
@@ -328,7 +330,7 @@ fn exponentiate_row(row: &mut [f32], bias: Option<&[f32]>) -> f32 {
     exponentiate_row_portable(row, bias)
 }
 
-#[cfg(target_arch = "x86_64")]
+#[cfg(all(target_arch = "x86_64", feature = "avx512"))]
 #[target_feature(enable = "avx512f")]
 fn exponentiate_row_avx512(row: &mut [f32], bias: Option<&[f32]>) -> f32 {
     exponentiate_row_portable(row, bias)

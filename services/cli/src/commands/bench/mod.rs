@@ -52,8 +52,8 @@ pub fn run(bench: Bench) -> anyhow::Result<()> {
     }
 }
 
-/// The processor and the vector extensions its matrix kernels can take, printed with every
-/// bench's figures (the CPU figures differ by kind of processor).
+/// The processor, the vector extensions it has and those the CPU kernels take in this build,
+/// printed with every bench's figures (the CPU figures differ by kind of processor).
 fn processor() -> String {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let model = cpuinfo
@@ -61,7 +61,11 @@ fn processor() -> String {
         .find_map(|l| l.strip_prefix("model name").and_then(|rest| rest.split_once(':')).map(|(_, m)| m.trim()))
         .unwrap_or(std::env::consts::ARCH);
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("processor: {model}, {cpus} CPUs; vector extensions: {}", vector_extensions())
+    format!(
+        "processor: {model}, {cpus} CPUs; vector extensions: {}; CPU kernels: {}",
+        vector_extensions(),
+        scenemotion_model::cpu_vector_kernels()
+    )
 }
 
 #[cfg(target_arch = "x86_64")]

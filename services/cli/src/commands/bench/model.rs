@@ -280,6 +280,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let figures = serde_json::json!({
             "backend": args.backend,
             "runtime": runtime,
+            "cpu_kernels": scenemotion_model::cpu_vector_kernels(),
             "attention_tiles": args.attention_tiles,
             "precision": args.precision,
             "scenario": s.scenario_id,
