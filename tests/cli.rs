@@ -184,11 +184,23 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
         let (steal, round_trip) = placement.split_once(" %, cache-line round trip ").expect("a round trip");
         assert_eq!(steal.split(" / ").count(), 3, "{line}");
         assert_eq!(round_trip.split(" ns").next().unwrap().split(" / ").count(), 3, "{line}");
+        assert!(line.contains(" ms at the least"), "the CPU's matrix products and their least time: {line}");
     }
+    assert!(out.contains("CPU matrix products: up to "), "{out}");
     let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(figures["runs"], 3);
     #[cfg(target_arch = "x86_64")]
     assert_eq!(figures["cpu_kernels"], kernels);
+    let rate = figures["cpu_product_rate_flops"].as_f64().unwrap();
+    let (forward, step) = (&figures["forward"][0], &figures["training_step"][0]);
+    let flops = |figure: &serde_json::Value| figure["product_flops"].as_u64().unwrap();
+    // The step's gradients take two products of every forward product's size, and its 8
+    // views are 4 times the forward's 2.
+    assert!(flops(step) > 8 * flops(forward), "{step} against {forward}");
+    for figure in [forward, step] {
+        let floor = figure["product_floor_ms"].as_f64().unwrap();
+        assert!((floor - flops(figure) as f64 / rate * 1e3).abs() < 1e-6 * floor, "{figure}");
+    }
     for figure in [&figures["forward"][0], &figures["training_step"][0]] {
         let medians: Vec<f64> =
             figure["run_medians_ms"].as_array().unwrap().iter().map(|m| m.as_f64().unwrap()).collect();

@@ -26,7 +26,10 @@ pub mod summary;
 pub mod weights;
 
 pub use config::ModelConfig;
-pub use kernels::cpu_gemm::vector_kernels as cpu_vector_kernels;
+pub use kernels::cpu_gemm::{
+    count_product_flops as count_cpu_product_flops, product_rate as cpu_product_rate,
+    vector_kernels as cpu_vector_kernels,
+};
 pub use network::input::{Inputs, TokenSet};
 pub use network::scene_motion::{Output, SceneMotion};
 

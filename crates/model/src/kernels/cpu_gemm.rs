@@ -1,4 +1,52 @@
-//! Matrix products on the CPU through gemm, for the CPU kernels of attention and dense layers.
+//! Matrix products on the CPU through gemm, for the CPU kernels of attention and dense layers,
+//! and what benches measure of them: their operations, and the rate the machine gives them.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, PoisonError};
+use std::time::Instant;
+
+/// Whether `product` counts its operations: only while `count_product_flops` runs, so other
+/// work pays for one load of a flag nobody writes.
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static COUNTED_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// Runs `work` and returns its result with the floating-point operations (2mnk each) of the
+/// matrix products that the CPU kernels ran meanwhile, on any thread of the process.
+pub fn count_product_flops<T>(work: impl FnOnce() -> T) -> (T, u64) {
+    COUNTED_FLOPS.store(0, Ordering::Relaxed);
+    COUNTING.store(true, Ordering::Relaxed);
+    let out = work();
+    COUNTING.store(false, Ordering::Relaxed);
+    (out, COUNTED_FLOPS.swap(0, Ordering::Relaxed))
+}
+
+/// The rate (FLOP/s) of the kernels' matrix products with every thread of rayon's pool
+/// multiplying at once: [256, 256] x [256, 256], the common shape of the dense layers' blocks,
+/// with operands in cache; the best of a few rounds. No product of the model runs faster, so
+/// a pass's operations over this rate is the least time its products can take here.
+pub fn product_rate() -> f64 {
+    const SIDE: usize = 256;
+    const PRODUCTS_PER_ROUND: usize = 16;
+    let threads = rayon::current_num_threads();
+    let operand = vec![0.5f32; SIDE * SIDE];
+    // One output per thread, written before the clock starts.
+    let outputs: Vec<Mutex<Vec<f32>>> = (0..threads).map(|_| Mutex::new(vec![0.0f32; SIDE * SIDE])).collect();
+    let mut best = f64::INFINITY;
+    for _ in 0..8 {
+        let started = Instant::now();
+        rayon::broadcast(|thread| {
+            let mut dst = outputs[thread.index()].lock().unwrap_or_else(PoisonError::into_inner);
+            let square = (operand.as_ptr(), SIDE as isize, 1);
+            for _ in 0..PRODUCTS_PER_ROUND {
+                // SAFETY: every operand is a whole SIDE x SIDE row-major matrix.
+                unsafe { product([SIDE; 3], (dst.as_mut_ptr(), SIDE as isize, false), square, square) };
+            }
+        });
+        best = best.min(started.elapsed().as_secs_f64());
+    }
+    let flops = 2 * SIDE.pow(3) * PRODUCTS_PER_ROUND * threads;
+    flops as f64 / best
+}
 
 /// The vector instructions the CPU kernels' matrix products and softmax take on this processor
 /// with this build: gemm's own choice, which AVX-512 joins only with the `avx512` feature.
@@ -58,5 +106,8 @@ pub unsafe fn product(
             false,
             gemm::Parallelism::None,
         );
+    }
+    if COUNTING.load(Ordering::Relaxed) {
+        COUNTED_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     }
 }

@@ -96,9 +96,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// One figure's timed iterations, 1 to runs x iterations (0 is the warm-up), in the order they
 /// ran, and where the host ran each run: the cache-line round trip between two CPUs as the run
-/// starts, and the host's steal over the run.
+/// starts, and the host's steal over the run. The warm-up counts the CPU kernels' matrix
+/// products, the same in every iteration.
 struct Runs {
     iterations: usize,
+    product_flops: u64,
     times_ms: Vec<f64>,
     ticks: Option<placement::CpuTicks>,
     round_trip_ns: Vec<Option<f64>>,
@@ -107,7 +109,44 @@ struct Runs {
 
 impl Runs {
     fn new(iterations: usize) -> Self {
-        Runs { iterations, times_ms: Vec::new(), ticks: None, round_trip_ns: Vec::new(), steal: Vec::new() }
+        Runs {
+            iterations,
+            product_flops: 0,
+            times_ms: Vec::new(),
+            ticks: None,
+            round_trip_ns: Vec::new(),
+            steal: Vec::new(),
+        }
+    }
+
+    /// Iteration `i`'s work; the warm-up's with its matrix products counted.
+    fn iteration<T>(&mut self, i: usize, work: impl FnOnce() -> T) -> T {
+        if i > 0 {
+            return work();
+        }
+        let (out, flops) = scenemotion_model::count_cpu_product_flops(work);
+        self.product_flops = flops;
+        out
+    }
+
+    /// The CPU kernels' matrix products in an iteration (none on a GPU).
+    fn flops(&self) -> Option<u64> {
+        (self.product_flops > 0).then_some(self.product_flops)
+    }
+
+    /// What an iteration would take if its products ran at `rate` (FLOP/s) and nothing else ran.
+    fn floor_ms(&self, rate: Option<f64>) -> Option<f64> {
+        self.flops().zip(rate).map(|(flops, rate)| flops as f64 / rate * 1e3)
+    }
+
+    /// ", matrix products 16.57 GFLOP, 70.8 ms at the least" on the CPU.
+    fn products(&self, rate: Option<f64>) -> String {
+        match (self.flops(), self.floor_ms(rate)) {
+            (Some(flops), Some(floor)) => {
+                format!(", matrix products {:.2} GFLOP, {floor:.1} ms at the least", flops as f64 / 1e9)
+            }
+            _ => String::new(),
+        }
     }
 
     /// Before iteration `i`: a run starts at every `iterations`-th timed one.
@@ -177,6 +216,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         s.tracks.len(),
         args.backend
     );
+    // The CPU kernels' best rate, to print with each figure the least time its products take.
+    let product_rate = (args.backend == "cpu").then(scenemotion_model::cpu_product_rate);
+    if let Some(rate) = product_rate {
+        println!(
+            "CPU matrix products: up to {:.0} GFLOP/s on {} threads ([256, 256] x [256, 256], operands in cache)",
+            rate / 1e9,
+            rayon::current_num_threads()
+        );
+    }
     set_gpu_tiles(args.attention_tiles);
     crate::shared::device::use_precision(&args.backend, args.precision)?;
     device.seed(0);
@@ -189,15 +237,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
-            let out = model.forward(&x, &config);
-            out.trajectories.into_data();
+            runs.iteration(i, || model.forward(&x, &config).trajectories.into_data());
             runs.after(i, started.elapsed().as_secs_f64() * 1e3);
         }
         let mean = runs.times_ms.iter().sum::<f64>() / runs.times_ms.len() as f64;
         let median = runs.median();
         println!(
-            "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}",
-            runs.spread()
+            "forward, 1 scene, {focal:>2} focal agents: mean {mean:8.1} ms, median {median:8.1} ms{}{}",
+            runs.spread(),
+            runs.products(product_rate)
         );
         forward_figures.push(serde_json::json!({
             "focal_agents": focal,
@@ -206,6 +254,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "run_medians_ms": runs.run_medians(),
             "run_steal_percent": runs.steal,
             "run_round_trip_ns": runs.round_trip_ns,
+            "product_flops": runs.flops(),
+            "product_floor_ms": runs.floor_ms(product_rate),
         }));
     }
     drop(model);
@@ -228,19 +278,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
             let started = Instant::now();
-            let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
-            // Waiting for the forward pass here costs a GPU a little overlap, and tells the
-            // reservation with every activation alive.
-            if peaks.is_some() {
-                parts.total.clone().into_data();
+            let (stepped, optimizer_ms) = runs.iteration(i, || {
+                let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
+                // Waiting for the forward pass here costs a GPU a little overlap, and tells the
+                // reservation with every activation alive.
+                if peaks.is_some() {
+                    parts.total.clone().into_data();
+                    sample(&mut peaks);
+                }
+                let grads = GradientsParams::from_grads(parts.total.backward(), &model);
                 sample(&mut peaks);
-            }
-            let grads = GradientsParams::from_grads(parts.total.backward(), &model);
-            sample(&mut peaks);
-            let stepping = Instant::now();
-            model = optimizer.step(2e-4, model, grads);
-            parts.total.into_data();
-            let optimizer_ms = stepping.elapsed().as_secs_f64() * 1e3;
+                let stepping = Instant::now();
+                let stepped = optimizer.step(2e-4, model, grads);
+                parts.total.into_data();
+                (stepped, stepping.elapsed().as_secs_f64() * 1e3)
+            });
+            model = stepped;
             sample(&mut peaks);
             if i > 0 {
                 optimizer_times.push(optimizer_ms);
@@ -258,9 +311,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
         };
         println!(
-            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}, {scenes_per_second:.2} scenes/s, {memory}",
+            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}{}, {scenes_per_second:.2} scenes/s, {memory}",
             config.views_per_scene,
             runs.spread(),
+            runs.products(product_rate),
         );
         step_figures.push(serde_json::json!({
             "scenes": scenes,
@@ -274,6 +328,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
             "device_in_use_peak_bytes": peaks.map(|p| p.in_use),
             "peak_rss_bytes": peak_rss(),
+            "product_flops": runs.flops(),
+            "product_floor_ms": runs.floor_ms(product_rate),
         }));
     }
     if let Some(path) = &args.json {
@@ -281,6 +337,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "backend": args.backend,
             "runtime": runtime,
             "cpu_kernels": scenemotion_model::cpu_vector_kernels(),
+            "cpu_product_rate_flops": product_rate,
             "attention_tiles": args.attention_tiles,
             "precision": args.precision,
             "scenario": s.scenario_id,
