@@ -22,7 +22,8 @@ pub fn count_product_flops<T>(work: impl FnOnce() -> T) -> (T, u64) {
 
 /// The rate (FLOP/s) of the kernels' matrix products with every thread of rayon's pool
 /// multiplying at once: [256, 256] x [256, 256], the common shape of the dense layers' blocks,
-/// with operands in cache; the best of a few rounds. No product of the model runs faster, so
+/// with operands in cache; the best round of a quarter of a second's (a round is milliseconds,
+/// and the host may hold back a virtual CPU for some). No product of the model runs faster, so
 /// a pass's operations over this rate is the least time its products can take here.
 pub fn product_rate() -> f64 {
     const SIDE: usize = 256;
@@ -32,7 +33,8 @@ pub fn product_rate() -> f64 {
     // One output per thread, written before the clock starts.
     let outputs: Vec<Mutex<Vec<f32>>> = (0..threads).map(|_| Mutex::new(vec![0.0f32; SIDE * SIDE])).collect();
     let mut best = f64::INFINITY;
-    for _ in 0..8 {
+    let measuring = Instant::now();
+    while measuring.elapsed().as_secs_f64() < 0.25 {
         let started = Instant::now();
         rayon::broadcast(|thread| {
             let mut dst = outputs[thread.index()].lock().unwrap_or_else(PoisonError::into_inner);
