@@ -149,6 +149,38 @@ fn alive(pid: i32) -> bool {
 }
 
 #[test]
+fn a_taken_or_impossible_metrics_port_stops_the_launch_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 4, 2);
+    let out = dir.path().join("run");
+    let try_launch = |base: u16| {
+        let output = Command::new(scenemotion_bin())
+            .args(["launch", "--config"])
+            .arg(workspace_root().join("configs/smoke.toml"))
+            .args(["--trainers", "2", "--workers", "1", "--metrics-base-port", &base.to_string()])
+            .arg(format!("run.out={:?}", out.display().to_string()))
+            .arg(format!("data.train=[{train:?}]"))
+            .output()
+            .expect("launch runs");
+        (output.status, String::from_utf8_lossy(&output.stderr).into_owned())
+    };
+    // Trainer 1's port (base + 1) is held here, as by another job.
+    let base = free_port();
+    let holder = std::net::TcpListener::bind(("127.0.0.1", base + 1));
+    let (status, log) = try_launch(base);
+    assert!(!status.success(), "{log}");
+    let last = base + 3;
+    let expected = format!("metrics port {} of trainer 1 is not free on 127.0.0.1", base + 1);
+    assert!(log.contains(&expected) && log.contains(&format!("ports {base}-{last}")), "{log}");
+    assert!(!log.contains("started trainer") && !out.exists(), "nothing starts, nothing is written: {log}");
+    drop(holder);
+    // 2 trainers with a worker each need 4 ports: from 65533 they would run past 65535.
+    let (status, log) = try_launch(65533);
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("need ports 65533-65536, past 65535"), "{log}");
+}
+
+#[test]
 fn a_dead_worker_is_restarted_where_its_trainer_needs_it() {
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 24, 2);

@@ -133,6 +133,36 @@ impl Job {
         }
     }
 
+    /// Every process of the job, trainer by trainer, each followed by its workers.
+    fn roles(&self) -> impl Iterator<Item = Role> + use<> {
+        let workers = self.args.workers;
+        (0..self.args.trainers)
+            .flat_map(move |r| std::iter::once(Role::Trainer(r)).chain((0..workers).map(move |w| Role::Worker(r, w))))
+    }
+
+    /// Fails before anything starts where a metrics port would lie past 65535 or is taken on
+    /// this machine (another job's, say): a trainer that cannot serve its metrics exits, and
+    /// every restart of the job would meet the same port until it gave up.
+    fn check_metrics_ports(&self) -> anyhow::Result<()> {
+        let base = usize::from(self.args.metrics_base_port);
+        let count = self.args.trainers * (1 + self.args.workers);
+        let last = base + count - 1;
+        anyhow::ensure!(
+            last <= usize::from(u16::MAX),
+            "--metrics-base-port {base}: the job's {count} processes need ports {base}-{last}, past 65535"
+        );
+        for role in self.roles() {
+            let port = self.metrics_port(role);
+            if let Err(e) = std::net::TcpListener::bind(("127.0.0.1", port)) {
+                bail!(
+                    "metrics port {port} of {role} is not free on 127.0.0.1 ({e}); the job needs ports {base}-{last}: \
+                     choose others with --metrics-base-port"
+                );
+            }
+        }
+        Ok(())
+    }
+
     fn spawn(&self, role: Role, from: Position) -> anyhow::Result<(Child, Vec<JoinHandle<()>>)> {
         let exe = std::env::current_exe().context("finding the scenemotion binary")?;
         let mut cmd = Command::new(exe);
@@ -238,15 +268,7 @@ impl Job {
     fn start_all(&mut self) -> anyhow::Result<Vec<Process>> {
         self.master_port = scenemotion_collective::free_fixed_port()?;
         let from = self.checkpoint_position()?;
-        let mut procs = Vec::new();
-        for r in 0..self.args.trainers {
-            procs.push(Process::new(Role::Trainer(r), self.spawn(Role::Trainer(r), from)?, 0));
-            for w in 0..self.args.workers {
-                let role = Role::Worker(r, w);
-                procs.push(Process::new(role, self.spawn(role, from)?, 0));
-            }
-        }
-        Ok(procs)
+        self.roles().map(|role| Ok(Process::new(role, self.spawn(role, from)?, 0))).collect()
     }
 }
 
@@ -340,6 +362,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             scenemotion_samples::Layout::new(job.config.data.dataset.dims(), job.config.data.batch_scenes).total_bytes;
         scenemotion_transport::shm::check_shm_space(batch_bytes, job.args.trainers * job.args.workers)?;
     }
+    job.check_metrics_ports()?;
     let targets = job.write_targets()?;
     tracing::info!(
         trainers = job.args.trainers,
