@@ -223,6 +223,32 @@ fn unusable_arguments_give_a_clear_error() {
 }
 
 #[test]
+fn counts_of_zero_and_sizes_that_are_not_positive_are_refused_before_any_work() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["bench", "model", "--focal", "2,0", "--train-scenes"], "'0' for '--focal"),
+        (&["bench", "model", "--focal", "--train-scenes", "0"], "'0' for '--train-scenes"),
+        (&["bench", "latency", "--focal", "0"], "'0' for '--focal"),
+        (&["bench", "transport", "--batches", "0"], "'0' for '--batches"),
+        (&["bench", "transport", "--batch-scenes", "0"], "'0' for '--batch-scenes"),
+        (&["bench", "decode", "--seconds", "0"], "'0' for '--seconds"),
+        (&["bench", "allreduce", "--megabytes", "NaN"], "'NaN' for '--megabytes"),
+        (&["bench", "allreduce", "--bucket-mb=-1"], "'-1' for '--bucket-mb"),
+        (&["bench", "allreduce", "--chunk-kb", "0"], "'0' for '--chunk-kb"),
+        (&["launch", "--config", "c.toml", "--threads-per-trainer", "0"], "'0' for '--threads-per-trainer"),
+    ];
+    for (args, expected) in cases {
+        let out = run(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "scenemotion {args:?} is a usage error: {stderr}");
+        assert!(stderr.contains(expected) && !stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    // A size above 0 that holds no element is named too.
+    let out = run(&["bench", "allreduce", "--megabytes", "0.000001"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("the buffer must hold at least one f32") && !stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
 fn f16_mixed_is_refused_on_the_cpu_backend_and_bad_gpu_settings_are_named() {
     let stderr = |args: &[&str]| {
         let out = run(args);

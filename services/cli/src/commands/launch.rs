@@ -17,6 +17,7 @@ use anyhow::{Context, bail};
 use scenemotion_training::{TrainConfig, checkpoint};
 use scenemotion_transport::Position;
 
+use crate::shared::numbers;
 use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
 
 #[derive(clap::Args)]
@@ -41,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value_t = 9100)]
     metrics_base_port: u16,
     /// CPU threads per trainer (RAYON_NUM_THREADS); by default the cores shared out.
-    #[arg(long)]
+    #[arg(long, value_parser = numbers::count::<usize>)]
     threads_per_trainer: Option<usize>,
     /// Seconds the trainers get, after a stop request, to finish their step and write its
     /// checkpoint before they are killed.

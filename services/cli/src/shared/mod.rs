@@ -1,6 +1,6 @@
 //! What several commands share: the device and what is loaded onto it, input discovery, the
 //! data flags, generated sets, a trainer's whole run, the evaluation pipeline's flags and
-//! reports, memory measurements, stopping on request and progress bars. Imports no command.
+//! reports, memory measurements, the parsers of numeric flags, stopping on request and progress bars. Imports no command.
 
 pub mod data;
 pub mod device;
@@ -8,6 +8,7 @@ pub mod evaluation;
 pub mod generated;
 pub mod inputs;
 pub mod memory;
+pub mod numbers;
 pub mod stop;
 pub mod training;
 #[cfg(feature = "wgpu")]

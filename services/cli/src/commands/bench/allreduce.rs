@@ -16,6 +16,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use scenemotion_collective::{Collective, Options, Rendezvous, Transport};
 
+use crate::shared::numbers;
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Rank counts to measure.
@@ -25,23 +27,23 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "tcp,shm")]
     transport: Vec<Transport>,
     /// Buffer size in MB (the default model's gradients: 18,989,457 f32, 76 MB).
-    #[arg(long, default_value_t = 75.96)]
+    #[arg(long, default_value_t = 75.96, value_parser = numbers::positive)]
     megabytes: f64,
     /// Timed all-reduces after one warm-up.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = numbers::count::<usize>)]
     iterations: usize,
     /// Ring message size in KB.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = 1024, value_parser = numbers::count::<usize>)]
     chunk_kb: usize,
     /// Shared-memory piece per rank in KB (the trainer's default: 256, which measured best here).
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = numbers::count::<usize>)]
     shm_piece_kb: usize,
     /// Also reduce the buffer in buckets of this many MB, submitted back to back as the trainer
     /// does (its `distributed.bucket_mb`, 25 by default); 0: the whole buffer only.
-    #[arg(long, default_value_t = 25.0)]
+    #[arg(long, default_value_t = 25.0, value_parser = numbers::non_negative)]
     bucket_mb: f64,
     /// Runs of every measurement, each with fresh rank processes.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = numbers::count::<usize>)]
     runs: usize,
 }
 
@@ -157,7 +159,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if std::env::var_os(CHILD).is_some() {
         return rank(&args);
     }
-    anyhow::ensure!(args.runs >= 1 && args.iterations >= 1, "--runs and --iterations must be at least 1");
+    anyhow::ensure!(elements(&args) > 0, "--megabytes {}: the buffer must hold at least one f32", args.megabytes);
     let bytes = elements(&args) * 4;
     let bandwidth = copy_bandwidth(bytes);
     println!("{}", super::processor());

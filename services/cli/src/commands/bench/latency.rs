@@ -10,16 +10,17 @@ use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
 use crate::shared::device::load_config;
+use crate::shared::numbers;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// A WOMD file (its first scenario is used); a generated scene if absent.
     inputs: Vec<String>,
     /// Focal agents (views) per run.
-    #[arg(long, value_delimiter = ',', default_value = "2,8,64")]
+    #[arg(long, value_delimiter = ',', default_value = "2,8,64", value_parser = numbers::count::<usize>)]
     focal: Vec<usize>,
     /// Timed iterations after two warm-up ones.
-    #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    #[arg(long, default_value_t = 10, value_parser = numbers::count::<usize>)]
     iterations: usize,
     /// A checkpoint's weights and config; otherwise fresh weights of --config.
     #[arg(long, conflicts_with = "config")]

@@ -8,6 +8,7 @@ use scenemotion_formats::decode_scenario;
 use scenemotion_formats::tfrecord::RecordReader;
 
 use crate::shared::inputs::expand;
+use crate::shared::numbers;
 
 mod allreduce;
 mod latency;
@@ -37,7 +38,7 @@ pub struct DecodeArgs {
     #[arg(required = true)]
     inputs: Vec<String>,
     /// Seconds to run each measurement.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = numbers::positive)]
     seconds: f64,
 }
 

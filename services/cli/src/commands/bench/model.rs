@@ -20,6 +20,7 @@ use super::placement;
 use crate::shared::device::load_config;
 use crate::shared::inputs::first_scenario;
 use crate::shared::memory::peak_rss;
+use crate::shared::numbers;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -29,17 +30,17 @@ pub struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Focal agents of the forward-latency runs (the flag alone: none).
-    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "2,8,64")]
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "2,8,64", value_parser = numbers::count::<usize>)]
     focal: Vec<usize>,
     /// Scenes of the training-step runs (the flag alone: none).
-    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,4")]
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,4", value_parser = numbers::count::<usize>)]
     train_scenes: Vec<usize>,
     /// Timed iterations of a run, after one warm-up per size.
-    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    #[arg(long, default_value_t = 3, value_parser = numbers::count::<usize>)]
     iterations: usize,
     /// Runs of `--iterations` each, back to back: every figure is then printed with the spread
     /// of its runs' medians, which tells a slow spell of the machine from a slow change.
-    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    #[arg(long, default_value_t = 1, value_parser = numbers::count::<usize>)]
     runs: usize,
     /// `cpu` (flex) or `wgpu` (needs a build with the `wgpu` feature).
     #[arg(long, default_value = "cpu")]

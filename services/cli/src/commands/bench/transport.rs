@@ -11,13 +11,15 @@ use scenemotion_samples::{Dims, Layout, SampleError, SceneMut, SceneSource};
 use scenemotion_transport::shm::{BatchPublisher, ShmSource};
 use scenemotion_transport::{BatchSource, Plan, Position};
 
+use crate::shared::numbers;
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Scenes per batch.
-    #[arg(long, default_value_t = 28)]
+    #[arg(long, default_value_t = 28, value_parser = numbers::count::<usize>)]
     batch_scenes: usize,
     /// Batches to send through each transport.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 300, value_parser = numbers::count::<u64>)]
     batches: u64,
     /// Internal: run as the sending process of the given transport (`shm` or a socket path).
     #[arg(long, hide = true)]
