@@ -235,6 +235,9 @@ fn counts_of_zero_and_sizes_that_are_not_positive_are_refused_before_any_work() 
         (&["bench", "allreduce", "--bucket-mb=-1"], "'-1' for '--bucket-mb"),
         (&["bench", "allreduce", "--chunk-kb", "0"], "'0' for '--chunk-kb"),
         (&["launch", "--config", "c.toml", "--threads-per-trainer", "0"], "'0' for '--threads-per-trainer"),
+        (&["submit", "--batch-scenes", "0"], "'0' for '--batch-scenes"),
+        (&["interactions", "--batch-scenes", "0"], "'0' for '--batch-scenes"),
+        (&["render", "--size", "0"], "'0' for '--size"),
     ];
     for (args, expected) in cases {
         let out = run(args);

@@ -7,6 +7,7 @@ use scenemotion_metrics::interactions::{SceneInteractions, analyse_scene, table}
 
 use crate::shared::device::load_checkpoint;
 use crate::shared::evaluation::{GroundTruth, agent_forecasts, report_timing, run_with_progress};
+use crate::shared::numbers;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -18,7 +19,7 @@ pub struct Args {
     /// Seed of the random mode reassignment.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = numbers::count::<usize>)]
     batch_scenes: usize,
     #[arg(long, default_value = "cpu")]
     backend: String,
@@ -29,7 +30,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend)?));
-    let options = Options { batch_scenes: args.batch_scenes.max(1), keep_scenarios: false };
+    let options = Options { batch_scenes: args.batch_scenes, keep_scenarios: false };
     let mut scenes: Vec<SceneInteractions> = Vec::new();
     let timing = run_with_progress(args.data.files()?, &forecaster, options, "clustering", &mut |s| {
         let scene = s.scene.expect("a model forecasts every focal agent");

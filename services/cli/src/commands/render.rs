@@ -7,6 +7,7 @@ use scenemotion_evaluation::{EvalError, Forecaster, Options};
 
 use crate::shared::device::load_checkpoint;
 use crate::shared::evaluation::{GroundTruth, agent_forecasts, run_with_progress};
+use crate::shared::numbers;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -22,7 +23,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     scenes: usize,
     /// Pixels per side.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = 1024, value_parser = numbers::count::<u32>)]
     size: u32,
     #[arg(long, default_value = "cpu")]
     backend: String,

@@ -25,6 +25,7 @@ use scenemotion_training::validate::OfficialMetrics;
 use super::device::load_checkpoint;
 use super::inputs::{Source, sources};
 use super::memory::peak_rss;
+use super::numbers;
 use super::progress;
 
 #[derive(clap::Args, Clone)]
@@ -136,7 +137,7 @@ pub struct ModelChoice {
     #[arg(long)]
     model: Option<String>,
     /// Scenes per forward pass.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = numbers::count::<usize>)]
     batch_scenes: usize,
     /// `cpu` or `wgpu`.
     #[arg(long, default_value = "cpu")]
@@ -157,7 +158,7 @@ impl ModelChoice {
     }
 
     pub fn options(&self) -> Options {
-        Options { batch_scenes: self.batch_scenes.max(1), keep_scenarios: false }
+        Options { batch_scenes: self.batch_scenes, keep_scenarios: false }
     }
 }
 
