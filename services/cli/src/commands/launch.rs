@@ -246,19 +246,16 @@ impl Job {
     fn write_targets(&self) -> anyhow::Result<PathBuf> {
         let dir = Path::new(&self.config.run.out).join("prometheus");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let mut groups = Vec::new();
-        for r in 0..self.args.trainers {
-            groups.push(serde_json::json!({
-                "targets": [format!("127.0.0.1:{}", self.metrics_port(Role::Trainer(r)))],
-                "labels": {"role": "trainer"},
-            }));
-            for w in 0..self.args.workers {
-                groups.push(serde_json::json!({
-                    "targets": [format!("127.0.0.1:{}", self.metrics_port(Role::Worker(r, w)))],
-                    "labels": {"role": "worker"},
-                }));
-            }
-        }
+        let groups: Vec<_> = self
+            .roles()
+            .map(|role| {
+                let label = if matches!(role, Role::Trainer(_)) { "trainer" } else { "worker" };
+                serde_json::json!({
+                    "targets": [format!("127.0.0.1:{}", self.metrics_port(role))],
+                    "labels": {"role": label},
+                })
+            })
+            .collect();
         let path = dir.join("targets.json");
         let partial = dir.join(".targets.json.partial");
         std::fs::write(&partial, serde_json::to_string_pretty(&groups)?)?;
