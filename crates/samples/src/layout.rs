@@ -244,6 +244,10 @@ impl<'a> BatchRef<'a> {
         let scenes = u(0);
         let dims =
             Dims { views: u(1), history: u(2), others: u(3), lights: u(4), polylines: u(5), nodes: u(6), future: u(7) };
+        // The model divides its views by the scenes: a batch holds at least one of each.
+        if scenes == 0 || dims.views == 0 {
+            return Err(LayoutError::Table(format!("{scenes} scenes of {} views", dims.views)));
+        }
         if u(8) != AGENT_FEATURES || u(9) != GEO_FEATURES {
             return Err(LayoutError::Table("feature counts differ from this build".into()));
         }

@@ -392,6 +392,13 @@ fn a_batch_header_round_trips_and_rejects_damage() {
     bad.as_mut_slice()[0] = b'X';
     assert!(matches!(BatchRef::parse(bad.as_slice()), Err(LayoutError::BadMagic)));
     assert!(matches!(BatchRef::parse(&bytes.as_slice()[..1000]), Err(LayoutError::Truncated { .. })));
+    // A header of no scenes, or of scenes without views, whatever the rest says.
+    for field in [16, 20] {
+        let mut empty = bytes.clone();
+        empty.as_mut_slice()[field..field + 4].copy_from_slice(&0u32.to_le_bytes());
+        let error = BatchRef::parse(empty.as_slice()).err().map(|e| e.to_string());
+        assert!(error.as_deref().is_some_and(|e| e.contains("0 scenes") || e.contains("0 views")), "{error:?}");
+    }
 }
 
 #[test]
