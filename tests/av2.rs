@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use scenemotion_e2e::{TINY_MODEL, run, run_ok, scenemotion_bin, shared_data, workspace_root};
+use scenemotion_e2e::{TINY_MODEL, run, run_ok, scenemotion_bin, shared_data, womd_sample, workspace_root};
 
 fn synth_av2(out: &Path, split: &str, scenes: u64, seed: u64) -> PathBuf {
     run_ok(&[
@@ -269,6 +269,27 @@ fn av2_submissions_and_metrics_on_the_real_sample() {
         "256",
     ]);
     assert!(pictures.join("0a1e6f0a-1817-4a98-b02e-db8c9327d151.png").is_file());
+
+    // The AV2 model's 60 steps cannot fill WOMD's 8 s challenge: refused before any work, by
+    // every command that forecasts (before, an index past the 60 steps panicked).
+    let womd = womd_sample(&shared).display().to_string();
+    let submission = file("womd.tar.gz");
+    let commands: [&[&str]; 3] = [
+        &["eval", "--checkpoint", &checkpoint, "--data", &womd],
+        &["submit", "--checkpoint", &checkpoint, "--data", &womd, "--out", &submission],
+        &["interactions", "--checkpoint", &checkpoint, "--data", &womd],
+    ];
+    for args in commands {
+        let out = run(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.code() == Some(1)
+                && stderr.contains("the model predicts 60 future steps (model.future) but WOMD's challenge scores 80")
+                && !stderr.contains("panicked"),
+            "{args:?}: {stderr}"
+        );
+    }
+    assert!(!Path::new(&submission).exists(), "no submission is written");
 }
 
 fn compare_with_av2(submission: &str, data: &str, ours: &str) {

@@ -252,6 +252,49 @@ fn counts_of_zero_and_sizes_that_are_not_positive_are_refused_before_any_work() 
 }
 
 #[test]
+fn run_configs_the_network_or_the_data_cannot_take_are_refused_before_any_work() {
+    // Each of these panicked inside burn, or trained on silently: nodes past the model's
+    // positional embeddings had none, a NaN weight decay made every weight NaN, a bucket of 0 MB
+    // made every gradient value an all-reduce of its own.
+    let cases = [
+        ("model.hidden=0", "model.hidden is 0: it must be at least 1"),
+        ("model.history=0", "model.history is 0: it must be at least 1"),
+        ("model.red_tokens=0", "model.red_tokens is 0: it must be at least 1"),
+        ("model.dropout=1.5", "model.dropout is 1.5: it must be a probability from 0 up to, not including, 1"),
+        ("model.dropout=nan", "model.dropout is NaN"),
+        (
+            "model.nodes=10",
+            "the model's token counts differ from the data's views: model.nodes = 10 where the data has 20",
+        ),
+        ("model.views_per_scene=3", "has 8 views a scene but model.views_per_scene = 3"),
+        ("optim.weight_decay=nan", "optim.weight_decay and optim.clip_norm must be finite and not negative"),
+        ("optim.clip_norm=-1", "optim.weight_decay and optim.clip_norm must be finite and not negative"),
+        ("distributed.bucket_mb=0", "distributed.bucket_mb must be positive and finite"),
+        ("distributed.chunk_kb=0", "distributed.chunk_kb at least 1"),
+        ("distributed.timeout_s=0", "distributed.timeout_s and distributed.join_timeout_s must be at least 1"),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    let smoke = workspace_root().join("configs/smoke.toml");
+    let out = format!("run.out={:?}", dir.path().join("run").display().to_string());
+    for (item, expected) in cases {
+        let args = ["train", "--config", smoke.to_str().unwrap(), &out, "data.train=[\"unread.tfrecord\"]", item];
+        let result = run(&args);
+        let stderr = String::from_utf8_lossy(&result.stderr);
+        assert!(
+            result.status.code() == Some(1) && stderr.contains(expected) && !stderr.contains("panicked"),
+            "{item}: {stderr}"
+        );
+        assert!(!dir.path().join("run").exists(), "{item}: nothing is written");
+    }
+    // A model config of its own is checked as it is read.
+    let config = dir.path().join("model.toml");
+    std::fs::write(&config, "feed_forward = 0\n").unwrap();
+    let bench = run(&["bench", "model", "--config", config.to_str().unwrap(), "--focal", "2", "--train-scenes"]);
+    let stderr = String::from_utf8_lossy(&bench.stderr);
+    assert!(!bench.status.success() && stderr.contains("model.feed_forward is 0"), "{stderr}");
+}
+
+#[test]
 fn f16_mixed_is_refused_on_the_cpu_backend_and_bad_gpu_settings_are_named() {
     let stderr = |args: &[&str]| {
         let out = run(args);

@@ -4,13 +4,14 @@
 use std::path::Path;
 
 use burn::prelude::Device;
+use scenemotion_formats::Dataset;
 use scenemotion_formats::submission::{
     JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Trajectory,
 };
 use scenemotion_metrics::PREDICTION_STEPS;
 use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
-use scenemotion_samples::BatchRef;
+use scenemotion_samples::{BatchRef, dims_for};
 use scenemotion_training::Checkpoint;
 
 use crate::EvalError;
@@ -32,6 +33,26 @@ impl Model {
         let mut model = SceneMotion::new(&config, &device);
         scenemotion_model::weights::load_record(&mut model, &checkpoint.model_path())?;
         Ok(Model { model, config, device })
+    }
+
+    /// Refuses scenarios of `dataset` that this model cannot forecast: views of other token
+    /// counts than it was built for, or a challenge that scores steps past its last. A model of
+    /// a longer horizon (WOMD's 80 steps on Argoverse 2's 60: both at 10 Hz) is scored on the
+    /// steps the challenge takes.
+    pub fn check_data(&self, dataset: Dataset) -> Result<(), EvalError> {
+        self.config.reads(&dims_for(dataset))?;
+        let (name, horizon) = match dataset {
+            Dataset::Womd => ("WOMD", PREDICTION_STEPS * 5),
+            Dataset::Av2 => ("Argoverse 2", scenemotion_metrics::av2::FUTURE_STEPS),
+        };
+        if self.config.future < horizon {
+            return Err(EvalError::Input(format!(
+                "the model predicts {} future steps (model.future) but {name}'s challenge scores {horizon}: \
+                 forecast the dataset it was trained for",
+                self.config.future
+            )));
+        }
+        Ok(())
     }
 
     /// Scene-wide forecasts of every focal agent of a batch, in the world frame.

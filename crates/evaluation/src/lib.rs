@@ -29,6 +29,8 @@ pub enum EvalError {
     #[error(transparent)]
     Layout(#[from] scenemotion_samples::LayoutError),
     #[error(transparent)]
+    Model(#[from] scenemotion_model::ModelError),
+    #[error(transparent)]
     Weights(#[from] scenemotion_model::weights::WeightsError),
     #[error(transparent)]
     Checkpoint(#[from] scenemotion_training::TrainError),

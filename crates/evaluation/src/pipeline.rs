@@ -67,6 +67,9 @@ pub fn run(
     options: Options,
     consume: &mut dyn FnMut(Scored) -> Result<(), EvalError>,
 ) -> Result<Timing, EvalError> {
+    if let Forecaster::Model(model) = forecaster {
+        model.check_data(files.dataset())?;
+    }
     let mut reader = match forecaster {
         Forecaster::Model(_) => ChunkReader::new(files, options.batch_scenes, true, options.keep_scenarios),
         Forecaster::ConstantVelocity => ChunkReader::new(files, BASELINE_CHUNK, false, options.keep_scenarios),

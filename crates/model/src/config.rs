@@ -1,5 +1,6 @@
 //! Every dimension and count of the model; the default is the paper's configuration.
 
+use scenemotion_samples::Dims;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -76,16 +77,65 @@ impl ModelConfig {
         Ok(config)
     }
 
+    /// Refuses what the network cannot be built from: a width, token count, mode or step count
+    /// of 0 (burn would panic on an empty weight), heads that do not divide the hidden size, a
+    /// dropout probability outside [0, 1). Layer counts may be 0 (a stack left out).
     pub fn check(&self) -> Result<(), crate::ModelError> {
-        if self.heads == 0 || !self.hidden.is_multiple_of(self.heads) {
+        let sizes = [
+            ("hidden", self.hidden),
+            ("heads", self.heads),
+            ("feed_forward", self.feed_forward),
+            ("history", self.history),
+            ("others", self.others),
+            ("lights", self.lights),
+            ("polylines", self.polylines),
+            ("nodes", self.nodes),
+            ("red_tokens", self.red_tokens),
+            ("modes", self.modes),
+            ("future", self.future),
+            ("head_hidden", self.head_hidden),
+            ("views_per_scene", self.views_per_scene),
+        ];
+        if let Some((name, _)) = sizes.iter().find(|(_, size)| *size == 0) {
+            return Err(crate::ModelError::Config(format!("model.{name} is 0: it must be at least 1")));
+        }
+        if !self.hidden.is_multiple_of(self.heads) {
             return Err(crate::ModelError::Config(format!(
                 "hidden size {} must be a multiple of the {} heads",
                 self.hidden, self.heads
             )));
         }
-        if self.modes == 0 || self.future == 0 || self.views_per_scene == 0 {
-            return Err(crate::ModelError::Config("modes, future and views_per_scene must be positive".into()));
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(crate::ModelError::Config(format!(
+                "model.dropout is {}: it must be a probability from 0 up to, not including, 1",
+                self.dropout
+            )));
         }
         Ok(())
+    }
+
+    /// Refuses views of other token counts than the model's: its positional embeddings have
+    /// `history` and `nodes` rows, and a longer history or polyline would silently lose its
+    /// positions past them.
+    pub fn reads(&self, dims: &Dims) -> Result<(), crate::ModelError> {
+        let pairs = [
+            ("history", self.history, dims.history),
+            ("others", self.others, dims.others),
+            ("lights", self.lights, dims.lights),
+            ("polylines", self.polylines, dims.polylines),
+            ("nodes", self.nodes, dims.nodes),
+        ];
+        let differ: Vec<String> = pairs
+            .iter()
+            .filter(|(_, model, data)| model != data)
+            .map(|(name, model, data)| format!("model.{name} = {model} where the data has {data}"))
+            .collect();
+        if differ.is_empty() {
+            return Ok(());
+        }
+        Err(crate::ModelError::Config(format!(
+            "the model's token counts differ from the data's views: {}",
+            differ.join(", ")
+        )))
     }
 }

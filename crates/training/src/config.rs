@@ -327,14 +327,21 @@ impl TrainConfig {
         if self.data.accumulate == 0 {
             return bad("data.accumulate must be at least 1");
         }
-        let future = self.data.dataset.dims().future;
-        if self.model.future != future {
+        let dims = self.data.dataset.dims();
+        let dataset = self.data.dataset.name();
+        if self.model.future != dims.future {
             return Err(TrainError::Config(format!(
-                "data.dataset = \"{}\" has {future} future steps but model.future = {}: set model.future = {future}",
-                self.data.dataset.name(),
-                self.model.future
+                "data.dataset = \"{dataset}\" has {} future steps but model.future = {}: set model.future = {}",
+                dims.future, self.model.future, dims.future
             )));
         }
+        if self.model.views_per_scene != dims.views {
+            return Err(TrainError::Config(format!(
+                "data.dataset = \"{dataset}\" has {} views a scene but model.views_per_scene = {}: set model.views_per_scene = {}",
+                dims.views, self.model.views_per_scene, dims.views
+            )));
+        }
+        self.model.reads(&dims).map_err(|e| TrainError::Config(format!("data.dataset = \"{dataset}\": {e}")))?;
         if self.data.train.is_empty() && self.data.train_cache.is_none() {
             return bad("give the training scenes: data.train or data.train_cache");
         }
@@ -344,8 +351,22 @@ impl TrainConfig {
         if self.schedule.joint_epochs + self.schedule.marginal_epochs == 0 {
             return bad("the run has no epochs: schedule.joint_epochs + schedule.marginal_epochs is 0");
         }
-        if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) || self.optim.clip_norm < 0.0 {
-            return bad("optim.lr must be positive and optim.clip_norm not negative");
+        let o = &self.optim;
+        if !(o.lr > 0.0 && o.lr.is_finite()) {
+            return bad("optim.lr must be positive and finite");
+        }
+        // NaN fails every comparison: `usable` reads "finite and at least 0".
+        let usable = |v: f64| v >= 0.0 && v.is_finite();
+        if !(usable(f64::from(o.weight_decay)) && usable(o.clip_norm)) {
+            return bad("optim.weight_decay and optim.clip_norm must be finite and not negative");
+        }
+        let d = &self.distributed;
+        // A bucket or a ring message of a few floats would make a step millions of exchanges.
+        if !(d.bucket_mb > 0.0 && d.bucket_mb.is_finite()) || d.chunk_kb == 0 {
+            return bad("distributed.bucket_mb must be positive and finite, and distributed.chunk_kb at least 1");
+        }
+        if d.timeout_s == 0 || d.join_timeout_s == 0 {
+            return bad("distributed.timeout_s and distributed.join_timeout_s must be at least 1");
         }
         if self.guard.max_nonfinite_in_row == 0 {
             return bad("guard.max_nonfinite_in_row must be at least 1");

@@ -57,6 +57,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (SceneMotion::new(&config, &device), config, device)
         }
     };
+    config.reads(&Dims::WOMD)?;
     let s = crate::shared::inputs::first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let runtime = crate::shared::device::runtime_name(&device);

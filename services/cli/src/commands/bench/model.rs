@@ -204,6 +204,15 @@ impl Runs {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = load_config(args.config.as_ref())?;
+    config.reads(&Dims::WOMD)?;
+    if !args.train_scenes.is_empty() && config.future != Dims::WOMD.future {
+        anyhow::bail!(
+            "the training step's targets are WOMD's {} future steps but the config has model.future = {}: \
+             give --train-scenes alone to time forward passes only",
+            Dims::WOMD.future,
+            config.future
+        );
+    }
     let s = first_scenario(&args.inputs)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let tiles =
