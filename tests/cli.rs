@@ -220,6 +220,11 @@ fn unusable_arguments_give_a_clear_error() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no file matches"));
     let out = run(&["synth", "--out", "/tmp/never", "--scenarios", "1", "--shards", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shards must be at least 1"));
+    // The cause is written once, though the library error both quotes it and gives it as its source.
+    let out = run(&["inspect", "/nonexistent/a.tfrecord"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("error: /nonexistent/a.tfrecord: No such file or directory"), "{stderr}");
+    assert_eq!(stderr.matches("No such file or directory").count(), 1, "{stderr}");
 }
 
 #[test]

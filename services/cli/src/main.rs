@@ -74,6 +74,24 @@ enum Command {
     Bench(commands::bench::Bench),
 }
 
+/// The error and its causes, as anyhow's `{:#}` writes them, less each cause whose text the
+/// message already holds: the library errors write their cause into their own message (so a
+/// log line of one is whole) and also give it as their source.
+fn error_text(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let cause = cause.to_string();
+        if text.contains(&cause) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&cause);
+    }
+    text
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
     tracing_subscriber::fmt()
@@ -111,8 +129,24 @@ fn main() -> ExitCode {
             ExitCode::from(shared::stop::STOPPED_EXIT_CODE)
         }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_text;
+
+    #[test]
+    fn a_cause_the_message_already_holds_is_written_once() {
+        let missing = std::io::Error::from(std::io::ErrorKind::NotFound);
+        let io = scenemotion_formats::FormatError::Io { path: "a.tfrecord".into(), source: missing };
+        let e = anyhow::Error::new(io).context("reading the index");
+        assert_eq!(error_text(&e), "reading the index: a.tfrecord: entity not found");
+        // Causes of their own are all kept, in order.
+        let e = anyhow::anyhow!("inner").context("middle").context("outer");
+        assert_eq!(error_text(&e), "outer: middle: inner");
     }
 }
