@@ -341,6 +341,12 @@ fn a_damaged_checkpoint_is_refused_by_name_and_the_newest_good_one_resumes() {
     let refused = run(&refs(&explicit));
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success() && stderr.contains("model.bpk is damaged"), "{stderr}");
+    // A folder that is not there is named as such, not as a checkpoint missing its files.
+    let mut mistyped = args.clone();
+    mistyped.extend(["--resume".to_string(), root.join("step-0000016").display().to_string()]);
+    let refused = run(&refs(&mistyped));
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("step-0000016: no such folder"), "{stderr}");
     let mut resumed = spawn(&args);
     resumed.wait_for("passing over a damaged checkpoint", Duration::from_secs(60));
     let (code, log) = resumed.finish(Duration::from_secs(120));

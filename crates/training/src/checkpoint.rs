@@ -108,6 +108,10 @@ impl Checkpoint {
     /// Reads a checkpoint folder; an error names what is missing or malformed.
     pub fn open(dir: &Path) -> Result<Self, TrainError> {
         let invalid = |m: String| TrainError::Checkpoint { path: dir.display().to_string(), message: m };
+        if !dir.is_dir() {
+            let what = if dir.exists() { "not a folder" } else { "no such folder" };
+            return Err(invalid(format!("{what} (a checkpoint is a folder step-<step> of <run.out>/checkpoints)")));
+        }
         for file in [MODEL_FILE, OPTIMIZER_FILE, STATE_FILE, CONFIG_FILE] {
             if !dir.join(file).is_file() {
                 return Err(invalid(format!("{file} is missing")));
