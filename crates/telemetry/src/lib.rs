@@ -7,9 +7,12 @@ pub mod events;
 pub mod trainer;
 pub mod worker;
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::thread::JoinHandle;
+use std::time::Duration;
 
 use prometheus::{Encoder, Registry, TextEncoder};
 
@@ -27,17 +30,39 @@ pub fn registry(labels: &[(&str, String)]) -> Result<Registry, TelemetryError> {
     Ok(Registry::new_custom(Some("scenemotion".into()), Some(labels))?)
 }
 
+/// How long a client may take to send its request or to take the response.
+const CLIENT_TIMEOUT: Duration = Duration::from_secs(5);
+/// The most bytes a request line and its headers may take (Prometheus sends a few hundred).
+const MOST_REQUEST_BYTES: u64 = 16 * 1024;
+/// Connections answered at once; one more is closed unanswered.
+const MOST_CONNECTIONS: usize = 16;
+
 /// Serves `/metrics` and `/healthz` for `registry` on `addr` (port 0 picks a free port) from
-/// a background thread; returns the bound address.
+/// a background thread; returns the bound address. Each connection is answered on a thread of
+/// its own, so a client that stalls (or never sends its request) holds up only itself, for at
+/// most CLIENT_TIMEOUT: a scrape or a liveness probe beside it is answered at once.
 pub fn serve(registry: Registry, addr: &str) -> Result<(SocketAddr, JoinHandle<()>), TelemetryError> {
     let listener = TcpListener::bind(addr).map_err(|source| TelemetryError::Bind { addr: addr.into(), source })?;
     let bound = listener.local_addr().map_err(|source| TelemetryError::Bind { addr: addr.into(), source })?;
+    let open = Arc::new(AtomicUsize::new(0));
     let handle = std::thread::Builder::new()
         .name("metrics".into())
         .spawn(move || {
             for stream in listener.incoming().flatten() {
-                if let Err(e) = respond(stream, &registry) {
-                    tracing::debug!("metrics request: {e}");
+                if open.fetch_add(1, Ordering::AcqRel) >= MOST_CONNECTIONS {
+                    open.fetch_sub(1, Ordering::AcqRel);
+                    tracing::debug!("metrics request: {MOST_CONNECTIONS} connections open already, one closed");
+                    continue;
+                }
+                let (registry, slot) = (registry.clone(), Slot(Arc::clone(&open)));
+                let answered = std::thread::Builder::new().name("metrics-request".into()).spawn(move || {
+                    let _slot = slot;
+                    if let Err(e) = respond(stream, &registry) {
+                        tracing::debug!("metrics request: {e}");
+                    }
+                });
+                if let Err(e) = answered {
+                    tracing::debug!("metrics request: no thread for it: {e}");
                 }
             }
         })
@@ -45,8 +70,20 @@ pub fn serve(registry: Registry, addr: &str) -> Result<(SocketAddr, JoinHandle<(
     Ok((bound, handle))
 }
 
+/// One of the open connections, given back when its thread ends (or is never started).
+struct Slot(Arc<AtomicUsize>);
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
 fn respond(mut stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
-    let mut reader = BufReader::new(&stream);
+    stream.set_read_timeout(Some(CLIENT_TIMEOUT))?;
+    stream.set_write_timeout(Some(CLIENT_TIMEOUT))?;
+    // Bounded, so that a client streaming bytes without an end cannot grow this process.
+    let mut reader = BufReader::new((&stream).take(MOST_REQUEST_BYTES));
     let mut request_line = String::new();
     reader.read_line(&mut request_line)?;
     // Read the headers through the blank line: closing with unread request bytes would reset
@@ -55,8 +92,12 @@ fn respond(mut stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
     while reader.read_line(&mut header)? > 0 && header.trim_end() != "" {
         header.clear();
     }
+    let too_large = reader.get_ref().limit() == 0;
     let path = request_line.split_whitespace().nth(1).unwrap_or("");
     let (status, content_type, body) = match path {
+        _ if too_large => {
+            ("431 Request Header Fields Too Large", "text/plain".to_owned(), b"request too large\n".to_vec())
+        }
         "/metrics" => {
             let mut body = Vec::new();
             let encoder = TextEncoder::new();
