@@ -273,11 +273,12 @@ fn av2_submissions_and_metrics_on_the_real_sample() {
     // The AV2 model's 60 steps cannot fill WOMD's 8 s challenge: refused before any work, by
     // every command that forecasts (before, an index past the 60 steps panicked).
     let womd = womd_sample(&shared).display().to_string();
-    let submission = file("womd.tar.gz");
-    let commands: [&[&str]; 3] = [
+    let (submission, drawings) = (file("womd.tar.gz"), file("womd-pictures"));
+    let commands: [&[&str]; 4] = [
         &["eval", "--checkpoint", &checkpoint, "--data", &womd],
         &["submit", "--checkpoint", &checkpoint, "--data", &womd, "--out", &submission],
         &["interactions", "--checkpoint", &checkpoint, "--data", &womd],
+        &["render", "--checkpoint", &checkpoint, "--data", &womd, "--out", &drawings],
     ];
     for args in commands {
         let out = run(args);
@@ -289,7 +290,7 @@ fn av2_submissions_and_metrics_on_the_real_sample() {
             "{args:?}: {stderr}"
         );
     }
-    assert!(!Path::new(&submission).exists(), "no submission is written");
+    assert!(!Path::new(&submission).exists() && !Path::new(&drawings).exists(), "nothing is written");
 }
 
 fn compare_with_av2(submission: &str, data: &str, ours: &str) {

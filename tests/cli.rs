@@ -243,6 +243,7 @@ fn counts_of_zero_and_sizes_that_are_not_positive_are_refused_before_any_work() 
         (&["submit", "--batch-scenes", "0"], "'0' for '--batch-scenes"),
         (&["interactions", "--batch-scenes", "0"], "'0' for '--batch-scenes"),
         (&["render", "--size", "0"], "'0' for '--size"),
+        (&["worker", "--stall-timeout-s", "0"], "'0' for '--stall-timeout-s"),
     ];
     for (args, expected) in cases {
         let out = run(args);
@@ -276,7 +277,11 @@ fn run_configs_the_network_or_the_data_cannot_take_are_refused_before_any_work()
         ("optim.clip_norm=-1", "optim.weight_decay and optim.clip_norm must be finite and not negative"),
         ("distributed.bucket_mb=0", "distributed.bucket_mb must be positive and finite"),
         ("distributed.chunk_kb=0", "distributed.chunk_kb at least 1"),
-        ("distributed.timeout_s=0", "distributed.timeout_s and distributed.join_timeout_s must be at least 1"),
+        (
+            "distributed.timeout_s=0",
+            "distributed.timeout_s, distributed.join_timeout_s and data.stall_timeout_s must be",
+        ),
+        ("data.stall_timeout_s=0", "data.stall_timeout_s must be at least 1"),
     ];
     let dir = tempfile::tempdir().unwrap();
     let smoke = workspace_root().join("configs/smoke.toml");

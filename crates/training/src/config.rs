@@ -365,8 +365,10 @@ impl TrainConfig {
         if !(d.bucket_mb > 0.0 && d.bucket_mb.is_finite()) || d.chunk_kb == 0 {
             return bad("distributed.bucket_mb must be positive and finite, and distributed.chunk_kb at least 1");
         }
-        if d.timeout_s == 0 || d.join_timeout_s == 0 {
-            return bad("distributed.timeout_s and distributed.join_timeout_s must be at least 1");
+        if d.timeout_s == 0 || d.join_timeout_s == 0 || self.data.stall_timeout_s == 0 {
+            return bad(
+                "distributed.timeout_s, distributed.join_timeout_s and data.stall_timeout_s must be at least 1",
+            );
         }
         if self.guard.max_nonfinite_in_row == 0 {
             return bad("guard.max_nonfinite_in_row must be at least 1");

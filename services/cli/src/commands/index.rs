@@ -25,7 +25,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (rows, skipped) = index_rows(&args.inputs, args.skip_corrupt)?;
     anyhow::ensure!(!rows.is_empty(), "no scenarios in {:?}", args.inputs);
     scenemotion_formats::index::IndexedScenarios::new(rows.clone()).dataset().map_err(anyhow::Error::msg)?;
-    write_index(&args.out, &rows).with_context(|| format!("writing {}", args.out.display()))?;
+    write_index(&args.out, &rows).context("writing the index")?;
     if skipped > 0 {
         tracing::warn!("skipped {skipped} corrupt records or scenario folders");
     }

@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use scenemotion_evaluation::{EvalError, Forecaster, Options};
 
 use crate::shared::device::load_checkpoint;
@@ -34,7 +33,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.scenes > 0 {
         files.truncate(args.scenes);
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend)?));
     let options = Options { batch_scenes: 8, keep_scenarios: true };
     let mut drawn = 0;
@@ -49,6 +47,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             })
             .collect();
         let clustered = scenemotion_metrics::interactions::clustered_waypoints(&agents);
+        // Made with the first picture, so that data the model refuses leaves no folder behind.
+        if drawn == 0 {
+            std::fs::create_dir_all(&args.out)
+                .map_err(|e| EvalError::Input(format!("creating {}: {e}", args.out.display())))?;
+        }
         let path = args.out.join(format!("{}.png", scenario.scenario_id));
         let picture = scenemotion_render::Picture {
             scenario: &scenario,

@@ -11,6 +11,7 @@ use scenemotion_transport::TransportError;
 use scenemotion_transport::shm::BatchPublisher;
 
 use crate::shared::data::{DataArgs, PlanArgs};
+use crate::shared::numbers;
 use crate::shared::stop::{self, Signals};
 
 #[derive(clap::Args)]
@@ -43,7 +44,7 @@ pub struct Args {
     #[arg(long)]
     metrics_addr: Option<String>,
     /// Give up when the trainer takes no batch (or never subscribes) for this many seconds.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 600, value_parser = numbers::count::<u64>)]
     stall_timeout_s: u64,
 }
 
