@@ -41,9 +41,10 @@ impl Model {
     /// steps the challenge takes.
     pub fn check_data(&self, dataset: Dataset) -> Result<(), EvalError> {
         self.config.reads(&dims_for(dataset))?;
-        let (name, horizon) = match dataset {
-            Dataset::Womd => ("WOMD", PREDICTION_STEPS * 5),
-            Dataset::Av2 => ("Argoverse 2", scenemotion_metrics::av2::FUTURE_STEPS),
+        let horizon = challenge_steps(dataset).last().map_or(0, |&last| last + 1);
+        let name = match dataset {
+            Dataset::Womd => "WOMD",
+            Dataset::Av2 => "Argoverse 2",
         };
         if self.config.future < horizon {
             return Err(EvalError::Input(format!(
@@ -73,17 +74,24 @@ pub enum Forecaster {
 pub type TrackModes = Vec<(usize, f32, Vec<[f64; 2]>)>;
 
 /// The challenge's points of a dataset: which of the model's steps, and the time of each.
-fn challenge_steps(truth: &Truth) -> Vec<usize> {
-    match truth {
+fn challenge_steps(dataset: Dataset) -> Vec<usize> {
+    match dataset {
         // Every fifth of the 80 steps: 0.5 s, 1 s, ... 8 s.
-        Truth::Womd(_) => (0..PREDICTION_STEPS).map(|p| p * 5 + 4).collect(),
-        Truth::Av2(_) => (0..scenemotion_metrics::av2::FUTURE_STEPS).collect(),
+        Dataset::Womd => (0..PREDICTION_STEPS).map(|p| p * 5 + 4).collect(),
+        Dataset::Av2 => (0..scenemotion_metrics::av2::FUTURE_STEPS).collect(),
+    }
+}
+
+fn dataset_of(truth: &Truth) -> Dataset {
+    match truth {
+        Truth::Womd(_) => Dataset::Womd,
+        Truth::Av2(_) => Dataset::Av2,
     }
 }
 
 /// The constant-velocity baseline's prediction of every track to predict.
 pub fn constant_velocity(truth: &Truth) -> Vec<(i64, TrackModes)> {
-    let steps = challenge_steps(truth);
+    let steps = challenge_steps(dataset_of(truth));
     truth
         .to_predict()
         .into_iter()
@@ -102,7 +110,7 @@ pub fn constant_velocity(truth: &Truth) -> Vec<(i64, TrackModes)> {
 
 /// The model's modes of every track to predict, at the challenge's points.
 pub fn tracks_to_predict(scene: &ScenePrediction, truth: &Truth) -> Result<Vec<(i64, TrackModes)>, EvalError> {
-    let steps = challenge_steps(truth);
+    let steps = challenge_steps(dataset_of(truth));
     truth
         .to_predict()
         .into_iter()
