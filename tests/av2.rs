@@ -6,7 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use scenemotion_e2e::{TINY_MODEL, run, run_ok, scenemotion_bin, shared_data, womd_sample, workspace_root};
+use scenemotion_e2e::{
+    TINY_MODEL, python_module, run, run_ok, scenemotion_bin, shared_data, womd_sample, workspace_root,
+};
 
 fn synth_av2(out: &Path, split: &str, scenes: u64, seed: u64) -> PathBuf {
     run_ok(&[
@@ -170,10 +172,6 @@ fn av2_trains_in_process_from_a_cache_and_from_workers_alike_and_refuses_mixed_d
 }
 
 /// Whether python3 can import `module`.
-fn python_has(module: &str) -> bool {
-    Command::new("python3").args(["-c", &format!("import {module}")]).output().is_ok_and(|o| o.status.success())
-}
-
 #[test]
 fn av2_submissions_and_metrics_on_the_real_sample() {
     let Some(shared) = shared_data("av2_submissions_and_metrics_on_the_real_sample") else { return };
@@ -294,8 +292,11 @@ fn av2_submissions_and_metrics_on_the_real_sample() {
 }
 
 fn compare_with_av2(submission: &str, data: &str, ours: &str) {
-    if !python_has("av2.datasets.motion_forecasting.eval.metrics") {
-        eprintln!("skipped the comparison with the av2 package: `import av2` fails (pip install --no-deps av2)");
+    if !python_module(
+        "av2_submissions_and_metrics_on_the_real_sample (the av2 package's metrics)",
+        "av2.datasets.motion_forecasting.eval.metrics",
+        "-r tests/requirements.txt and --no-deps av2==0.3.6",
+    ) {
         return;
     }
     let tool = workspace_root().join("tools/compare_av2_metrics.py");

@@ -1,6 +1,6 @@
 //! The data commands as a user runs them: synth, index, inspect, bench.
 
-use scenemotion_e2e::{assert_json_includes, run, run_ok, shared_data, womd_sample, workspace_root};
+use scenemotion_e2e::{assert_json_includes, python_module, run, run_ok, shared_data, womd_sample, workspace_root};
 use scenemotion_formats::index::{IndexedScenarios, read_index};
 use scenemotion_formats::tfrecord::scan_records;
 use scenemotion_formats::{ScenarioReader, decode_scenario, encode_scenario};
@@ -56,10 +56,8 @@ fn index_lists_every_scenario_and_seeks_to_it() {
 }
 
 #[test]
-fn index_is_readable_by_pyarrow_where_it_is_installed() {
-    let python = std::process::Command::new("python3").args(["-c", "import pyarrow"]).status();
-    if !python.is_ok_and(|s| s.success()) {
-        eprintln!("index_is_readable_by_pyarrow_where_it_is_installed: skipped, no pyarrow");
+fn index_is_readable_by_pyarrow() {
+    if !python_module("index_is_readable_by_pyarrow", "pyarrow", "-r tests/requirements.txt") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 use std::process::Command;
 
-use scenemotion_e2e::workspace_root;
+use scenemotion_e2e::{program, workspace_root};
 
 /// Every series name the trainers and workers export (histograms with their suffixes).
 fn exported() -> BTreeSet<String> {
@@ -80,13 +80,9 @@ fn every_metric_the_dashboard_and_rules_name_is_exported() {
 /// silent on a healthy rank).
 #[test]
 fn promtool_accepts_the_prometheus_config_and_rules() {
-    let Ok(status) = Command::new("promtool").arg("--version").output() else {
-        eprintln!(
-            "promtool_accepts_the_prometheus_config_and_rules: skipped, no promtool (.ci/run installs Debian's prometheus)"
-        );
+    if program("promtool_accepts_the_prometheus_config_and_rules", "promtool", "prometheus").is_none() {
         return;
-    };
-    assert!(status.status.success());
+    }
     let dir = workspace_root().join("deploy/prometheus");
     for args in
         [["check", "rules", "rules.yml"], ["check", "config", "prometheus.yml"], ["test", "rules", "rules.test.yml"]]

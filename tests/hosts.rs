@@ -15,8 +15,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, generated_splits, largest_difference_from_the_union, newest_checkpoint, read_safetensors, run_ok,
-    scenemotion_bin, workspace_root,
+    TINY_MODEL, generated_splits, largest_difference_from_the_union, newest_checkpoint, program, read_safetensors,
+    root, run_ok, scenemotion_bin, skip, workspace_root,
 };
 
 /// Two test hosts on a network of their own.
@@ -34,10 +34,11 @@ fn ip(args: &[&str]) -> bool {
 }
 
 impl Hosts {
-    fn create() -> Option<Hosts> {
-        // SAFETY: getuid has no preconditions.
-        if unsafe { libc::getuid() } != 0 || Command::new("unshare").arg("--version").output().is_err() {
-            eprintln!("skipped: the two-host test needs root, iproute2 and unshare");
+    fn create(test: &str) -> Option<Hosts> {
+        if !root(test, "network namespaces")
+            || program(test, "unshare", "util-linux").is_none()
+            || program(test, "ip", "iproute2").is_none()
+        {
             return None;
         }
         let tag = std::process::id() % 100_000;
@@ -56,7 +57,7 @@ impl Hosts {
                 ip(&["-n", ns, "link", "set", dev, "up"]) && ip(&["-n", ns, "link", "set", "lo", "up"])
             });
         if !ok {
-            eprintln!("skipped: could not create the test hosts' network namespaces");
+            skip(test, "the test hosts' network namespaces could not be made", "run as root with iproute2's `ip`");
             return None;
         }
         Some(hosts)
@@ -203,7 +204,10 @@ fn relaunch(hosts: &Hosts, out: &Path, train: &str, port: u16, token: &str) -> (
 
 #[test]
 fn a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes() {
-    let Some(hosts) = Hosts::create() else { return };
+    let Some(hosts) = Hosts::create("a_job_on_two_hosts_reduces_hierarchically_survives_a_dead_host_and_resumes")
+    else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let (train, _) = generated_splits(&dir.path().join("data"), 16, 2);
     let token = "two-hosts-token";

@@ -10,7 +10,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, assert_same_weights, final_weights, free_port, generated_splits, scenemotion_bin, workspace_root,
+    TINY_MODEL, assert_same_weights, final_weights, free_port, generated_splits, program, scenemotion_bin,
+    workspace_root,
 };
 
 static JOBS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -234,10 +235,8 @@ fn ctrl_c_stops_the_launcher_and_every_process_it_started() {
 
 #[test]
 fn prometheus_scrapes_both_trainers_of_a_launched_job() {
-    let Ok(prometheus) = which("prometheus") else {
-        eprintln!(
-            "prometheus_scrapes_both_trainers_of_a_launched_job: skipped, no `prometheus` on PATH (.ci/run installs Debian's package)"
-        );
+    let Some(prometheus) = program("prometheus_scrapes_both_trainers_of_a_launched_job", "prometheus", "prometheus")
+    else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -265,12 +264,6 @@ fn prometheus_scrapes_both_trainers_of_a_launched_job() {
     let mut ranks = ranks;
     ranks.sort();
     assert_eq!(ranks, vec!["0", "1"], "Prometheus should hold the loss series of both ranks");
-}
-
-fn which(program: &str) -> Result<std::path::PathBuf, ()> {
-    std::env::var_os("PATH")
-        .and_then(|paths| std::env::split_paths(&paths).map(|d| d.join(program)).find(|p| p.is_file()))
-        .ok_or(())
 }
 
 #[test]
@@ -460,8 +453,8 @@ fn promql(addr: &str, query: &str) -> Result<Vec<serde_json::Value>, String> {
 
 #[test]
 fn every_dashboard_panel_and_alert_runs_on_a_live_prometheus_scraping_a_launched_job() {
-    let Ok(prometheus) = which("prometheus") else {
-        eprintln!("every_dashboard_panel_...: skipped, no `prometheus` on PATH (.ci/run installs Debian's package)");
+    let test = "every_dashboard_panel_and_alert_runs_on_a_live_prometheus_scraping_a_launched_job";
+    let Some(prometheus) = program(test, "prometheus", "prometheus") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

@@ -3,32 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// The workspace root (the folder holding the workspace `Cargo.toml`).
-pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_owned()
-}
-
-/// `../shared/data` beside the repository (or `SCENEMOTION_SHARED_DATA`), if present.
-/// When it is absent the caller's test prints that it skipped and passes.
-pub fn shared_data(test: &str) -> Option<PathBuf> {
-    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/data"));
-    if dir.join("womd").is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("{test}: skipped, sample data not found at {}", dir.display());
-        None
-    }
-}
-
-pub fn womd_sample(data: &Path) -> PathBuf {
-    data.join("womd/motion_data_one_scenario.tfrecord")
-}
-
-pub fn av2_sample(data: &Path) -> PathBuf {
-    data.join("av2/forecasting_scenarios/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
-}
+pub use scenemotion_testkit::{
+    av2_sample, program, python_module, root, shared_data, skip, womd_sample, workspace_root,
+};
 
 /// The `scenemotion` binary of the same build profile as the running test.
 pub fn scenemotion_bin() -> PathBuf {

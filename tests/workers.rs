@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use scenemotion_e2e::{free_port, run_ok, scenemotion_bin};
+use scenemotion_e2e::{free_port, python_module, run_ok, scenemotion_bin};
 use scenemotion_formats::index::IndexedScenarios;
 use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Dims, Ranking};
@@ -295,9 +295,11 @@ fn the_preprocessed_cache_feeds_the_same_batches_and_pyarrow_reads_it() {
         out
     };
     assert!(from_cache == in_process_batches(&f.index, f.scenes), "cache and raw scenarios give the same batches");
-    let python = Command::new("python3").args(["-c", "import pyarrow"]).status();
-    if !python.is_ok_and(|s| s.success()) {
-        eprintln!("pyarrow check skipped: no pyarrow");
+    if !python_module(
+        "the_preprocessed_cache_feeds_the_same_batches_and_pyarrow_reads_it",
+        "pyarrow",
+        "-r tests/requirements.txt",
+    ) {
         return;
     }
     let script = format!(

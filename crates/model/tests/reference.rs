@@ -199,7 +199,7 @@ fn the_imported_reference_model_gives_the_references_outputs() {
     for (what, ours, theirs) in [("trajectories", &trajectories, &expected), ("confidence logits", &logits, &conf)] {
         assert_eq!(ours.len(), theirs.len(), "{what}");
         let scale = theirs.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let worst = ours.iter().zip(theirs.iter()).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        let worst = scenemotion_testkit::largest_difference(what, ours, theirs);
         assert!(scale > 0.1, "{what}: the reference's outputs are not trivial");
         assert!(worst <= 1e-5 * scale, "{what}: largest difference {worst:e} against a scale of {scale}");
         eprintln!("{what}: largest difference {worst:e}, scale {scale}");

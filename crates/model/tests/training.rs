@@ -53,7 +53,10 @@ fn assert_compacted(
 #[test]
 fn inputs_keep_each_valid_token_once_and_leave_the_invalid_ones_out() {
     use scenemotion_samples::Array;
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("inputs_keep_each_valid_token_once_and_leave_the_invalid_ones_out") else {
+        return;
+    };
+    let bytes = batch_bytes(&scenario);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let x = Inputs::from_batch(&batch, &Device::flex()).unwrap();
     let d = batch.dims;
@@ -80,7 +83,8 @@ fn padding_rows_change_no_output() {
     let device = Device::flex();
     device.seed(9);
     let model = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("padding_rows_change_no_output") else { return };
+    let bytes = batch_bytes(&scenario);
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     let valid = x.map.valid.clone().into_data().try_to_vec::<bool>().unwrap();
     assert!(valid.contains(&false), "the real scene's views have map padding");
@@ -120,7 +124,8 @@ fn model_gradients_match_finite_differences_on_a_tiny_model() {
     let device = Device::flex().autodiff();
     device.seed(7);
     let model = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("model_gradients_match_finite_differences_on_a_tiny_model") else { return };
+    let bytes = batch_bytes(&scenario);
     let base = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     // A fixed random linear read-out of every output keeps the value near 1, where f32 central
     // differences resolve small gradients (the loss itself is in the hundreds at initialisation).
@@ -160,7 +165,8 @@ fn model_gradients_match_finite_differences_on_a_tiny_model() {
 #[test]
 fn loss_gradients_match_finite_differences() {
     let device = Device::flex().autodiff();
-    let x = Inputs::from_batch(&BatchRef::parse(batch_bytes(&real_scenario()).as_slice()).unwrap(), &device).unwrap();
+    let Some(scenario) = real_scenario("loss_gradients_match_finite_differences") else { return };
+    let x = Inputs::from_batch(&BatchRef::parse(batch_bytes(&scenario).as_slice()).unwrap(), &device).unwrap();
     let [n, f] = x.targets.target_valid.dims();
     let k = 6;
     // Outputs near the targets, sigmas about 1: a loss of a few units.
@@ -191,7 +197,8 @@ fn a_tiny_model_overfits_one_real_batch() {
     device.seed(3);
     let mut model = SceneMotion::new(&config, &device);
     let mut optimizer = AdamWConfig::new().with_weight_decay(0.01).init();
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("a_tiny_model_overfits_one_real_batch") else { return };
+    let bytes = batch_bytes(&scenario);
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     // The lowest loss possible: NLL with both sigmas at their floor of exp(-1.609) and no error,
     // cross-entropy 0. "Cut by 90 %" is measured against it, since the NLL can go below 0.
@@ -218,7 +225,7 @@ fn predictions_come_back_in_the_world_frame_with_normalised_scores() {
     let device = Device::flex();
     device.seed(5);
     let model = SceneMotion::new(&config, &device);
-    let s = real_scenario();
+    let Some(s) = real_scenario("predictions_come_back_in_the_world_frame_with_normalised_scores") else { return };
     let bytes = batch_bytes(&s);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let x = Inputs::from_batch(&batch, &device).unwrap();
@@ -298,7 +305,10 @@ fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
     let device = Device::flex().autodiff();
     device.seed(4);
     let start = SceneMotion::new(&config, &device);
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records") else {
+        return;
+    };
+    let bytes = batch_bytes(&scenario);
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
     let train = |mut optimizer: ModuleOptimizer, mut model: SceneMotion, steps: usize| {
         for _ in 0..steps {

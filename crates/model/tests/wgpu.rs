@@ -52,7 +52,7 @@ fn wgpu_and_cpu_give_the_same_outputs() {
     let b = on_gpu.forward(&Inputs::from_batch(&batch, &gpu).unwrap(), &config);
     let a = a.trajectories.into_data().try_to_vec::<f32>().unwrap();
     let b = b.trajectories.into_data().try_to_vec::<f32>().unwrap();
-    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
+    let worst = scenemotion_testkit::largest_relative_difference("trajectories", &b, &a);
     assert!(worst < 1e-3, "largest relative difference {worst}");
 }
 
@@ -103,7 +103,8 @@ fn attention_in(dtype: DType, repeats: usize, heads: usize, masked: bool, tiles:
     use scenemotion_model::ops::attention::{GpuTiles, set_gpu_tiles};
 
     let cpu = Device::flex().autodiff();
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("attention_kernels_on_wgpu_match_the_cpu (the real scenario)") else { return };
+    let bytes = batch_bytes(&scenario);
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &Device::flex()).unwrap();
     let valid = Tensor::cat(vec![x.focal.valid, x.other.valid, x.light.valid, x.map.valid], 1).repeat_dim(0, repeats);
     let [views, lk] = valid.dims();
@@ -214,7 +215,8 @@ fn model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario() {
     let mut on_gpu = SceneMotion::new(&config, &gpu);
     load_record(&mut on_gpu, &path).unwrap();
 
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("model_gradients_on_wgpu_match_the_cpu_on_the_real_scenario") else { return };
+    let bytes = batch_bytes(&scenario);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let run = |model: &SceneMotion, device: &Device| {
         let x = Inputs::from_batch(&batch, device).unwrap();
@@ -449,7 +451,7 @@ fn assert_same(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>]) {
 fn assert_within(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>], tolerance: f32) {
     for (name, (a, b)) in names.iter().zip(on_cpu.iter().zip(on_gpu)) {
         assert_eq!(a.len(), b.len(), "{name}: lengths");
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1.0)).fold(0.0f32, f32::max);
+        let worst = scenemotion_testkit::largest_relative_difference(name, b, a);
         eprintln!("{name}: largest relative difference {worst:.2e}");
         assert!(worst < tolerance, "{name}: largest relative difference {worst}");
     }
@@ -469,7 +471,10 @@ fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
     use scenemotion_model::network::loss::{Winner, loss};
     use scenemotion_model::precision::{Precision, set_precision};
 
-    let bytes = batch_bytes(&real_scenario());
+    let Some(scenario) = real_scenario("f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario") else {
+        return;
+    };
+    let bytes = batch_bytes(&scenario);
     let batch = BatchRef::parse(bytes.as_slice()).unwrap();
     let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
     let relative = |a: &[f32], b: &[f32]| {

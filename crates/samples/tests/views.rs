@@ -5,6 +5,7 @@ use std::f64::consts::FRAC_PI_2;
 use scenemotion_formats::*;
 use scenemotion_samples::layout::{AGENT_FEATURES, GEO_FEATURES};
 use scenemotion_samples::*;
+use scenemotion_testkit::{av2_sample, shared_data, womd_sample};
 
 const STEPS: usize = 91;
 
@@ -291,23 +292,10 @@ fn geometric_features_of_a_segment_passing_beside_the_agent() {
     assert_eq!(f.len(), GEO_FEATURES);
 }
 
-/// `../shared/data` beside the repository (or `SCENEMOTION_SHARED_DATA`), if present.
-fn shared_data() -> Option<std::path::PathBuf> {
-    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipped: sample data not found at {}", dir.display());
-        None
-    }
-}
-
 #[test]
 fn the_real_womd_scenario_gives_views_whose_targets_match_its_tracks() {
-    let Some(data) = shared_data() else { return };
-    let path = data.join("womd/motion_data_one_scenario.tfrecord");
+    let Some(data) = shared_data("the_real_womd_scenario_gives_views_whose_targets_match_its_tracks") else { return };
+    let path = womd_sample(&data);
     let (_, s) = ScenarioReader::open(&path).unwrap().next().unwrap().unwrap();
     let bytes = build(&s, Ranking::Evaluation);
     let b = BatchRef::parse(bytes.as_slice()).unwrap();
@@ -355,8 +343,8 @@ fn the_real_womd_scenario_gives_views_whose_targets_match_its_tracks() {
 
 #[test]
 fn the_real_av2_scenario_gives_views_with_a_60_step_horizon() {
-    let Some(data) = shared_data() else { return };
-    let dir = data.join("av2/forecasting_scenarios/0a1e6f0a-1817-4a98-b02e-db8c9327d151");
+    let Some(data) = shared_data("the_real_av2_scenario_gives_views_with_a_60_step_horizon") else { return };
+    let dir = av2_sample(&data);
     let a = av2::read_scenario_dir(&dir).unwrap();
     let dims = dims_for(a.scenario.dataset);
     assert_eq!(dims.future, 60);

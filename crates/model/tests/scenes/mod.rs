@@ -3,19 +3,12 @@
 use scenemotion_formats::Scenario;
 use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
 
-/// The real WOMD scenario if the sample data is there, a generated one otherwise.
-pub fn real_scenario() -> Scenario {
-    let dir = std::env::var_os("SCENEMOTION_SHARED_DATA")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    let path = dir.join("womd/motion_data_one_scenario.tfrecord");
-    match scenemotion_formats::ScenarioReader::open(&path) {
-        Ok(mut reader) => reader.next().expect("one record").expect("decodes").1,
-        Err(_) => {
-            eprintln!("sample data not found at {}: using a generated scene", path.display());
-            scenemotion_synth::generate(1, 0)
-        }
-    }
+/// The real WOMD scenario of the sample data, or `None` after recording that `test` skipped.
+pub fn real_scenario(test: &str) -> Option<Scenario> {
+    let data = scenemotion_testkit::shared_data(test)?;
+    let path = scenemotion_testkit::womd_sample(&data);
+    let mut reader = scenemotion_formats::ScenarioReader::open(&path).expect("the WOMD sample opens");
+    Some(reader.next().expect("one record").expect("decodes").1)
 }
 
 /// A batch of `scenario` alone, with WOMD's dimensions, as evaluation builds it.
