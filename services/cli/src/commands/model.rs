@@ -19,6 +19,7 @@ pub enum Model {
         /// A model config (TOML); the paper's configuration if absent.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The counts as one JSON object instead of the table.
         #[arg(long)]
         json: bool,
     },
