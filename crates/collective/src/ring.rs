@@ -159,13 +159,12 @@ pub async fn serve_store(
             Err(e) => tracing::warn!(%peer, "store: dropped a connection: {e}"),
         }
     }
-    // A fresh nonce per session names its shared-memory segments apart from any earlier one's.
-    let nonce = {
-        use std::hash::{BuildHasher, Hasher};
-        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-        h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos());
-        h.finish()
-    };
+    // A fresh nonce per session, from the operating system's random source, names its
+    // shared-memory segments apart from any earlier one's.
+    let mut nonce = [0u8; 8];
+    rustix::rand::getrandom(&mut nonce, rustix::rand::GetRandomFlags::empty())
+        .map_err(|e| CollectiveError::Peer(format!("the operating system's random source: {e}")))?;
+    let nonce = u64::from_le_bytes(nonce);
     let mut lines = vec![format!("{nonce:016x}")];
     lines.extend(ranks.iter().map(|r| {
         let (_, addr, host) = r.as_ref().expect("all joined");

@@ -12,7 +12,7 @@
 //! Sums add the ranks' values in the order the TCP ring does (for an element of the ring's
 //! segment s: rank s, s + 1, ... around), so both transports give the same bits.
 //!
-//! The segment's name is derived from the job's token, the session's nonce and the host, its
+//! The segment's name is the SHA-256 of the job's token, the session's nonce and the host, its
 //! file is the user's alone (mode 0600), and it is unlinked as soon as every local rank has
 //! mapped it, so nothing is left behind when the job dies; segments of earlier sessions that
 //! died while joining are removed by the next leader. Every wait has a time limit, notices a
@@ -20,7 +20,6 @@
 //! stop at once with its message.
 
 use std::fs::File;
-use std::hash::{Hash, Hasher};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -70,19 +69,26 @@ pub struct SegmentKey<'a> {
 }
 
 impl SegmentKey<'_> {
-    fn hash(&self, salt: &str) -> u64 {
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        (salt, self.token, self.nonce, self.host).hash(&mut h);
-        h.finish()
+    /// SHA-256 of the purpose and the key's fields, each length-prefixed so that no two keys
+    /// write the same bytes; the same on every build and host, as both ends must agree.
+    fn digest(&self, purpose: &str) -> [u8; 32] {
+        use sha2::Digest;
+        let mut h = sha2::Sha256::new();
+        for field in [purpose.as_bytes(), self.token.as_bytes(), &self.nonce.to_le_bytes(), self.host.as_bytes()] {
+            h.update((field.len() as u64).to_le_bytes());
+            h.update(field);
+        }
+        h.finalize().into()
     }
 
     /// 128 bits from the token: a process without it cannot name the segment.
     fn file_name(&self) -> String {
-        format!("{PREFIX}{:016x}{:016x}", self.hash("name-a"), self.hash("name-b"))
+        let name: String = self.digest("name").iter().take(16).map(|b| format!("{b:02x}")).collect();
+        format!("{PREFIX}{name}")
     }
 
     fn proof(&self) -> u64 {
-        self.hash("proof")
+        u64::from_le_bytes(self.digest("proof")[..8].try_into().expect("8 of 32 bytes"))
     }
 }
 
@@ -627,14 +633,8 @@ fn reserve(file: &File, bytes: usize) -> Result<(), CollectiveError> {
 }
 
 fn check_free_space(dir: &Path, bytes: usize) -> Result<(), CollectiveError> {
-    use std::os::unix::ffi::OsStrExt;
-    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).expect("no NUL in the path");
-    // SAFETY: statvfs fills the struct it is given.
-    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
-    if unsafe { libc::statvfs(path.as_ptr(), &mut stat) } != 0 {
-        return Err(shm_error(format!("{}: {}", dir.display(), std::io::Error::last_os_error())));
-    }
-    let free = stat.f_bavail as u64 * stat.f_frsize;
+    let stat = rustix::fs::statvfs(dir).map_err(|e| shm_error(format!("measuring {}: {e}", dir.display())))?;
+    let free = stat.f_bavail * stat.f_frsize;
     if free < bytes as u64 {
         return Err(shm_error(format!(
             "this host's ranks need {:.0} MB in {}, {:.0} MB are free (a container's default 64 MB is too small)",

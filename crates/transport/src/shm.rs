@@ -75,41 +75,19 @@ pub fn check_shm_space(batch_bytes: usize, publishers: usize) -> Result<(), Tran
     // Its segment is sparse until written, so every publisher of the host is counted at once:
     // checked one by one, each would pass and the last to fill its pages would die of SIGBUS.
     let needed = (publishers * (1 + QUEUE_DEPTH + 2) * batch_bytes) as u64;
-    let path = std::ffi::CString::new("/dev/shm").expect("no NUL");
-    let mut stat: libc_statvfs::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: statvfs writes into the zeroed struct and reads the NUL-terminated path.
-    if unsafe { libc_statvfs::statvfs(path.as_ptr(), &mut stat) } != 0 {
-        return Ok(()); // no /dev/shm to measure: let iceoryx2 report what it finds
-    }
-    let free = stat.f_bavail as u64 * stat.f_frsize as u64;
+    let stat = match rustix::fs::statvfs("/dev/shm") {
+        Ok(stat) => stat,
+        // No /dev/shm to measure: iceoryx2 reports what it finds when it maps its segments.
+        Err(rustix::io::Errno::NOENT) => return Ok(()),
+        Err(e) => {
+            return Err(TransportError::Ipc { what: "shared memory", message: format!("measuring /dev/shm: {e}") });
+        }
+    };
+    let free = stat.f_bavail * stat.f_frsize;
     if free < needed {
         return Err(TransportError::ShmTooSmall { path: "/dev/shm".into(), free, needed });
     }
     Ok(())
-}
-
-mod libc_statvfs {
-    //! The one libc call we need, declared here rather than pulling in the libc crate.
-    #[repr(C)]
-    #[allow(non_camel_case_types)]
-    pub struct statvfs {
-        pub f_bsize: u64,
-        pub f_frsize: u64,
-        pub f_blocks: u64,
-        pub f_bfree: u64,
-        pub f_bavail: u64,
-        pub f_files: u64,
-        pub f_ffree: u64,
-        pub f_favail: u64,
-        pub f_fsid: u64,
-        pub f_flag: u64,
-        pub f_namemax: u64,
-        pub spare: [i32; 6],
-    }
-
-    unsafe extern "C" {
-        pub fn statvfs(path: *const std::ffi::c_char, buf: *mut statvfs) -> i32;
-    }
 }
 
 /// A worker's end: publishes batches to one trainer.
