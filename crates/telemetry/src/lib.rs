@@ -12,7 +12,7 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use prometheus::{Encoder, Registry, TextEncoder};
 
@@ -30,17 +30,25 @@ pub fn registry(labels: &[(&str, String)]) -> Result<Registry, TelemetryError> {
     Ok(Registry::new_custom(Some("scenemotion".into()), Some(labels))?)
 }
 
-/// How long a client may take to send its request or to take the response.
-const CLIENT_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long a connection may take in all, from its acceptance to the response's last byte: a
+/// deadline for the whole exchange, not for each read, so a client that trickles a byte at a
+/// time is let go as surely as one that stalls.
+const REQUEST_DEADLINE: Duration = Duration::from_secs(5);
 /// The most bytes a request line and its headers may take (Prometheus sends a few hundred).
 const MOST_REQUEST_BYTES: u64 = 16 * 1024;
-/// Connections answered at once; one more is closed unanswered.
+/// Connections answered at once, each on a thread of its own.
 const MOST_CONNECTIONS: usize = 16;
+/// With every slot taken, a further connection is answered on the accepting thread within
+/// this time: `/healthz` as usual (a liveness probe sends its request at once), anything else
+/// `503`; a client too slow for it gets no answer.
+const BUSY_DEADLINE: Duration = Duration::from_millis(250);
 
 /// Serves `/metrics` and `/healthz` for `registry` on `addr` (port 0 picks a free port) from
 /// a background thread; returns the bound address. Each connection is answered on a thread of
 /// its own, so a client that stalls (or never sends its request) holds up only itself, for at
-/// most CLIENT_TIMEOUT: a scrape or a liveness probe beside it is answered at once.
+/// most REQUEST_DEADLINE: a scrape or a liveness probe beside it is answered at once. When
+/// MOST_CONNECTIONS slow clients hold every slot, `/healthz` is still answered and a scrape
+/// gets `503 Service Unavailable`, never a dropped connection.
 pub fn serve(registry: Registry, addr: &str) -> Result<(SocketAddr, JoinHandle<()>), TelemetryError> {
     let listener = TcpListener::bind(addr).map_err(|source| TelemetryError::Bind { addr: addr.into(), source })?;
     let bound = listener.local_addr().map_err(|source| TelemetryError::Bind { addr: addr.into(), source })?;
@@ -51,13 +59,15 @@ pub fn serve(registry: Registry, addr: &str) -> Result<(SocketAddr, JoinHandle<(
             for stream in listener.incoming().flatten() {
                 if open.fetch_add(1, Ordering::AcqRel) >= MOST_CONNECTIONS {
                     open.fetch_sub(1, Ordering::AcqRel);
-                    tracing::debug!("metrics request: {MOST_CONNECTIONS} connections open already, one closed");
+                    if let Err(e) = respond(stream, None, Instant::now() + BUSY_DEADLINE) {
+                        tracing::debug!("metrics request with every slot taken: {e}");
+                    }
                     continue;
                 }
                 let (registry, slot) = (registry.clone(), Slot(Arc::clone(&open)));
                 let answered = std::thread::Builder::new().name("metrics-request".into()).spawn(move || {
                     let _slot = slot;
-                    if let Err(e) = respond(stream, &registry) {
+                    if let Err(e) = respond(stream, Some(&registry), Instant::now() + REQUEST_DEADLINE) {
                         tracing::debug!("metrics request: {e}");
                     }
                 });
@@ -79,11 +89,47 @@ impl Drop for Slot {
     }
 }
 
-fn respond(mut stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(CLIENT_TIMEOUT))?;
-    stream.set_write_timeout(Some(CLIENT_TIMEOUT))?;
+/// A connection whose every read and write must end by `deadline`.
+struct Deadlined<'a> {
+    stream: &'a TcpStream,
+    deadline: Instant,
+}
+
+impl Deadlined<'_> {
+    /// The time left, or a time-out error once it is spent.
+    fn left(&self) -> std::io::Result<Duration> {
+        let left = self.deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the request's deadline passed"));
+        }
+        Ok(left)
+    }
+}
+
+impl Read for Deadlined<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.stream.set_read_timeout(Some(self.left()?))?;
+        self.stream.read(buf)
+    }
+}
+
+impl Write for Deadlined<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.stream.set_write_timeout(Some(self.left()?))?;
+        self.stream.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.stream.flush()
+    }
+}
+
+/// Answers one request by `deadline`; without a registry (every slot taken) only `/healthz`
+/// is served and the rest is told to come back.
+fn respond(stream: TcpStream, registry: Option<&Registry>, deadline: Instant) -> std::io::Result<()> {
+    let mut connection = Deadlined { stream: &stream, deadline };
     // Bounded, so that a client streaming bytes without an end cannot grow this process.
-    let mut reader = BufReader::new((&stream).take(MOST_REQUEST_BYTES));
+    let mut reader = BufReader::new((&mut connection).take(MOST_REQUEST_BYTES));
     let mut request_line = String::new();
     reader.read_line(&mut request_line)?;
     // Read the headers through the blank line: closing with unread request bytes would reset
@@ -93,26 +139,33 @@ fn respond(mut stream: TcpStream, registry: &Registry) -> std::io::Result<()> {
         header.clear();
     }
     let too_large = reader.get_ref().limit() == 0;
+    drop(reader);
     let path = request_line.split_whitespace().nth(1).unwrap_or("");
-    let (status, content_type, body) = match path {
+    let (status, content_type, body) = match (path, registry) {
         _ if too_large => {
             ("431 Request Header Fields Too Large", "text/plain".to_owned(), b"request too large\n".to_vec())
         }
-        "/metrics" => {
+        ("/healthz", _) => ("200 OK", "text/plain".to_owned(), b"ok\n".to_vec()),
+        ("/metrics", Some(registry)) => {
             let mut body = Vec::new();
             let encoder = TextEncoder::new();
             encoder.encode(&registry.gather(), &mut body).map_err(std::io::Error::other)?;
             ("200 OK", encoder.format_type().to_owned(), body)
         }
-        "/healthz" => ("200 OK", "text/plain".to_owned(), b"ok\n".to_vec()),
+        ("/metrics", None) => (
+            "503 Service Unavailable",
+            "text/plain".to_owned(),
+            format!("{MOST_CONNECTIONS} connections are being answered; retry\n").into_bytes(),
+        ),
         _ => ("404 Not Found", "text/plain".to_owned(), b"not found\n".to_vec()),
     };
+    let retry = if status.starts_with("503") { "Retry-After: 1\r\n" } else { "" };
     write!(
-        stream,
-        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        connection,
+        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\n{retry}Connection: close\r\n\r\n",
         body.len()
     )?;
-    stream.write_all(&body)
+    connection.write_all(&body)
 }
 
 /// Histogram buckets for durations from 1 ms to about 30 s.
