@@ -23,7 +23,7 @@ data:
     name = "wgpu"
     device_index = 0
     [metrics]
-    addr = "0.0.0.0:9100"
+    addr = "0.0.0.0:19100"
     [distributed]
     bind_host = "0.0.0.0"
 ---
@@ -61,7 +61,7 @@ spec:
     metadata:
       annotations:
         prometheus.io/scrape: "true"
-        prometheus.io/port: "9100"
+        prometheus.io/port: "19100"
         prometheus.io/path: /metrics
     spec:
       subdomain: scenemotion-peers
@@ -93,7 +93,7 @@ spec:
             - name: RAYON_NUM_THREADS
               value: "8"
           ports:
-            - {name: metrics, containerPort: 9100}
+            - {name: metrics, containerPort: 19100}
             - {name: store, containerPort: 29500}
           resources:
             limits:

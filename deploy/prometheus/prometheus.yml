@@ -22,7 +22,7 @@ scrape_configs:
   - job_name: scenemotion-static
     honor_labels: true
     static_configs:
-      - targets: ["127.0.0.1:9100", "127.0.0.1:9101"]
+      - targets: ["127.0.0.1:19100", "127.0.0.1:19101"]
         labels:
           role: trainer
 

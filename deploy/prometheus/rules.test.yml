@@ -8,9 +8,9 @@ tests:
   # A trainer's endpoint stops answering after 2 minutes; the other keeps answering.
   - interval: 1m
     input_series:
-      - series: 'up{job="scenemotion", instance="127.0.0.1:9100", role="trainer"}'
+      - series: 'up{job="scenemotion", instance="127.0.0.1:19100", role="trainer"}'
         values: '1 1 0 0 0 0 0'
-      - series: 'up{job="scenemotion", instance="127.0.0.1:9101", role="trainer"}'
+      - series: 'up{job="scenemotion", instance="127.0.0.1:19101", role="trainer"}'
         values: '1 1 1 1 1 1 1'
     alert_rule_test:
       - eval_time: 3m
@@ -19,24 +19,24 @@ tests:
       - eval_time: 5m
         alertname: ScenemotionTrainerDown
         exp_alerts:
-          - exp_labels: {severity: critical, job: scenemotion, instance: "127.0.0.1:9100", role: trainer}
+          - exp_labels: {severity: critical, job: scenemotion, instance: "127.0.0.1:19100", role: trainer}
             exp_annotations:
-              summary: "Trainer 127.0.0.1:9100 is not answering its metrics endpoint"
+              summary: "Trainer 127.0.0.1:19100 is not answering its metrics endpoint"
 
   # A worker dies; another is healthy.
   - interval: 1m
     input_series:
-      - series: 'up{job="scenemotion", instance="127.0.0.1:9102", role="worker"}'
+      - series: 'up{job="scenemotion", instance="127.0.0.1:19102", role="worker"}'
         values: '1 0 0 0 0'
-      - series: 'up{job="scenemotion", instance="127.0.0.1:9103", role="worker"}'
+      - series: 'up{job="scenemotion", instance="127.0.0.1:19103", role="worker"}'
         values: '1 1 1 1 1'
     alert_rule_test:
       - eval_time: 4m
         alertname: ScenemotionWorkerDown
         exp_alerts:
-          - exp_labels: {severity: warning, job: scenemotion, instance: "127.0.0.1:9102", role: worker}
+          - exp_labels: {severity: warning, job: scenemotion, instance: "127.0.0.1:19102", role: worker}
             exp_annotations:
-              summary: "Worker 127.0.0.1:9102 is not answering its metrics endpoint (the launcher restarts dead workers)"
+              summary: "Worker 127.0.0.1:19102 is not answering its metrics endpoint (the launcher restarts dead workers)"
 
   # Rank 0 stops stepping after 10 minutes; rank 1 steps on.
   - interval: 1m

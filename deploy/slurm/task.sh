@@ -22,14 +22,14 @@ workers=()
 for ((w = 0; w < WORKERS; w++)); do
   # --from auto: the next batch of the run's newest good checkpoint (0:0 for a new run).
   RAYON_NUM_THREADS=1 scenemotion worker --config "$CONFIG" --worker "$w" --workers "$WORKERS" \
-    --from auto --metrics-addr "0.0.0.0:$((9200 + SLURM_LOCALID * WORKERS + w))" "$JOB" "$@" &
+    --from auto --metrics-addr "0.0.0.0:$((19200 + SLURM_LOCALID * WORKERS + w))" "$JOB" "$@" &
   workers+=($!)
 done
 
-# With --gpus-per-task=1 each task sees one GPU, index 0; metrics on 9100 + local rank.
+# With --gpus-per-task=1 each task sees one GPU, index 0; metrics on 19100 + local rank.
 export RAYON_NUM_THREADS=${SLURM_CPUS_PER_TASK:-4}
 scenemotion train --config "$CONFIG" --resume auto "$JOB" data.source=\"workers\" \
-  "data.workers=$WORKERS" backend.device_index=0 metrics.addr=\"0.0.0.0:9100\" "$@" &
+  "data.workers=$WORKERS" backend.device_index=0 metrics.addr=\"0.0.0.0:19100\" "$@" &
 trainer=$!
 
 # A trapped signal ends `wait` early; wait until the trainer is gone, then take its status.

@@ -153,8 +153,9 @@ pub struct GuardConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MetricsConfig {
-    /// Where `/metrics` and `/healthz` listen (loopback by default; port 0 picks one; empty
-    /// turns the endpoint off).
+    /// Where `/metrics` and `/healthz` listen (loopback port 19100 by default, clear of
+    /// node_exporter's 9100 and the other usual exporters; port 0 picks one; empty turns the
+    /// endpoint off).
     pub addr: String,
 }
 
@@ -269,7 +270,7 @@ impl Default for GuardConfig {
 
 impl Default for MetricsConfig {
     fn default() -> Self {
-        MetricsConfig { addr: "127.0.0.1:9100".into() }
+        MetricsConfig { addr: "127.0.0.1:19100".into() }
     }
 }
 

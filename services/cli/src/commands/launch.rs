@@ -39,7 +39,7 @@ pub struct Args {
     max_worker_restarts: usize,
     /// First metrics port: trainer r serves on BASE + r, worker w of trainer r on
     /// BASE + trainers + r * workers + w.
-    #[arg(long, default_value_t = 9100)]
+    #[arg(long, default_value_t = 19100)]
     metrics_base_port: u16,
     /// CPU threads per trainer (RAYON_NUM_THREADS); by default the cores shared out.
     #[arg(long, value_parser = numbers::count::<usize>)]
