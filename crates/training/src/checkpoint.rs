@@ -40,8 +40,10 @@ pub struct TrainState {
     pub format: u32,
     /// Optimizer steps taken (including skipped ones: the step number drives seeds).
     pub step: u64,
-    /// The next batch to train on, `EPOCH:BATCH`; absent when the run is over.
-    pub next: Option<String>,
+    /// The next batch to train on, written `EPOCH:BATCH`; absent when the run is over. A value
+    /// that does not parse refuses the checkpoint (it must not read as a finished run).
+    #[serde(with = "position_text")]
+    pub next: Option<Position>,
     /// `joint` or `marginal`: the stage of the next step.
     pub stage: String,
     pub epoch: u64,
@@ -67,7 +69,25 @@ pub struct TrainState {
 impl TrainState {
     /// The next batch to train on; `None` when the run is over.
     pub fn next_position(&self) -> Option<Position> {
-        self.next.as_deref().and_then(|p| p.parse().ok())
+        self.next
+    }
+}
+
+/// `next` as the text `EPOCH:BATCH` (or null), the state file's format since its first version.
+mod position_text {
+    use super::Position;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(next: &Option<Position>, serializer: S) -> Result<S::Ok, S::Error> {
+        match next {
+            Some(p) => serializer.serialize_some(&p.to_string()),
+            None => serializer.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Option<Position>, D::Error> {
+        let text: Option<String> = Option::deserialize(deserializer)?;
+        text.map(|t| t.parse().map_err(|e: String| serde::de::Error::custom(format!("next: {e}")))).transpose()
     }
 }
 
@@ -375,4 +395,38 @@ fn prune(root: &Path, keep: usize) -> Result<(), TrainError> {
         fs::remove_dir_all(&old.dir).map_err(|e| TrainError::io(&old.dir, e))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn folder_with_state(next: &str) -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        for file in [MODEL_FILE, OPTIMIZER_FILE, CONFIG_FILE, DIGEST_FILE] {
+            fs::write(dir.path().join(file), b"").unwrap();
+        }
+        let state = format!(
+            r#"{{"format": {FORMAT_VERSION}, "step": 4, "next": {next}, "stage": "joint", "epoch": 1, "seed": 0,
+                "nonfinite_in_row": 0, "skipped_steps": 0, "scenes_trained": 8, "samples_trained": 64,
+                "validated_epochs": 0}}"#
+        );
+        fs::write(dir.path().join(STATE_FILE), state).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_next_position_that_does_not_parse_refuses_the_checkpoint_by_name() {
+        let dir = folder_with_state(r#""1;2""#);
+        let error = Checkpoint::open(dir.path()).unwrap_err().to_string();
+        assert!(error.contains(&dir.path().display().to_string()) && error.contains("state.json"), "{error}");
+        assert!(error.contains("next: `1;2` is not EPOCH:BATCH"), "{error}");
+    }
+
+    #[test]
+    fn the_next_position_reads_back_and_null_is_a_finished_run() {
+        let open = |next: &str| Checkpoint::open(folder_with_state(next).path()).unwrap().state.next_position();
+        assert_eq!(open(r#""1:2""#), Some(Position { epoch: 1, batch: 2 }));
+        assert_eq!(open("null"), None);
+    }
 }

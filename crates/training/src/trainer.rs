@@ -98,7 +98,7 @@ fn fresh_state(config: &TrainConfig, weights_from: Option<String>) -> TrainState
     TrainState {
         format: FORMAT_VERSION,
         step: 0,
-        next: Some(Position::default().to_string()),
+        next: Some(Position::default()),
         stage: stage_name(stage_of(config, 0)).into(),
         epoch: 0,
         seed: config.run.seed,
@@ -146,7 +146,7 @@ impl Trainer {
         let optimizer = optimizer(&config)
             .load(&path)
             .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })?;
-        tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next, "resuming from {}", checkpoint.dir.display());
+        tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next.map(|p| p.to_string()), "resuming from {}", checkpoint.dir.display());
         Ok(Self::assemble(config, device, model, optimizer, checkpoint.state.clone(), metrics))
     }
 
@@ -482,7 +482,7 @@ impl Trainer {
             let data_wait = report.data_wait;
             report.duration += data_wait;
             let next = source.position();
-            self.state.next = next.map(|p| p.to_string());
+            self.state.next = next;
             self.state.epoch = next.map_or(expected.epoch, |p| p.epoch);
             self.state.stage = stage_name(stage_of(&self.config, self.state.epoch)).into();
             self.observe(&report);

@@ -32,7 +32,7 @@ fn a_run_stopped_and_resumed_continues_bit_for_bit() {
     drop(first);
     let saved = checkpoint::latest(&split.path().join("checkpoints")).unwrap().expect("a checkpoint at the stop");
     assert_eq!(saved.state.step, 4);
-    assert_eq!(saved.state.next.as_deref(), Some("1:1"));
+    assert_eq!(saved.state.next.map(|p| p.to_string()).as_deref(), Some("1:1"));
     let resumed_config = TrainConfig::parse(&saved.config_text().unwrap(), &["schedule.max_steps=0".into()]).unwrap();
     let mut resumed = Trainer::resume(resumed_config.clone(), &device, &saved, None).unwrap();
     let from = resumed.next_position().unwrap();
@@ -150,7 +150,7 @@ fn accumulated_micro_batches_make_the_update_of_one_larger_batch() {
     let (micro_steps, accumulated) = run(&["data.batch_scenes=2", "data.accumulate=2"]);
     assert_eq!((steps, micro_steps), (6, 6), "3 epochs of 2 steps either way");
     let scale = whole.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let worst = whole.iter().zip(&accumulated).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    let worst = scenemotion_testkit::largest_difference("accumulated weights", &accumulated, &whole);
     // Summation order only (each micro-batch pads to its own longest view): a few 1e-6.
     assert!(worst / scale < 5e-5, "the accumulated run differs by {:.2e} of the weights' scale", worst / scale);
     eprintln!(
