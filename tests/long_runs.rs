@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 use scenemotion_telemetry::events::read_scalars;
 
 use scenemotion_e2e::{
-    TINY_MODEL, assert_same_weights, final_weights, generated_splits, newest_checkpoint, run, run_ok, scenemotion_bin,
-    workspace_root,
+    TINY_MODEL, assert_same_weights, final_weights, generated_splits, newest_checkpoint, python_module, run, run_ok,
+    scenemotion_bin, skip, workspace_root,
 };
 
 /// The exit status of a run stopped on request.
@@ -149,9 +149,11 @@ acc = ea.EventAccumulator(sys.argv[1], size_guidance={ea.SCALARS: 0})
 acc.Reload()
 print(json.dumps({t: [[e.step, e.value] for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}))
 "#;
-    let probe = Command::new("python3").args(["-c", "import tensorboard"]).output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        eprintln!("skipped TensorBoard's reader: `python3 -m pip install tensorboard` to check against it");
+    if !python_module(
+        "a_trainer_stopped_by_sigterm_saves_its_step_and_resumes_to_an_undisturbed_runs_weights (TensorBoard's reader)",
+        "tensorboard",
+        "-r tests/requirements.txt",
+    ) {
         return None;
     }
     let out = Command::new("python3").args(["-c", script, events.to_str().unwrap()]).output().unwrap();
@@ -406,8 +408,9 @@ fn a_full_or_read_only_run_folder_stops_the_run_and_keeps_the_earlier_checkpoint
     let one = checkpoint_bytes(&newest_checkpoint(&probe).unwrap());
 
     // Room for one checkpoint and a half: the second cannot be written beside the first.
+    let test = "a_full_or_read_only_run_folder_stops_the_run_and_keeps_the_earlier_checkpoints";
     let Some(disk) = Tmpfs::mount(&dir.path().join("disk"), one * 3 / 2) else {
-        eprintln!("a_full_or_read_only_run_folder_...: skipped, mounting a tmpfs needs root");
+        skip(test, "a tmpfs could not be mounted", "run the tests as root, as CI does");
         return;
     };
     let out = disk.0.join("run");
@@ -487,10 +490,56 @@ fn a_dev_shm_too_small_for_the_jobs_batches_is_found_before_anything_starts() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     if stderr.contains("unshare failed") || stderr.contains("mount: ") {
-        eprintln!("a_dev_shm_too_small_...: skipped, a mount namespace needs root ({stderr})");
+        let test = "a_dev_shm_too_small_for_the_jobs_batches_is_found_before_anything_starts";
+        skip(
+            test,
+            &format!("no mount namespace with a small /dev/shm: {}", stderr.trim()),
+            "run the tests as root, as CI does",
+        );
         return;
     }
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("shared memory at /dev/shm has") && stderr.contains("--shm-size"), "{stderr}");
     assert!(!stderr.contains("started trainer"), "nothing starts: {stderr}");
+}
+
+/// A requeue that changes what the run computes (here the learning rate) is refused, naming the
+/// key, and trains nothing; paths, cadence and the step limit may change; `--fork` makes a new
+/// run from the weights, in a folder of its own.
+#[test]
+fn a_resume_that_would_change_the_computation_is_refused_and_a_fork_is_a_new_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, _) = generated_splits(&dir.path().join("data"), 8, 2);
+    let out = dir.path().join("run");
+    run_ok(&refs(&train_args(&out, &train, &["schedule.max_steps=2"])));
+    let second = out.join("checkpoints/step-00000002");
+    assert!(second.is_dir());
+
+    let changed = run(&refs(&train_args(&out, &train, &["schedule.max_steps=4", "optim.lr=1e-3"])));
+    let stderr = String::from_utf8_lossy(&changed.stderr);
+    assert_eq!(changed.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("would change what the run computes: optim.lr (0.0002 in the checkpoint, 0.001 given)"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("--fork"), "{stderr}");
+    assert_eq!(newest_checkpoint(&out).unwrap(), second, "nothing was trained");
+
+    run_ok(&refs(&train_args(&out, &train, &["schedule.max_steps=3", "checkpoint.every_steps=1"])));
+    assert_eq!(newest_checkpoint(&out).unwrap(), out.join("checkpoints/step-00000003"));
+
+    let mut into_itself = train_args(&out, &train, &["optim.lr=1e-3"]);
+    into_itself.extend(["--resume".into(), second.display().to_string(), "--fork".into()]);
+    let refused = run(&refs(&into_itself));
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("give it a run.out of its own"), "{stderr}");
+
+    let fork = dir.path().join("fork");
+    let mut forked = train_args(&fork, &train, &["optim.lr=1e-3", "schedule.max_steps=1"]);
+    forked.extend(["--resume".into(), second.display().to_string(), "--fork".into()]);
+    run_ok(&refs(&forked));
+    assert_eq!(newest_checkpoint(&fork).unwrap(), fork.join("checkpoints/step-00000001"), "a new run counts from 0");
+    let config = std::fs::read_to_string(fork.join("checkpoints/step-00000001/config.toml")).unwrap();
+    assert!(config.contains("lr = 0.001"), "{config}");
 }

@@ -419,11 +419,115 @@ fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), TrainError>
     Ok(())
 }
 
+/// The keys a resumed run may change without changing what it computes: where things are
+/// read and written, how batches reach the trainer, metrics, checkpoint cadence, validation,
+/// the step limit, time limits and the guard's patience. Everything else (the model, the
+/// data's use, the optimizer, the schedule, the backend and its precision, the all-reduce's
+/// buckets, which set the order of summation) is part of the computation.
+const FREE_ON_RESUME: &[&str] = &[
+    "run.job",
+    "run.out",
+    "data.train",
+    "data.train_cache",
+    "data.val",
+    "data.source",
+    "data.workers",
+    "data.stall_timeout_s",
+    "schedule.max_steps",
+    "checkpoint.",
+    "validation.",
+    "guard.",
+    "metrics.",
+    "backend.device_index",
+    "distributed.timeout_s",
+    "distributed.join_timeout_s",
+    "distributed.chunk_kb",
+    "distributed.hash_every_steps",
+    "distributed.bind_host",
+    "distributed.transport",
+];
+
+/// A key whose value differs between a checkpoint's config and the one a resume would run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Change {
+    pub key: String,
+    pub saved: String,
+    pub given: String,
+}
+
+impl std::fmt::Display for Change {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({} in the checkpoint, {} given)", self.key, self.saved, self.given)
+    }
+}
+
+impl TrainConfig {
+    /// What `self` changes of `saved` (a checkpoint's config) that a resumed run would compute
+    /// differently: the keys outside `FREE_ON_RESUME` whose values differ, in key order.
+    pub fn computation_changes(&self, saved: &TrainConfig) -> Vec<Change> {
+        fn flatten(prefix: &str, value: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+            match value {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        flatten(&format!("{prefix}{k}."), v, out);
+                    }
+                }
+                v => {
+                    out.insert(prefix.trim_end_matches('.').to_string(), v.to_string());
+                }
+            }
+        }
+        let flat = |c: &TrainConfig| {
+            let mut out = std::collections::BTreeMap::new();
+            flatten("", &toml::Value::try_from(c).expect("a config always serialises"), &mut out);
+            out
+        };
+        let (given, saved) = (flat(self), flat(saved));
+        let keys: std::collections::BTreeSet<&String> = given.keys().chain(saved.keys()).collect();
+        let absent = || "nothing".to_string();
+        keys.into_iter()
+            .filter(|key| {
+                !FREE_ON_RESUME
+                    .iter()
+                    .any(|free| key.as_str() == *free || (free.ends_with('.') && key.starts_with(free)))
+            })
+            .filter(|key| given.get(*key) != saved.get(*key))
+            .map(|key| Change {
+                key: key.clone(),
+                saved: saved.get(key).cloned().unwrap_or_else(absent),
+                given: given.get(key).cloned().unwrap_or_else(absent),
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     const BASE: &str = "[data]\ntrain = [\"a.tfrecord\"]\n";
+
+    #[test]
+    fn a_resume_may_move_paths_metrics_and_cadence_but_not_the_computation() {
+        let saved = TrainConfig::parse(BASE, &[]).unwrap();
+        let free = [
+            "run.out=\"elsewhere\"",
+            "data.train=[\"moved/a.tfrecord\"]",
+            "metrics.addr=\"\"",
+            "checkpoint.every_steps=7",
+            "schedule.max_steps=3",
+            "distributed.timeout_s=30",
+            "backend.device_index=1",
+        ];
+        let moved = TrainConfig::parse(BASE, &free.map(String::from)).unwrap();
+        assert_eq!(moved.computation_changes(&saved), vec![]);
+        let forked = TrainConfig::parse(BASE, &["optim.lr=0.01".into(), "model.dropout=0.0".into()]).unwrap();
+        let changes: Vec<String> = forked.computation_changes(&saved).iter().map(|c| c.to_string()).collect();
+        assert_eq!(
+            changes,
+            ["model.dropout (0.1 in the checkpoint, 0.0 given)", "optim.lr (0.0002 in the checkpoint, 0.01 given)"]
+        );
+    }
 
     #[test]
     fn overrides_are_typed_like_the_file_and_checked() {

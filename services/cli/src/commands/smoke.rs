@@ -8,7 +8,7 @@ use anyhow::Context;
 use scenemotion_training::checkpoint;
 
 use crate::shared::generated::{write_av2_set, write_set};
-use crate::shared::training::{mean, train};
+use crate::shared::training::{FromCheckpoint, mean, train};
 
 /// The smoke run's config, built into the binary so that the command needs no files.
 const SMOKE_CONFIG: &str = include_str!("../../../../configs/smoke.toml");
@@ -91,7 +91,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         overrides.extend(["data.dataset=\"av2\"", "model.future=60", "optim.lr=2e-3"].map(str::to_owned));
     }
     overrides.extend(args.overrides.iter().cloned());
-    let outcome = train(SMOKE_CONFIG, &overrides, "none", &std::sync::atomic::AtomicBool::new(false))?;
+    let outcome =
+        train(SMOKE_CONFIG, &overrides, "none", FromCheckpoint::Resume, &std::sync::atomic::AtomicBool::new(false))?;
 
     let t = &outcome.trainer;
     let first = outcome.first_loss.context("no step was trained")?;

@@ -7,7 +7,7 @@ use scenemotion_training::checkpoint;
 use scenemotion_training::trainer::RunEnd;
 
 use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
-use crate::shared::training::{history_line, mean, train};
+use crate::shared::training::{FromCheckpoint, history_line, mean, train};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -15,9 +15,15 @@ pub struct Args {
     #[arg(long)]
     config: PathBuf,
     /// `auto` (the newest complete checkpoint of the run, or a fresh start), `none`, or a
-    /// checkpoint folder. A resumed run takes the checkpoint's config; overrides still apply.
+    /// checkpoint folder. A resumed run takes the checkpoint's config and continues exactly:
+    /// overrides may change paths, metrics, checkpoint cadence, validation, time limits and
+    /// `schedule.max_steps`, and any other is refused, naming it (see --fork).
     #[arg(long, default_value = "auto")]
     resume: String,
+    /// With `--resume DIR`: a new run from that checkpoint's weights, its config with the
+    /// overrides applied (step 0, a fresh optimizer), written to a `run.out` of its own.
+    #[arg(long)]
+    fork: bool,
     /// `cpu` or `wgpu` (shorthand for `backend.name=...`).
     #[arg(long)]
     backend: Option<String>,
@@ -38,7 +44,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     overrides.extend(args.backend.map(|b| format!("backend.name={b:?}")));
     overrides.extend(args.device_index.map(|i| format!("backend.device_index={i}")));
     stop::install(Signals::StopAndSave);
-    let outcome = train(&text, &overrides, &args.resume, stop::flag())?;
+    let from_checkpoint = if args.fork { FromCheckpoint::Fork } else { FromCheckpoint::Resume };
+    let outcome = train(&text, &overrides, &args.resume, from_checkpoint, stop::flag())?;
     let t = &outcome.trainer;
     let end = match outcome.end {
         _ if outcome.already_complete => "run already complete",

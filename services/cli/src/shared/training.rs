@@ -106,6 +106,10 @@ pub fn check_dataset(
     Ok(())
 }
 
+fn list(changes: &[scenemotion_training::config::Change]) -> String {
+    changes.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
+}
+
 /// `host:port` with the port moved up by the local rank, so that trainers sharing a machine
 /// do not collide (port 0 stays 0: any free port).
 fn per_local_rank(addr: &str, local_rank: usize) -> anyhow::Result<String> {
@@ -173,11 +177,31 @@ pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize)
     Ok(plan)
 }
 
+/// How a run starts from a checkpoint of a scenemotion run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FromCheckpoint {
+    /// Resume it exactly: overrides may move paths, metrics, cadence and the step limit only.
+    Resume,
+    /// A new run from its weights with the overrides applied to its config: step 0, a fresh
+    /// optimizer, a run folder of its own.
+    Fork,
+}
+
 /// Runs (or resumes) a training run; relative data paths are read from the working folder.
 /// `stop` asks the run to end after the step in flight, with a checkpoint of it.
-pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) -> anyhow::Result<Outcome> {
+pub fn train(
+    text: &str,
+    overrides: &[String],
+    resume: &str,
+    from_checkpoint: FromCheckpoint,
+    stop: &AtomicBool,
+) -> anyhow::Result<Outcome> {
     let mut config = TrainConfig::parse(text, overrides)?;
     let found = find_checkpoint(&config, resume)?;
+    let fork = from_checkpoint == FromCheckpoint::Fork;
+    if fork && !matches!(&found, Some(c) if c.state.weights_from.is_none() && resume != "auto") {
+        bail!("--fork starts a new run from the weights of a run's checkpoint: name it with --resume DIR");
+    }
     match &found {
         // Weights made elsewhere: a new run of the command line's config, whose model is the
         // one the weights fit.
@@ -189,8 +213,34 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
                 config.check()?;
             }
         }
-        // The checkpoint's config is the run's; the command line's overrides still apply.
-        Some(c) => config = TrainConfig::parse(&c.config_text()?, overrides)?,
+        // The checkpoint's config is the run's; the command line's overrides apply to it, and
+        // for an exact resume they may not change what the run computes.
+        Some(c) => {
+            let saved = TrainConfig::parse(&c.config_text()?, &[])?;
+            let resumed = TrainConfig::parse(&c.config_text()?, overrides)?;
+            let changes = resumed.computation_changes(&saved);
+            if fork {
+                let own = Path::new(&resumed.run.out).join("checkpoints");
+                anyhow::ensure!(
+                    Path::new(&saved.run.out) != Path::new(&resumed.run.out) && checkpoint::latest(&own)?.is_none(),
+                    "--fork starts a new run: give it a run.out of its own (the checkpoint's run writes to {:?}, and {} must hold no checkpoint yet)",
+                    saved.run.out,
+                    own.display()
+                );
+                tracing::info!(
+                    "a new run from the weights of {}, changing {}",
+                    c.dir.display(),
+                    if changes.is_empty() { "nothing it computes".to_string() } else { list(&changes) }
+                );
+            } else if !changes.is_empty() {
+                bail!(
+                    "resuming {} would change what the run computes: {}. A resumed run continues exactly as it was (only paths, metrics, checkpoint cadence, validation, time limits and schedule.max_steps may change): drop those overrides, or pass --fork for a new run from these weights",
+                    c.dir.display(),
+                    list(&changes)
+                );
+            }
+            config = resumed;
+        }
         None => {}
     }
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
@@ -216,7 +266,9 @@ pub fn train(text: &str, overrides: &[String], resume: &str, stop: &AtomicBool) 
         scenemotion_transport::shm::check_shm_space(plan.max_batch_bytes(), config.data.workers)?;
     }
     let mut trainer = match &found {
-        Some(c) if c.state.weights_from.is_some() => Trainer::fine_tune(config.clone(), &device, c, Some(metrics))?,
+        Some(c) if c.state.weights_from.is_some() || fork => {
+            Trainer::fine_tune(config.clone(), &device, c, Some(metrics))?
+        }
         Some(c) => Trainer::resume(config.clone(), &device, c, Some(metrics))?,
         None => Trainer::new(config.clone(), &device, Some(metrics)),
     };
