@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use scenemotion_e2e::{run, run_ok, shared_data, womd_sample};
+use scenemotion_e2e::{av2_sample, run, run_ok, shared_data, womd_sample};
 use scenemotion_formats::submission::{Submission, decode_submission, encode_submission};
 
 /// A change that makes a submission inconsistent.
@@ -326,4 +326,44 @@ fn a_smoke_run_cut_short_still_validates_and_reports() {
     assert!(stdout.contains("smoke run: 20 steps"), "{stdout}\n{stderr}");
     assert!(stdout.contains("validation (4 held-out scenes") && stdout.contains("Waymo metrics"), "{stdout}");
     assert!(stdout.contains("lead over constant velocity: mAP"), "{stdout}");
+}
+
+/// What one dataset's submission takes and the other's would ignore, an output file the
+/// challenge does not take, and odd values are refused before any work, naming the flag.
+#[test]
+fn submit_and_eval_refuse_flags_their_dataset_would_ignore() {
+    let Some(data) = shared_data("submit_and_eval_refuse_flags_their_dataset_would_ignore") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (womd, av2) = (womd_sample(&data).display().to_string(), av2_sample(&data).display().to_string());
+    let file = |name: &str| dir.path().join(name).display().to_string();
+    let (parquet, tar, txt) = (file("s.parquet"), file("s.tar.gz"), file("s.txt"));
+    let submit = |data: &str, out: &str, extra: &[&str]| -> Vec<String> {
+        let mut args = vec!["submit", "--model", "constant-velocity", "--data", data, "--out", out];
+        args.extend(extra);
+        args.into_iter().map(String::from).collect()
+    };
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (submit(&av2, &parquet, &["--joint"]), "--joint is WOMD's interaction challenge"),
+        (submit(&av2, &parquet, &["--account-name", "me@example.org"]), "--account-name is WOMD submission metadata"),
+        (submit(&av2, &tar, &[]), "an AV2 submission is a parquet file"),
+        (submit(&womd, &txt, &[]), "a WOMD submission is F.tar.gz"),
+        (submit(&womd, &tar, &["--multi-agent"]), "--multi-agent is AV2's challenge"),
+        (submit(&womd, &tar, &["--shard-megabytes", "0"]), "must be at least 1"),
+        (
+            ["submit", "--model", "transformer", "--data", &womd, "--out", &tar].map(String::from).to_vec(),
+            "unknown model `transformer`",
+        ),
+        (
+            ["eval", "--model", "constant-velocity", "--data", &womd, "--method-name", "x"].map(String::from).to_vec(),
+            "--method-name describe the kept submission",
+        ),
+    ];
+    for (args, message) in cases {
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = run(&refs);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(message), "{args:?}: {stderr}");
+        assert!(!stderr.contains("Some("), "{args:?}: {stderr}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "{args:?} left a file");
+    }
 }

@@ -51,9 +51,11 @@ enum Command {
     Launch(commands::launch::Args),
     /// The whole pipeline in one process on the CPU: generated data, training, validation, a report.
     Smoke(commands::smoke::Args),
-    /// Waymo's motion metrics of a submission against the ground-truth scenarios.
+    /// The challenge metrics of a submission against the ground-truth scenarios: Waymo's motion
+    /// metrics for WOMD, Argoverse 2's for AV2.
     Metrics(commands::metrics::Args),
-    /// Write a submission (Waymo's format) from a checkpoint or the constant-velocity baseline.
+    /// Write a challenge submission (WOMD's or AV2's format) from a checkpoint or the
+    /// constant-velocity baseline.
     Submit(commands::submit::Args),
     /// Submit then metrics in one go.
     Eval(commands::eval::Args),

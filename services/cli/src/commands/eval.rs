@@ -25,6 +25,7 @@ pub struct Args {
     /// AV2: the kept submission has every scored track in shared worlds.
     #[arg(long)]
     multi_agent: bool,
+    /// The metrics as one JSON object instead of the table.
     #[arg(long)]
     json: bool,
     /// Also write per-object results (see `metrics --per-scenario`).
@@ -36,6 +37,17 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let files = args.data.files()?;
+    match &args.out {
+        Some(out) => super::submit::check_flags(files.dataset(), out, args.joint, args.multi_agent, &args.metadata)?,
+        None => {
+            anyhow::ensure!(!args.multi_agent, "--multi-agent is for the kept submission: give --out F.parquet too");
+            if files.dataset() == Dataset::Av2 {
+                anyhow::ensure!(!args.joint, "--joint is WOMD's interaction challenge: AV2's metrics take none");
+            }
+            let given = args.metadata.given();
+            anyhow::ensure!(given.is_empty(), "{} describe the kept submission: give --out too", given.join(", "));
+        }
+    }
     let forecaster = args.model.forecaster()?;
     if files.dataset() == Dataset::Av2 {
         let (report, timing) =

@@ -15,8 +15,9 @@ use crate::shared::progress;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Submission files: serialized MotionChallengeSubmission (`.bin`; shards are merged) or
-    /// the `.tar.gz` of shards that `submit` writes for the challenge site.
+    /// Submission files: for WOMD serialized MotionChallengeSubmission (`.bin`; shards are
+    /// merged) or the `.tar.gz` of shards that `submit` writes for the challenge site; for AV2
+    /// the `.parquet` that `submit` writes.
     #[arg(long, num_args = 1.., required = true)]
     submission: Vec<PathBuf>,
     #[command(flatten)]

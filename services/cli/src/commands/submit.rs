@@ -34,6 +34,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let files = args.data.files()?;
+    check_flags(files.dataset(), &args.out, args.joint, args.multi_agent, &args.metadata)?;
     let forecaster = args.model.forecaster()?;
     if files.dataset() == Dataset::Av2 {
         let mut writer = Av2SubmissionWriter::create(&args.out)?;
@@ -66,5 +67,43 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display(),
         if shards == 1 { "" } else { "s" }
     );
+    Ok(())
+}
+
+/// Refuses what one dataset's submission takes and the other's would ignore, and an output
+/// file the challenge does not take, before any work.
+pub fn check_flags(
+    dataset: Dataset,
+    out: &std::path::Path,
+    joint: bool,
+    multi_agent: bool,
+    metadata: &Metadata,
+) -> anyhow::Result<()> {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match dataset {
+        Dataset::Av2 => {
+            anyhow::ensure!(
+                !joint,
+                "--joint is WOMD's interaction challenge: for AV2's multi-agent challenge give --multi-agent"
+            );
+            metadata.refuse_on_av2()?;
+            anyhow::ensure!(
+                name.ends_with(".parquet"),
+                "--out {}: an AV2 submission is a parquet file (F.parquet)",
+                out.display()
+            );
+        }
+        Dataset::Womd => {
+            anyhow::ensure!(
+                !multi_agent,
+                "--multi-agent is AV2's challenge: for WOMD's interaction challenge give --joint"
+            );
+            anyhow::ensure!(
+                name.ends_with(".tar.gz") || name.ends_with(".bin"),
+                "--out {}: a WOMD submission is F.tar.gz (the shards the challenge site takes) or F.bin (one serialized MotionChallengeSubmission)",
+                out.display()
+            );
+        }
+    }
     Ok(())
 }

@@ -84,27 +84,65 @@ pub struct Metadata {
     /// An author (repeat for several).
     #[arg(long = "authors", value_name = "NAME")]
     authors: Vec<String>,
+    /// The authors' affiliation (`affiliation`).
     #[arg(long, default_value = "")]
     affiliation: String,
+    /// A sentence on the method (`description`).
     #[arg(long, default_value = "written by scenemotion submit")]
     description: String,
+    /// A link to the method's paper or code (`method_link`).
     #[arg(long, default_value = "")]
     method_link: String,
+    /// The method reads the lidar data (`uses_lidar_data`).
     #[arg(long)]
     uses_lidar_data: bool,
+    /// The method reads the camera data (`uses_camera_data`).
     #[arg(long)]
     uses_camera_data: bool,
+    /// The method starts from a public pretrained model (`uses_public_model_pretraining`).
     #[arg(long)]
     uses_public_model_pretraining: bool,
     /// A public model the method builds on (repeat for several).
     #[arg(long = "public-model-names", value_name = "NAME")]
     public_model_names: Vec<String>,
     /// Largest shard of a `.tar.gz` submission, in MB (entries are never split).
-    #[arg(long, default_value_t = DEFAULT_SHARD_BYTES >> 20)]
+    #[arg(long, default_value_t = DEFAULT_SHARD_BYTES >> 20, value_parser = numbers::count::<u64>)]
     pub shard_megabytes: u64,
 }
 
 impl Metadata {
+    /// The flags given a value of their own: WOMD's submission metadata, which an AV2
+    /// submission has no place for.
+    pub fn given(&self) -> Vec<&'static str> {
+        let defaults = [
+            ("--account-name", self.account_name.is_empty()),
+            ("--method-name", self.method_name.is_none()),
+            ("--authors", self.authors.is_empty()),
+            ("--affiliation", self.affiliation.is_empty()),
+            ("--description", self.description == "written by scenemotion submit"),
+            ("--method-link", self.method_link.is_empty()),
+            ("--uses-lidar-data", !self.uses_lidar_data),
+            ("--uses-camera-data", !self.uses_camera_data),
+            ("--uses-public-model-pretraining", !self.uses_public_model_pretraining),
+            ("--public-model-names", self.public_model_names.is_empty()),
+            ("--shard-megabytes", self.shard_megabytes == DEFAULT_SHARD_BYTES >> 20),
+        ];
+        defaults.into_iter().filter(|(_, default)| !default).map(|(flag, _)| flag).collect()
+    }
+
+    /// Refuses, naming them, WOMD's metadata flags on an AV2 submission: they would be ignored.
+    pub fn refuse_on_av2(&self) -> anyhow::Result<()> {
+        let given = self.given();
+        anyhow::ensure!(
+            given.is_empty(),
+            "{} {} WOMD submission metadata: an AV2 submission (parquet) has no place for {}",
+            given.join(", "),
+            if given.len() == 1 { "is" } else { "are" },
+            if given.len() == 1 { "it" } else { "them" }
+        );
+        Ok(())
+    }
+
     pub fn submission(&self, choice: &Forecaster, joint: bool) -> Submission {
         let (name, parameters) = match choice {
             Forecaster::Model(m) => ("SceneMotion", burn::module::Module::num_params(&m.model)),
@@ -153,7 +191,10 @@ impl ModelChoice {
         match (&self.checkpoint, self.model.as_deref()) {
             (Some(checkpoint), _) => Ok(Forecaster::Model(Box::new(load_checkpoint(checkpoint, &self.backend)?))),
             (None, Some("constant-velocity")) => Ok(Forecaster::ConstantVelocity),
-            (None, other) => anyhow::bail!("unknown model {other:?}: give --checkpoint or --model constant-velocity"),
+            (None, Some(other)) => {
+                anyhow::bail!("unknown model `{other}`: give --checkpoint DIR or --model constant-velocity")
+            }
+            (None, None) => anyhow::bail!("give --checkpoint DIR or --model constant-velocity"),
         }
     }
 

@@ -18,10 +18,11 @@ mod transport;
 
 #[derive(clap::Subcommand)]
 pub enum Bench {
-    /// Scenario decoding on one core: scenarios/s and MB/s, from memory and from the file.
+    /// WOMD scenario decoding on one core: scenarios/s and MB/s, from memory and from the file.
     Decode(DecodeArgs),
-    /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes.
-    Samples(DecodeArgs),
+    /// Sample building on one core (8 agent-centric views a scene) and the bytes a scene takes,
+    /// from WOMD shards or AV2 scenario folders.
+    Samples(SamplesArgs),
     /// The model: forward latency by focal agents, training-step time, scenes/s and memory (device memory on a GPU).
     Model(model::Args),
     /// Batches from a worker process to a trainer process: iceoryx2 shared memory against a Unix socket.
@@ -35,6 +36,16 @@ pub enum Bench {
 #[derive(clap::Args)]
 pub struct DecodeArgs {
     /// WOMD TFRecord shards (files, folders or globs).
+    #[arg(required = true)]
+    inputs: Vec<String>,
+    /// Seconds to run each measurement.
+    #[arg(long, default_value_t = 3.0, value_parser = numbers::positive)]
+    seconds: f64,
+}
+
+#[derive(clap::Args)]
+pub struct SamplesArgs {
+    /// WOMD TFRecord shards or AV2 scenario folders (files, folders or globs; one dataset).
     #[arg(required = true)]
     inputs: Vec<String>,
     /// Seconds to run each measurement.
@@ -180,7 +191,7 @@ fn av2_samples(folders: &[PathBuf], seconds: f64) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn samples(args: DecodeArgs) -> anyhow::Result<()> {
+fn samples(args: SamplesArgs) -> anyhow::Result<()> {
     use scenemotion_samples::{AlignedBytes, Dims, Layout, MemoryScenes, Ranking, collate};
     let sources = crate::shared::inputs::sources(&args.inputs)?;
     let folders: Vec<PathBuf> = sources
