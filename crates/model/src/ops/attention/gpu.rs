@@ -28,7 +28,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, prelude::*};
 
-use super::GpuTiles;
+use super::tiles::{self, GpuTiles};
 use crate::kernels::gpu_tensors::{address_type, empty_f32};
 use burn::tensor::{DType, FloatDType};
 use burn_cubecl::ops::numeric::empty_device_dtype;
@@ -428,7 +428,7 @@ impl Problem {
         let masked = valid.is_some();
         let valid = valid.unwrap_or_else(|| empty_f32(&q, [1]));
         let dtype = q.dtype;
-        let tiles = device_tiles(&q, super::gpu_tiles(), (head_dim + val_dim) * dtype.size());
+        let tiles = device_tiles(&q, tiles::gpu_tiles(), (head_dim + val_dim) * dtype.size());
         Problem { q, k, v, valid, masked, head_dim, val_dim, tiles, dtype }
     }
 
