@@ -65,6 +65,7 @@ fn reference_weights_go_through_scenemotion_and_back_bit_for_bit() {
     let again = run(&import_args(&fixture("scene_motion.pt"), &from_pt, None));
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(!again.status.success() && stderr.contains("exists already"), "{stderr}");
+    assert!(!stderr.contains("the run stops"), "an import is not a training run: {stderr}");
 }
 
 #[test]

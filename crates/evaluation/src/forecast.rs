@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use burn::prelude::Device;
+use scenemotion_checkpoint::Checkpoint;
 use scenemotion_formats::Dataset;
 use scenemotion_formats::submission::{
     JointTrajectory, ObjectPrediction, ScenarioPredictions, ScoredTrajectory, Trajectory,
@@ -12,7 +13,6 @@ use scenemotion_metrics::PREDICTION_STEPS;
 use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::{BatchRef, dims_for};
-use scenemotion_training::Checkpoint;
 
 use crate::EvalError;
 use crate::source::Truth;

@@ -33,7 +33,7 @@ pub enum EvalError {
     #[error(transparent)]
     Weights(#[from] scenemotion_model::weights::WeightsError),
     #[error(transparent)]
-    Checkpoint(#[from] scenemotion_training::TrainError),
+    Checkpoint(#[from] scenemotion_checkpoint::CheckpointError),
     #[error(transparent)]
     Av2(#[from] scenemotion_metrics::av2::Av2Error),
     #[error("scenario {scenario_id}: track {track_id} is to be predicted but has no view (not seen in the history)")]

@@ -1,8 +1,35 @@
 //! The deterministic sample order of an epoch and how it is shared out: every scene of the
 //! epoch goes to exactly one trainer rank, once; each rank's batches are dealt round-robin to
-//! its workers, so the order a trainer sees does not depend on how many workers it has.
+//! its workers, so the order a trainer sees does not depend on how many workers it has. A
+//! batch's place in the run is a `Position` (epoch, batch), which checkpoints save.
 
 use scenemotion_rng::Rng;
+
+/// A point in the run: the next batch to build or consume.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct Position {
+    pub epoch: u64,
+    pub batch: u64,
+}
+
+impl std::fmt::Display for Position {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}", self.epoch, self.batch)
+    }
+}
+
+impl std::str::FromStr for Position {
+    type Err = String;
+
+    /// `EPOCH:BATCH`, as `Display` writes it.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (e, b) = s.split_once(':').ok_or_else(|| format!("`{s}` is not EPOCH:BATCH"))?;
+        Ok(Position {
+            epoch: e.parse().map_err(|_| format!("bad epoch in `{s}`"))?,
+            batch: b.parse().map_err(|_| format!("bad batch in `{s}`"))?,
+        })
+    }
+}
 
 /// How an epoch draws scenes from the split.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,40 +1,31 @@
 //! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
-//! clipping and averaging (`grads`), checkpoints (`checkpoint`), validation (`validate`), the
-//! run's TensorBoard history (`history`), f16-mixed's dynamic loss scale (`loss_scale`) and the
-//! training loop (`trainer`).
+//! clipping and averaging (`grads`), validation (`validate`), the run's TensorBoard history
+//! (`history`) and the training loop (`trainer`), which saves and resumes its state through the
+//! checkpoint format of `scenemotion-checkpoint`.
 //!
 //! Invariants: a run is a pure function of its config and its data: batches come in plan
 //! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
 //! checkpoint continues bit for bit. Only complete checkpoints are ever loaded.
 
-pub mod checkpoint;
 pub mod config;
 pub mod distributed;
 pub mod grads;
 pub mod history;
-pub mod loss_scale;
 pub mod trainer;
 pub mod validate;
 
-pub use checkpoint::{Checkpoint, TrainState};
 pub use config::TrainConfig;
 pub use trainer::{StepReport, Trainer};
 pub use validate::{ValidationReport, ValidationSet};
-
-use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("run config: {0}")]
     Config(String),
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    #[error("checkpoint {path}: {message}")]
-    Checkpoint { path: String, message: String },
-    #[error(
-        "no checkpoint could be written to {folder} ({cause}); the earlier checkpoints there are untouched, and the run stops rather than train on unsaved"
-    )]
-    CheckpointNotWritten { folder: String, cause: String },
+    #[error(transparent)]
+    Checkpoint(#[from] scenemotion_checkpoint::CheckpointError),
+    #[error("{0}; the run stops rather than train on unsaved")]
+    NotSaved(scenemotion_checkpoint::CheckpointError),
     #[error(transparent)]
     Weights(#[from] scenemotion_model::weights::WeightsError),
     #[error(transparent)]
@@ -61,10 +52,4 @@ pub enum TrainError {
     Official(Box<dyn std::error::Error + Send + Sync>),
     #[error(transparent)]
     History(#[from] scenemotion_telemetry::events::EventsError),
-}
-
-impl TrainError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        TrainError::Io { path: path.display().to_string(), source }
-    }
 }

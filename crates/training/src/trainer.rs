@@ -16,11 +16,11 @@ use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
 use scenemotion_transport::{BatchSource, Position};
 
-use crate::checkpoint::{self, Checkpoint, FORMAT_VERSION, TrainState};
 use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
 use crate::history::{self, History};
-use crate::loss_scale::LossScaler;
+use scenemotion_checkpoint::loss_scale::LossScaler;
+use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
 use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
 
@@ -145,7 +145,7 @@ impl Trainer {
         let path = checkpoint.optimizer_path();
         let optimizer = optimizer(&config)
             .load(&path)
-            .map_err(|e| TrainError::Checkpoint { path: path.display().to_string(), message: format!("{e:?}") })?;
+            .map_err(|e| CheckpointError::Invalid { path: path.display().to_string(), message: format!("{e:?}") })?;
         tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next.map(|p| p.to_string()), "resuming from {}", checkpoint.dir.display());
         Ok(Self::assemble(config, device, model, optimizer, checkpoint.state.clone(), metrics))
     }
@@ -669,7 +669,8 @@ impl Trainer {
             checkpoint::save(&self.checkpoints, &self.state, &config_toml, self.config.checkpoint.keep_last, |dir| {
                 save_record(model, &dir.join(checkpoint::MODEL_FILE))?;
                 save_optimizer(optimizer, &dir.join(checkpoint::OPTIMIZER_FILE))
-            })?;
+            })
+            .map_err(TrainError::NotSaved)?;
         let seconds = started.elapsed().as_secs_f64();
         tracing::info!(step = self.state.step, bytes, seconds, "checkpoint {}", saved.dir.display());
         if let Some(m) = &self.metrics {
@@ -690,19 +691,18 @@ pub fn save_weights_checkpoint(
     origin: &str,
 ) -> Result<Checkpoint, TrainError> {
     let state = fresh_state(config, Some(origin.to_owned()));
-    checkpoint::save_as(dir, &state, &config.to_toml(), |partial| {
+    Ok(checkpoint::save_as(dir, &state, &config.to_toml(), |partial| {
         save_record(model, &partial.join(checkpoint::MODEL_FILE))?;
         save_optimizer(&optimizer(config), &partial.join(checkpoint::OPTIMIZER_FILE))
-    })
+    })?)
 }
 
 /// Writes the optimizer state with its tensors in parameter order. burn lists them in the
 /// order of a hash map that changes from process to process, so the same state would give
 /// different bytes in every run.
 fn save_optimizer(optimizer: &ModuleOptimizer, path: &std::path::Path) -> Result<(), TrainError> {
-    let fail = |e: &dyn std::fmt::Debug| TrainError::Checkpoint {
-        path: path.display().to_string(),
-        message: format!("{e:?}"),
+    let fail = |e: &dyn std::fmt::Debug| {
+        TrainError::from(CheckpointError::Invalid { path: path.display().to_string(), message: format!("{e:?}") })
     };
     let bytes = optimizer.to_record().into_bytes().map_err(|e| fail(&e))?;
     let reader = burn_pack::Reader::from_bytes(bytes).map_err(|e| fail(&e))?;

@@ -7,10 +7,11 @@
 use std::sync::atomic::AtomicBool;
 
 use burn::prelude::Device;
+use scenemotion_checkpoint as checkpoint;
 use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::{Dims, MemoryScenes, Ranking};
 use scenemotion_training::distributed::{DataParallel, params_hash};
-use scenemotion_training::{StepReport, TrainConfig, Trainer, checkpoint};
+use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::{InProcess, Position};
 
 mod common;

@@ -3,8 +3,8 @@
 
 use std::sync::atomic::AtomicBool;
 
+use scenemotion_checkpoint as checkpoint;
 use scenemotion_samples::{AlignedBytes, Array, Dims, Layout};
-use scenemotion_training::checkpoint;
 use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
 use scenemotion_transport::{BatchSource, InProcess, Position, ReceivedBatch, TransportError};
 

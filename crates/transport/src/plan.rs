@@ -2,36 +2,11 @@
 //! to build it. Workers and the in-process producer both build from it, so they give the same
 //! bytes for the same seed and position.
 
+pub use scenemotion_samples::order::Position;
 use scenemotion_samples::order::{Sampling, Share, epoch_order};
 use scenemotion_samples::{Augmentation, BuildReport, Dims, Layout, SceneSource, collate};
 
 use crate::TransportError;
-
-/// A point in the run: the next batch to build or consume.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub struct Position {
-    pub epoch: u64,
-    pub batch: u64,
-}
-
-impl std::fmt::Display for Position {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}:{}", self.epoch, self.batch)
-    }
-}
-
-impl std::str::FromStr for Position {
-    type Err = String;
-
-    /// `EPOCH:BATCH`, as `Display` writes it.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let (e, b) = s.split_once(':').ok_or_else(|| format!("`{s}` is not EPOCH:BATCH"))?;
-        Ok(Position {
-            epoch: e.parse().map_err(|_| format!("bad epoch in `{s}`"))?,
-            batch: b.parse().map_err(|_| format!("bad batch in `{s}`"))?,
-        })
-    }
-}
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {

@@ -14,7 +14,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use scenemotion_training::{TrainConfig, checkpoint};
+use scenemotion_checkpoint as checkpoint;
+use scenemotion_training::TrainConfig;
 use scenemotion_transport::Position;
 
 use crate::shared::numbers;

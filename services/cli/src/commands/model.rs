@@ -2,12 +2,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use burn::prelude::Device;
+use scenemotion_checkpoint::{self as checkpoint, Checkpoint};
 use scenemotion_model::reference::{ReferenceLayout, infer_config, unsupported_variants};
 use scenemotion_model::summary::Summary;
 use scenemotion_model::weights::{self, Container, WeightsError};
 use scenemotion_model::{ModelConfig, SceneMotion};
 use scenemotion_training::TrainConfig;
-use scenemotion_training::checkpoint::{self, Checkpoint};
 use scenemotion_training::config::DatasetName;
 
 use crate::shared::device::{load_checkpoint, load_config};

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use scenemotion_training::checkpoint;
+use scenemotion_checkpoint as checkpoint;
 
 use crate::shared::generated::{write_av2_set, write_set};
 use crate::shared::training::{FromCheckpoint, mean, train};

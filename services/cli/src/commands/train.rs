@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use scenemotion_training::checkpoint;
+use scenemotion_checkpoint as checkpoint;
 use scenemotion_training::trainer::RunEnd;
 
 use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};

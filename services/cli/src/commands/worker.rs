@@ -3,9 +3,10 @@ use std::time::{Duration, Instant};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use scenemotion_checkpoint as checkpoint;
 use scenemotion_collective::Rendezvous;
 use scenemotion_telemetry::worker::WorkerMetrics;
-use scenemotion_training::{TrainConfig, checkpoint};
+use scenemotion_training::TrainConfig;
 use scenemotion_transport::Position;
 use scenemotion_transport::TransportError;
 use scenemotion_transport::shm::BatchPublisher;

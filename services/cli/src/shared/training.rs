@@ -7,12 +7,12 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use scenemotion_checkpoint::{self as checkpoint, Checkpoint};
 use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::cache::SampleCache;
 use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Ranking, SceneSource};
 use scenemotion_telemetry::trainer::TrainerMetrics;
-use scenemotion_training::checkpoint::{self, Checkpoint};
 use scenemotion_training::config::{DataSource, DatasetName};
 use scenemotion_training::distributed::DataParallel;
 use scenemotion_training::trainer::RunEnd;

@@ -1,7 +1,11 @@
-//! Checkpoints: one folder per checkpoint, `step-<step>` under the run's `checkpoints/`,
-//! holding the model weights (`model.bpk`), the optimizer state (`optimizer.bpk`), the training
-//! state (`state.json`: stage, epoch, step, data position, seeds, counters) and the resolved run
-//! config (`config.toml`).
+//! The checkpoint format, shared by training (which writes and resumes checkpoints) and
+//! evaluation and the model tools (which read a checkpoint's model), so that reading one needs
+//! nothing of the trainer.
+//!
+//! One folder per checkpoint, `step-<step>` under the run's `checkpoints/`, holding the model
+//! weights (`model.bpk`), the optimizer state (`optimizer.bpk`), the training state
+//! (`state.json`: stage, epoch, step, data position, seeds, counters, f16-mixed's loss scale)
+//! and the resolved run config (`config.toml`).
 //!
 //! Crash safety: a checkpoint is written under a temporary name (`.partial-step-<step>`), every
 //! file and the folder are synced, and only then is it renamed to its final name and the parent
@@ -13,14 +17,34 @@
 //! `verify` recomputes them; resuming takes the newest checkpoint that verifies and says why it
 //! passed over any newer one.
 
+pub mod loss_scale;
+
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use scenemotion_transport::Position;
+use scenemotion_samples::order::Position;
 use serde::{Deserialize, Serialize};
 
-use crate::TrainError;
+use crate::loss_scale::LossScaler;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("checkpoint {path}: {message}")]
+    Invalid { path: String, message: String },
+    #[error("writing the weights: {0}")]
+    Weights(String),
+    #[error("no checkpoint could be written to {folder} ({cause}); the earlier checkpoints there are untouched")]
+    NotWritten { folder: String, cause: String },
+}
+
+impl CheckpointError {
+    fn io(path: &Path, source: std::io::Error) -> Self {
+        CheckpointError::Io { path: path.display().to_string(), source }
+    }
+}
 
 /// Format 2 added `SHA256SUMS`; format 1 checkpoints still load, unverified (said in the log).
 pub const FORMAT_VERSION: u32 = 2;
@@ -63,7 +87,7 @@ pub struct TrainState {
     pub weights_from: Option<String>,
     /// f16-mixed runs' dynamic loss scale; absent in f32 runs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub loss_scaler: Option<crate::loss_scale::LossScaler>,
+    pub loss_scaler: Option<LossScaler>,
 }
 
 impl TrainState {
@@ -107,16 +131,16 @@ impl Checkpoint {
         self.dir.join(OPTIMIZER_FILE)
     }
 
-    pub fn config_text(&self) -> Result<String, TrainError> {
+    pub fn config_text(&self) -> Result<String, CheckpointError> {
         let path = self.dir.join(CONFIG_FILE);
-        fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))
+        fs::read_to_string(&path).map_err(|e| CheckpointError::io(&path, e))
     }
 
     /// The model configuration the weights were made with (the `[model]` section of the
     /// config; an imported checkpoint's config has no training data to check).
-    pub fn model_config(&self) -> Result<scenemotion_model::ModelConfig, TrainError> {
+    pub fn model_config(&self) -> Result<scenemotion_model::ModelConfig, CheckpointError> {
         let path = self.dir.join(CONFIG_FILE);
-        let invalid = |m: String| TrainError::Checkpoint { path: path.display().to_string(), message: m };
+        let invalid = |m: String| CheckpointError::Invalid { path: path.display().to_string(), message: m };
         let table: toml::Table = self.config_text()?.parse().map_err(|e| invalid(format!("{e}")))?;
         let model = table.get("model").cloned().unwrap_or_else(|| toml::Value::Table(Default::default()));
         let config: scenemotion_model::ModelConfig =
@@ -126,8 +150,8 @@ impl Checkpoint {
     }
 
     /// Reads a checkpoint folder; an error names what is missing or malformed.
-    pub fn open(dir: &Path) -> Result<Self, TrainError> {
-        let invalid = |m: String| TrainError::Checkpoint { path: dir.display().to_string(), message: m };
+    pub fn open(dir: &Path) -> Result<Self, CheckpointError> {
+        let invalid = |m: String| CheckpointError::Invalid { path: dir.display().to_string(), message: m };
         if !dir.is_dir() {
             let what = if dir.exists() { "not a folder" } else { "no such folder" };
             return Err(invalid(format!("{what} (a checkpoint is a folder step-<step> of <run.out>/checkpoints)")));
@@ -138,7 +162,7 @@ impl Checkpoint {
             }
         }
         let path = dir.join(STATE_FILE);
-        let text = fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+        let text = fs::read_to_string(&path).map_err(|e| CheckpointError::io(&path, e))?;
         let state: TrainState = serde_json::from_str(&text).map_err(|e| invalid(format!("{STATE_FILE}: {e}")))?;
         if state.format != FORMAT_VERSION && state.format != UNVERIFIED_FORMAT {
             return Err(invalid(format!("format {} (this build reads {FORMAT_VERSION})", state.format)));
@@ -151,13 +175,13 @@ impl Checkpoint {
 
     /// Recomputes every file's digest against `SHA256SUMS`; an error names the first file that
     /// differs, is missing or is not listed. A format 1 checkpoint has no digests: Ok(false).
-    pub fn verify(&self) -> Result<bool, TrainError> {
+    pub fn verify(&self) -> Result<bool, CheckpointError> {
         if self.state.format == UNVERIFIED_FORMAT {
             return Ok(false);
         }
-        let invalid = |m: String| TrainError::Checkpoint { path: self.dir.display().to_string(), message: m };
+        let invalid = |m: String| CheckpointError::Invalid { path: self.dir.display().to_string(), message: m };
         let path = self.dir.join(DIGEST_FILE);
-        let text = fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+        let text = fs::read_to_string(&path).map_err(|e| CheckpointError::io(&path, e))?;
         let mut listed = Vec::new();
         for line in text.lines() {
             let Some((digest, file)) = line.split_once("  ") else {
@@ -182,14 +206,14 @@ impl Checkpoint {
 }
 
 /// The SHA-256 of a file, in hex, read in blocks.
-fn sha256_of(path: &Path) -> Result<String, TrainError> {
+fn sha256_of(path: &Path) -> Result<String, CheckpointError> {
     use sha2::Digest;
     use std::io::Read;
-    let mut file = fs::File::open(path).map_err(|e| TrainError::io(path, e))?;
+    let mut file = fs::File::open(path).map_err(|e| CheckpointError::io(path, e))?;
     let mut hasher = sha2::Sha256::new();
     let mut block = vec![0u8; 1 << 20];
     loop {
-        let n = file.read(&mut block).map_err(|e| TrainError::io(path, e))?;
+        let n = file.read(&mut block).map_err(|e| CheckpointError::io(path, e))?;
         if n == 0 {
             break;
         }
@@ -204,15 +228,15 @@ fn step_of(name: &str) -> Option<u64> {
 
 /// The complete checkpoints under `root`, oldest first; folders that fail to open are logged
 /// and left out.
-pub fn list(root: &Path) -> Result<Vec<Checkpoint>, TrainError> {
+pub fn list(root: &Path) -> Result<Vec<Checkpoint>, CheckpointError> {
     let entries = match fs::read_dir(root) {
         Ok(entries) => entries,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(TrainError::io(root, e)),
+        Err(e) => return Err(CheckpointError::io(root, e)),
     };
     let mut found = Vec::new();
     for entry in entries {
-        let entry = entry.map_err(|e| TrainError::io(root, e))?;
+        let entry = entry.map_err(|e| CheckpointError::io(root, e))?;
         let name = entry.file_name().to_string_lossy().into_owned();
         let Some(step) = step_of(&name) else { continue };
         match Checkpoint::open(&entry.path()) {
@@ -226,13 +250,13 @@ pub fn list(root: &Path) -> Result<Vec<Checkpoint>, TrainError> {
 
 /// The newest complete checkpoint under `root`, unverified (for reports; resume takes
 /// `newest_good`).
-pub fn latest(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
+pub fn latest(root: &Path) -> Result<Option<Checkpoint>, CheckpointError> {
     Ok(list(root)?.pop())
 }
 
 /// The newest checkpoint under `root` whose files match their digests; each newer one that
 /// does not is logged with the reason and passed over.
-pub fn newest_good(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
+pub fn newest_good(root: &Path) -> Result<Option<Checkpoint>, CheckpointError> {
     for c in list(root)?.into_iter().rev() {
         match c.verify() {
             Ok(true) => return Ok(Some(c)),
@@ -248,16 +272,16 @@ pub fn newest_good(root: &Path) -> Result<Option<Checkpoint>, TrainError> {
 
 /// Where a run whose checkpoints are under `root` resumes: the next batch of its newest good
 /// checkpoint, the start without one.
-pub fn resume_position(root: &Path) -> Result<Position, TrainError> {
+pub fn resume_position(root: &Path) -> Result<Position, CheckpointError> {
     Ok(newest_good(root)?.and_then(|c| c.state.next_position()).unwrap_or_default())
 }
 
-fn sync_file(path: &Path) -> Result<(), TrainError> {
-    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| TrainError::io(path, e))
+fn sync_file(path: &Path) -> Result<(), CheckpointError> {
+    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| CheckpointError::io(path, e))
 }
 
-fn sync_dir(path: &Path) -> Result<(), TrainError> {
-    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| TrainError::io(path, e))
+fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
+    fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| CheckpointError::io(path, e))
 }
 
 /// Writes a checkpoint: `write_weights` fills the model and optimizer files into the partial
@@ -265,16 +289,16 @@ fn sync_dir(path: &Path) -> Result<(), TrainError> {
 /// `keep_last` checkpoints (at least the new one). A failed save (a full disk, a read-only
 /// folder) removes its partial folder, leaves every earlier checkpoint as it was, and returns
 /// an error naming the folder.
-pub fn save(
+pub fn save<E: std::fmt::Display>(
     root: &Path,
     state: &TrainState,
     config_toml: &str,
     keep_last: usize,
-    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
-) -> Result<(Checkpoint, u64), TrainError> {
+    write_weights: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(Checkpoint, u64), CheckpointError> {
     let failed =
-        |e: TrainError| TrainError::CheckpointNotWritten { folder: root.display().to_string(), cause: e.to_string() };
-    fs::create_dir_all(root).map_err(|e| failed(TrainError::io(root, e)))?;
+        |e: CheckpointError| CheckpointError::NotWritten { folder: root.display().to_string(), cause: e.to_string() };
+    fs::create_dir_all(root).map_err(|e| failed(CheckpointError::io(root, e)))?;
     remove_partials(root).map_err(failed)?;
     let name = format!("step-{:08}", state.step);
     let dir = root.join(&name);
@@ -287,16 +311,16 @@ pub fn save(
 /// then renames it to `dir` (replacing a checkpoint of the same step from an earlier attempt)
 /// and syncs `parent`. A failed write removes the partial folder, freeing what the attempt took
 /// (a full disk) before the error stops the run. Returns the files' size in bytes.
-fn write_and_rename(
+fn write_and_rename<E: std::fmt::Display>(
     parent: &Path,
     name: &str,
     dir: &Path,
     state: &TrainState,
     config_toml: &str,
-    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
-) -> Result<u64, TrainError> {
+    write_weights: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<u64, CheckpointError> {
     let partial = parent.join(format!("{PARTIAL_PREFIX}{name}"));
-    fs::create_dir(&partial).map_err(|e| TrainError::io(&partial, e))?;
+    fs::create_dir(&partial).map_err(|e| CheckpointError::io(&partial, e))?;
     let bytes = match write_partial(&partial, state, config_toml, write_weights) {
         Ok(bytes) => bytes,
         Err(e) => {
@@ -305,39 +329,39 @@ fn write_and_rename(
         }
     };
     if dir.exists() {
-        fs::remove_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
+        fs::remove_dir_all(dir).map_err(|e| CheckpointError::io(dir, e))?;
     }
-    fs::rename(&partial, dir).map_err(|e| TrainError::io(dir, e))?;
+    fs::rename(&partial, dir).map_err(|e| CheckpointError::io(dir, e))?;
     sync_dir(parent)?;
     Ok(bytes)
 }
 
 /// Writes a checkpoint as the folder `dir` itself (which must not exist), through a temporary
 /// sibling folder and a rename, as `save` does under a run's `checkpoints/`.
-pub fn save_as(
+pub fn save_as<E: std::fmt::Display>(
     dir: &Path,
     state: &TrainState,
     config_toml: &str,
-    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
-) -> Result<Checkpoint, TrainError> {
+    write_weights: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<Checkpoint, CheckpointError> {
     let failed =
-        |e: TrainError| TrainError::CheckpointNotWritten { folder: dir.display().to_string(), cause: e.to_string() };
+        |e: CheckpointError| CheckpointError::NotWritten { folder: dir.display().to_string(), cause: e.to_string() };
     if dir.exists() {
-        return Err(failed(TrainError::Checkpoint {
+        return Err(CheckpointError::Invalid {
             path: dir.display().to_string(),
             message: "exists already: choose a new folder".into(),
-        }));
+        });
     }
     let parent = match dir.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    fs::create_dir_all(&parent).map_err(|e| failed(TrainError::io(&parent, e)))?;
+    fs::create_dir_all(&parent).map_err(|e| failed(CheckpointError::io(&parent, e)))?;
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
     // One left by an interrupted import.
     let partial = parent.join(format!("{PARTIAL_PREFIX}{name}"));
     if partial.exists() {
-        fs::remove_dir_all(&partial).map_err(|e| failed(TrainError::io(&partial, e)))?;
+        fs::remove_dir_all(&partial).map_err(|e| failed(CheckpointError::io(&partial, e)))?;
     }
     write_and_rename(&parent, &name, dir, state, config_toml, write_weights).map_err(failed)?;
     Ok(Checkpoint { dir: dir.to_path_buf(), state: TrainState { format: FORMAT_VERSION, ..state.clone() } })
@@ -345,13 +369,13 @@ pub fn save_as(
 
 /// The checkpoint's files in `partial`, synced, with their digests read back from disk;
 /// returns their size in bytes.
-fn write_partial(
+fn write_partial<E: std::fmt::Display>(
     partial: &Path,
     state: &TrainState,
     config_toml: &str,
-    write_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
-) -> Result<u64, TrainError> {
-    write_weights(partial)?;
+    write_weights: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<u64, CheckpointError> {
+    write_weights(partial).map_err(|e| CheckpointError::Weights(e.to_string()))?;
     let state = TrainState { format: FORMAT_VERSION, ..state.clone() };
     let state_json = serde_json::to_string_pretty(&state).expect("state serialises");
     write_file(&partial.join(STATE_FILE), state_json.as_bytes())?;
@@ -361,7 +385,7 @@ fn write_partial(
     for file in DIGESTED {
         let path = partial.join(file);
         sync_file(&path)?;
-        bytes += fs::metadata(&path).map_err(|e| TrainError::io(&path, e))?.len();
+        bytes += fs::metadata(&path).map_err(|e| CheckpointError::io(&path, e))?.len();
         digests.push_str(&format!("{}  {file}\n", sha256_of(&path)?));
     }
     let path = partial.join(DIGEST_FILE);
@@ -371,16 +395,16 @@ fn write_partial(
     Ok(bytes)
 }
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let mut f = fs::File::create(path).map_err(|e| TrainError::io(path, e))?;
-    f.write_all(bytes).map_err(|e| TrainError::io(path, e))
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = fs::File::create(path).map_err(|e| CheckpointError::io(path, e))?;
+    f.write_all(bytes).map_err(|e| CheckpointError::io(path, e))
 }
 
-fn remove_partials(root: &Path) -> Result<(), TrainError> {
-    for entry in fs::read_dir(root).map_err(|e| TrainError::io(root, e))?.flatten() {
+fn remove_partials(root: &Path) -> Result<(), CheckpointError> {
+    for entry in fs::read_dir(root).map_err(|e| CheckpointError::io(root, e))?.flatten() {
         if entry.file_name().to_string_lossy().starts_with(PARTIAL_PREFIX) {
             tracing::info!("removing a partial checkpoint left by an interrupted save: {}", entry.path().display());
-            fs::remove_dir_all(entry.path()).map_err(|e| TrainError::io(&entry.path(), e))?;
+            fs::remove_dir_all(entry.path()).map_err(|e| CheckpointError::io(&entry.path(), e))?;
         }
     }
     Ok(())
@@ -388,11 +412,11 @@ fn remove_partials(root: &Path) -> Result<(), TrainError> {
 
 /// Deletes all but the newest `keep` complete checkpoints. The newest is the one just written,
 /// whose digests were computed from what is on disk, so a good checkpoint always remains.
-fn prune(root: &Path, keep: usize) -> Result<(), TrainError> {
+fn prune(root: &Path, keep: usize) -> Result<(), CheckpointError> {
     let all = list(root)?;
     let excess = all.len().saturating_sub(keep);
     for old in &all[..excess] {
-        fs::remove_dir_all(&old.dir).map_err(|e| TrainError::io(&old.dir, e))?;
+        fs::remove_dir_all(&old.dir).map_err(|e| CheckpointError::io(&old.dir, e))?;
     }
     Ok(())
 }
