@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use scenemotion_model::network::loss::Winner;
 use scenemotion_telemetry::events::{self, EventWriter, EventsError};
 
-use crate::trainer::StepReport;
+use crate::report::StepReport;
 use crate::validate::ValidationReport;
 
 /// Where a run keeps its event files.

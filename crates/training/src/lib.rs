@@ -1,7 +1,7 @@
 //! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
 //! clipping and averaging (`grads`), validation (`validate`), the run's TensorBoard history
-//! (`history`) and the training loop (`trainer`), which saves and resumes its state through the
-//! checkpoint format of `scenemotion-checkpoint`.
+//! (`history`), what a step did (`report`) and the training loop (`trainer`), which saves and
+//! resumes its state through the checkpoint format of `scenemotion-checkpoint`.
 //!
 //! Invariants: a run is a pure function of its config and its data: batches come in plan
 //! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
@@ -11,11 +11,13 @@ pub mod config;
 pub mod distributed;
 pub mod grads;
 pub mod history;
+pub mod report;
 pub mod trainer;
 pub mod validate;
 
 pub use config::TrainConfig;
-pub use trainer::{StepReport, Trainer};
+pub use report::StepReport;
+pub use trainer::Trainer;
 pub use validate::{ValidationReport, ValidationSet};
 
 #[derive(Debug, thiserror::Error)]

@@ -19,39 +19,50 @@ use scenemotion_transport::{BatchSource, Position};
 use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
 use crate::history::{self, History};
-use scenemotion_checkpoint::loss_scale::LossScaler;
-use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
+use crate::report::StepReport;
 use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
+use scenemotion_checkpoint::loss_scale::LossScaler;
+use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
 
-/// What one step did.
-#[derive(Clone, Debug)]
-pub struct StepReport {
-    pub step: u64,
-    pub position: Position,
-    pub stage: Winner,
-    pub loss: f64,
-    pub nll: f64,
-    pub cross_entropy: f64,
-    pub learning_rate: f64,
+/// The gradients of this rank's micro-batches, before any peer's are added.
+enum LocalGradients {
+    /// One micro-batch: burn's gradients, copied out (and summed with the peers') in one pass.
+    Single(GradientsParams),
+    /// Several: copied out and summed already.
+    Summed(FlatGradients),
+}
+
+/// A step's loss and its parts.
+#[derive(Clone, Copy)]
+struct Losses {
+    total: f64,
+    nll: f64,
+    cross_entropy: f64,
+}
+
+/// What the update did with the step's gradients.
+struct Update {
     /// Before clipping.
-    pub gradient_norm: f64,
-    /// The loss or the gradient was not finite: no update was made.
-    pub skipped: bool,
-    /// Of those, skipped because f16-mixed's scaled gradients overflowed.
-    pub overflow: bool,
-    /// f16-mixed's loss scale after the step.
-    pub loss_scale: Option<f32>,
-    pub scenes: usize,
-    pub data_wait: Duration,
-    /// Time in collectives (loss counts, the loss, the gradient all-reduce).
-    pub communication: Duration,
-    /// Of that, the time blocked on them: gradient buckets are summed while later ones are
-    /// copied out, so only what the copying did not hide. (burn's backward pass returns the
-    /// gradients all at once, so no bucket can start before it ends.)
-    pub collective_wait: Duration,
-    pub bytes_sent: u64,
-    pub duration: Duration,
+    gradient_norm: f64,
+    skipped: bool,
+    /// The loss scale at which f16-mixed's scaled gradients overflowed.
+    overflow: Option<f32>,
+}
+
+/// A step's time in collectives, and of that, the time blocked on them.
+#[derive(Default)]
+struct CollectiveTime {
+    communication: Duration,
+    wait: Duration,
+}
+
+impl CollectiveTime {
+    /// A collective that nothing overlaps: all of it is waiting.
+    fn blocked(&mut self, took: Duration) {
+        self.communication += took;
+        self.wait += took;
+    }
 }
 
 /// Why `run` returned.
@@ -261,42 +272,87 @@ impl Trainer {
         let learning_rate = self.learning_rate(position.epoch);
         let inputs: Vec<Inputs> =
             batches.iter().map(|b| Inputs::from_batch(b, &self.device)).collect::<Result<_, _>>()?;
-        let mut communication = Duration::ZERO;
-        let mut collective_wait = Duration::ZERO;
-        let bytes_before = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent());
-        // With peers or micro-batches, the loss is normalised by the counts of every rank's
-        // micro-batches, so that the summed gradients are those of the union of the batches.
-        let counts = if self.dp.is_some() || inputs.len() > 1 {
-            let local = inputs.iter().map(|x| LossCounts::of(&x.targets)).fold(
-                LossCounts { steps: 0.0, agents: 0.0 },
-                |a, b| LossCounts { steps: a.steps + b.steps, agents: a.agents + b.agents },
-            );
-            match &self.dp {
-                Some(dp) => {
-                    let t = Instant::now();
-                    let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
-                    communication += t.elapsed();
-                    collective_wait += t.elapsed();
-                    Some(LossCounts { steps: global[0], agents: global[1] })
-                }
-                None => Some(local),
+        let mut time = CollectiveTime::default();
+        let bytes_before = self.bytes_sent();
+
+        let counts = self.loss_counts(&inputs, &mut time)?;
+        let (local, gradients) = self.backward(&inputs, stage, counts);
+        let losses = self.job_losses(local, &mut time)?;
+        let update = match gradients.filter(|_| losses.total.is_finite()) {
+            Some(gradients) => {
+                let summed = self.sum_over_ranks(gradients, &mut time)?;
+                self.apply(summed, learning_rate)
             }
-        } else {
-            None
+            None => Update { gradient_norm: f64::NAN, skipped: true, overflow: None },
         };
-        let (mut total, mut nll, mut ce) = (0.0, 0.0, 0.0);
-        let mut single = None;
-        let mut summed: Option<FlatGradients> = None;
+        let scenes = self.count_step(batches, position, losses.total, &update);
+
+        Ok(StepReport {
+            step: self.state.step,
+            position,
+            stage,
+            loss: losses.total,
+            nll: losses.nll,
+            cross_entropy: losses.cross_entropy,
+            learning_rate,
+            gradient_norm: update.gradient_norm,
+            skipped: update.skipped,
+            overflow: update.overflow.is_some(),
+            loss_scale: self.state.loss_scaler.map(|s| s.scale),
+            scenes,
+            data_wait: Duration::ZERO,
+            communication: time.communication,
+            collective_wait: time.wait,
+            bytes_sent: self.bytes_sent() - bytes_before,
+            duration: started.elapsed(),
+        })
+    }
+
+    fn bytes_sent(&self) -> u64 {
+        self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent())
+    }
+
+    /// With peers or micro-batches, the loss is normalised by the counts of every rank's
+    /// micro-batches, so that the summed gradients are those of the union of the batches.
+    fn loss_counts(&self, inputs: &[Inputs], time: &mut CollectiveTime) -> Result<Option<LossCounts>, TrainError> {
+        if self.dp.is_none() && inputs.len() == 1 {
+            return Ok(None);
+        }
+        let local =
+            inputs.iter().map(|x| LossCounts::of(&x.targets)).fold(LossCounts { steps: 0.0, agents: 0.0 }, |a, b| {
+                LossCounts { steps: a.steps + b.steps, agents: a.agents + b.agents }
+            });
+        let Some(dp) = &self.dp else { return Ok(Some(local)) };
+        let started = Instant::now();
+        let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
+        time.blocked(started.elapsed());
+        Ok(Some(LossCounts { steps: global[0], agents: global[1] }))
+    }
+
+    /// Forward and backward passes of this rank's micro-batches: their summed losses, and their
+    /// gradients unless a loss was not finite (the micro-batches after it are not run).
+    fn backward(
+        &mut self,
+        inputs: &[Inputs],
+        stage: Winner,
+        counts: Option<LossCounts>,
+    ) -> (Losses, Option<LocalGradients>) {
+        let mut losses = Losses { total: 0.0, nll: 0.0, cross_entropy: 0.0 };
+        let mut gradients = None;
         for (k, x) in inputs.iter().enumerate() {
             // Dropout of micro-batch k (k = 0 is a step's own seed).
             let seed = self.state.seed ^ ((self.rank() as u64) << 48) ^ ((k as u64) << 40);
             self.device.seed(step_seed(seed, self.state.step));
             let out = self.model.forward(x, &self.config.model);
             let parts = loss_normalised(&out, &x.targets, stage, counts);
-            let (t, n, c) = (scalar(parts.total.clone()), scalar(parts.nll), scalar(parts.ce));
-            (total, nll, ce) = (total + t, nll + n, ce + c);
-            if !t.is_finite() {
-                break;
+            let total = scalar(parts.total.clone());
+            losses = Losses {
+                total: losses.total + total,
+                nll: losses.nll + scalar(parts.nll),
+                cross_entropy: losses.cross_entropy + scalar(parts.ce),
+            };
+            if !total.is_finite() {
+                return (losses, None);
             }
             // f16-mixed: the scaled loss's gradients, so that small ones survive f16.
             let objective = match &self.state.loss_scaler {
@@ -304,79 +360,94 @@ impl Trainer {
                 None => parts.total,
             };
             let grads = GradientsParams::from_grads(objective.backward(), &self.model);
-            if inputs.len() == 1 {
-                single = Some(grads);
-            } else {
-                let flat = FlatGradients::collect(&self.model, &grads);
-                match &mut summed {
-                    Some(sum) => sum.add(&flat),
-                    None => summed = Some(flat),
+            gradients = Some(match (gradients, inputs.len()) {
+                (_, 1) => LocalGradients::Single(grads),
+                (Some(LocalGradients::Summed(mut sum)), _) => {
+                    sum.add(&FlatGradients::collect(&self.model, &grads));
+                    LocalGradients::Summed(sum)
                 }
+                _ => LocalGradients::Summed(FlatGradients::collect(&self.model, &grads)),
+            });
+        }
+        (losses, gradients)
+    }
+
+    /// The job's loss: every rank learns it, and whether any rank's was not finite (then it is
+    /// NaN everywhere, and every rank skips the step).
+    fn job_losses(&self, local: Losses, time: &mut CollectiveTime) -> Result<Losses, TrainError> {
+        let Some(dp) = &self.dp else { return Ok(local) };
+        let sent = if local.total.is_finite() {
+            vec![local.total as f32, local.nll as f32, local.cross_entropy as f32, 0.0]
+        } else {
+            vec![0.0, 0.0, 0.0, 1.0]
+        };
+        let started = Instant::now();
+        let job = dp.collective.all_reduce_sum(sent).wait()?;
+        time.blocked(started.elapsed());
+        Ok(if job[3] > 0.0 {
+            Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN }
+        } else {
+            Losses { total: f64::from(job[0]), nll: f64::from(job[1]), cross_entropy: f64::from(job[2]) }
+        })
+    }
+
+    /// The step's gradients as one flat buffer, summed over the ranks of a job.
+    fn sum_over_ranks(
+        &self,
+        gradients: LocalGradients,
+        time: &mut CollectiveTime,
+    ) -> Result<FlatGradients, TrainError> {
+        let Some(dp) = &self.dp else {
+            return Ok(match gradients {
+                LocalGradients::Single(grads) => FlatGradients::collect(&self.model, &grads),
+                LocalGradients::Summed(sum) => sum,
+            });
+        };
+        let started = Instant::now();
+        let (summed, waited) = match gradients {
+            LocalGradients::Single(grads) => {
+                FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?
             }
+            LocalGradients::Summed(sum) => sum.summed_over(&dp.collective, dp.bucket_elements)?,
+        };
+        time.communication += started.elapsed();
+        time.wait += waited;
+        Ok(summed)
+    }
+
+    /// Unscales (f16-mixed) and clips the gradients, updates the loss scale, and takes the
+    /// optimizer step unless the gradients are not finite.
+    fn apply(&mut self, mut gradients: FlatGradients, learning_rate: f64) -> Update {
+        if let Some(scaler) = &self.state.loss_scaler {
+            gradients.unscale(scaler.scale);
         }
-        if let Some(dp) = &self.dp {
-            // Every rank learns the job's loss and whether any rank's was not finite.
-            let local = if total.is_finite() {
-                vec![total as f32, nll as f32, ce as f32, 0.0]
-            } else {
-                vec![0.0, 0.0, 0.0, 1.0]
-            };
-            let t = Instant::now();
-            let job = dp.collective.all_reduce_sum(local).wait()?;
-            communication += t.elapsed();
-            collective_wait += t.elapsed();
-            (total, nll, ce) = if job[3] > 0.0 {
-                (f64::NAN, f64::NAN, f64::NAN)
-            } else {
-                (f64::from(job[0]), f64::from(job[1]), f64::from(job[2]))
-            };
-        }
-        let mut gradient_norm = f64::NAN;
-        let mut skipped = true;
-        // The loss scale at which the scaled gradients overflowed (f16-mixed).
+        let gradient_norm = gradients.clip(self.config.optim.clip_norm);
+        let skipped = !gradient_norm.is_finite();
         let mut overflow = None;
-        if total.is_finite() {
-            let flat = match (&self.dp, single, summed) {
-                (Some(dp), Some(grads), _) => {
-                    let t = Instant::now();
-                    let (flat, waited) =
-                        FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?;
-                    communication += t.elapsed();
-                    collective_wait += waited;
-                    Some(flat)
-                }
-                (Some(dp), None, Some(sum)) => {
-                    let t = Instant::now();
-                    let (flat, waited) = sum.summed_over(&dp.collective, dp.bucket_elements)?;
-                    communication += t.elapsed();
-                    collective_wait += waited;
-                    Some(flat)
-                }
-                (None, Some(grads), _) => Some(FlatGradients::collect(&self.model, &grads)),
-                (None, None, sum) => sum,
-                (Some(_), None, None) => None,
-            };
-            if let Some(mut flat) = flat {
-                if let Some(scaler) = &self.state.loss_scaler {
-                    flat.unscale(scaler.scale);
-                }
-                gradient_norm = flat.clip(self.config.optim.clip_norm);
-                skipped = !gradient_norm.is_finite();
-                if let Some(scaler) = &mut self.state.loss_scaler {
-                    // Every rank holds the same summed gradients, so every rank decides alike.
-                    overflow = skipped.then_some(scaler.scale);
-                    scaler.update(!skipped, self.config.backend.loss_scale_growth_steps);
-                }
-                if !skipped {
-                    let model = self.model.clone();
-                    self.model = self.optimizer.step(learning_rate, model, flat.into_params());
-                }
-            }
+        if let Some(scaler) = &mut self.state.loss_scaler {
+            // Every rank holds the same summed gradients, so every rank decides alike.
+            overflow = skipped.then_some(scaler.scale);
+            scaler.update(!skipped, self.config.backend.loss_scale_growth_steps);
         }
-        let bytes_sent = self.dp.as_ref().map_or(0, |dp| dp.collective.bytes_sent()) - bytes_before;
+        if !skipped {
+            let model = self.model.clone();
+            self.model = self.optimizer.step(learning_rate, model, gradients.into_params());
+        }
+        Update { gradient_norm, skipped, overflow }
+    }
+
+    /// Counts the step in the run's state (steps, skips, the guard's count, what was trained)
+    /// and warns of a skip; returns the step's scenes.
+    fn count_step(
+        &mut self,
+        batches: &[scenemotion_samples::BatchRef<'_>],
+        position: Position,
+        loss: f64,
+        update: &Update,
+    ) -> usize {
         let scenes: usize = batches.iter().map(|b| b.scenes).sum();
         self.state.step += 1;
-        if let Some(scale) = overflow {
+        if let Some(scale) = update.overflow {
             // Expected now and then in f16-mixed: not the guard's business, unless the
             // gradients overflow even unscaled (a scale below 1), which is divergence.
             self.state.skipped_steps += 1;
@@ -384,35 +455,17 @@ impl Trainer {
             if self.state.loss_scaler.is_some_and(|s| s.diverging()) {
                 self.state.nonfinite_in_row += 1;
             }
-            tracing::warn!(step = self.state.step, batch = %position, loss = total, "gradients overflowed at loss scale {scale}: step skipped, scale now {halved}");
-        } else if skipped {
+            tracing::warn!(step = self.state.step, batch = %position, loss, "gradients overflowed at loss scale {scale}: step skipped, scale now {halved}");
+        } else if update.skipped {
             self.state.skipped_steps += 1;
             self.state.nonfinite_in_row += 1;
-            tracing::warn!(step = self.state.step, batch = %position, loss = total, gradient_norm, "non-finite loss or gradient: step skipped");
+            tracing::warn!(step = self.state.step, batch = %position, loss, gradient_norm = update.gradient_norm, "non-finite loss or gradient: step skipped");
         } else {
             self.state.nonfinite_in_row = 0;
             self.state.scenes_trained += scenes as u64;
             self.state.samples_trained += batches.iter().map(|b| (b.scenes * b.dims.views) as u64).sum::<u64>();
         }
-        Ok(StepReport {
-            step: self.state.step,
-            position,
-            stage,
-            loss: total,
-            nll,
-            cross_entropy: ce,
-            learning_rate,
-            gradient_norm,
-            skipped,
-            overflow: overflow.is_some(),
-            loss_scale: self.state.loss_scaler.map(|s| s.scale),
-            scenes,
-            data_wait: Duration::ZERO,
-            communication,
-            collective_wait,
-            bytes_sent,
-            duration: started.elapsed(),
-        })
+        scenes
     }
 
     /// Trains on `source` (which must start at `self.next_position()`) until the run ends, the
@@ -430,12 +483,7 @@ impl Trainer {
         let max_steps = self.config.schedule.max_steps;
         let mut saved_at = self.state.step;
         let mut validated_at_step = None;
-        if self.rank() == 0 && self.history.is_none() {
-            let world_size = self.dp.as_ref().map_or(1, DataParallel::world_size);
-            let history = History::open(&self.events_dir(), self.state.step, world_size)?;
-            tracing::info!("history in {}", history.file().display());
-            self.history = Some(history);
-        }
+        self.open_history()?;
         let end = loop {
             if self.stop_agreed(stop)? {
                 break RunEnd::Stopped;
@@ -444,72 +492,14 @@ impl Trainer {
             if max_steps > 0 && self.state.step >= max_steps {
                 break RunEnd::StepLimit;
             }
-            let wait_started = Instant::now();
-            let accumulate = self.config.data.accumulate.max(1);
-            let mut report = if accumulate == 1 {
-                let Some(received) = source.next_batch()? else { break RunEnd::Finished };
-                let batch = received.batch()?;
-                check_position(&batch, expected)?;
-                let data_wait = wait_started.elapsed();
-                let mut report = self.step(std::slice::from_ref(&batch))?;
-                report.data_wait = data_wait;
-                report
-            } else {
-                // The step's micro-batches, copied out of the source (its buffers are few and
-                // reused), never across the end of an epoch.
-                let mut micro = Vec::with_capacity(accumulate);
-                let mut next = Some(expected);
-                while let Some(at) = next.filter(|p| p.epoch == expected.epoch && micro.len() < accumulate) {
-                    let Some(received) = source.next_batch()? else { break };
-                    check_position(&received.batch()?, at)?;
-                    let mut copy = scenemotion_samples::AlignedBytes::zeroed(received.bytes().len());
-                    copy.as_mut_slice().copy_from_slice(received.bytes());
-                    micro.push(copy);
-                    next = source.position();
-                }
-                if micro.is_empty() {
-                    break RunEnd::Finished;
-                }
-                let data_wait = wait_started.elapsed();
-                let batches: Vec<_> = micro
-                    .iter()
-                    .map(|b| scenemotion_samples::BatchRef::parse(b.as_slice()))
-                    .collect::<Result<_, _>>()?;
-                let mut report = self.step(&batches)?;
-                report.data_wait = data_wait;
-                report
-            };
-            let data_wait = report.data_wait;
-            report.duration += data_wait;
+            let Some(report) = self.next_step(source, expected)? else { break RunEnd::Finished };
             let next = source.position();
-            self.state.next = next;
-            self.state.epoch = next.map_or(expected.epoch, |p| p.epoch);
-            self.state.stage = stage_name(stage_of(&self.config, self.state.epoch)).into();
-            self.observe(&report);
-            if let Some(history) = &mut self.history {
-                history.step(&report, self.state.skipped_steps)?;
-            }
+            self.record_step(&report, next)?;
             on_step(&report);
-            if self.state.nonfinite_in_row >= self.config.guard.max_nonfinite_in_row {
-                return Err(TrainError::NonFinite {
-                    count: self.state.nonfinite_in_row,
-                    step: self.state.step,
-                    batch: expected.to_string(),
-                });
-            }
-            self.check_parameters_agree()?;
+            self.check_health(expected)?;
             let epoch_done = next.is_none_or(|p| p.epoch != expected.epoch);
-            if epoch_done {
-                let finished = expected.epoch + 1;
-                let due = self.config.validation.every_epochs > 0
-                    && finished.is_multiple_of(self.config.validation.every_epochs);
-                if let Some(set) = validation.as_deref_mut()
-                    && due
-                {
-                    self.validate(set)?;
-                    self.state.validated_epochs = finished;
-                    validated_at_step = Some(self.state.step);
-                }
+            if epoch_done && self.validate_if_due(validation.as_deref_mut(), expected.epoch + 1)? {
+                validated_at_step = Some(self.state.step);
             }
             let stage_done = epoch_done && next.is_none_or(|p| stage_of(&self.config, p.epoch) != report.stage);
             if stage_done || (every > 0 && self.state.step.is_multiple_of(every)) {
@@ -525,28 +515,126 @@ impl Trainer {
         if let Some(dp) = &self.dp {
             dp.collective.barrier()?;
         }
+        if let Some(set) = validation {
+            self.validate_at_end(&end, set, validated_at_step)?;
+        }
+        Ok(end)
+    }
+
+    /// Rank 0's event files, opened once.
+    fn open_history(&mut self) -> Result<(), TrainError> {
+        if self.rank() == 0 && self.history.is_none() {
+            let world_size = self.dp.as_ref().map_or(1, DataParallel::world_size);
+            let history = History::open(&self.events_dir(), self.state.step, world_size)?;
+            tracing::info!("history in {}", history.file().display());
+            self.history = Some(history);
+        }
+        Ok(())
+    }
+
+    /// The step on the next batch (`expected`), or on the next `data.accumulate` of them;
+    /// `None` when the source has no more.
+    fn next_step(
+        &mut self,
+        source: &mut dyn BatchSource,
+        expected: Position,
+    ) -> Result<Option<StepReport>, TrainError> {
+        let wait_started = Instant::now();
+        let accumulate = self.config.data.accumulate.max(1);
+        let mut report = if accumulate == 1 {
+            let Some(received) = source.next_batch()? else { return Ok(None) };
+            let batch = received.batch()?;
+            check_position(&batch, expected)?;
+            let data_wait = wait_started.elapsed();
+            let mut report = self.step(std::slice::from_ref(&batch))?;
+            report.data_wait = data_wait;
+            report
+        } else {
+            // The step's micro-batches, copied out of the source (its buffers are few and
+            // reused), never across the end of an epoch.
+            let mut micro = Vec::with_capacity(accumulate);
+            let mut next = Some(expected);
+            while let Some(at) = next.filter(|p| p.epoch == expected.epoch && micro.len() < accumulate) {
+                let Some(received) = source.next_batch()? else { break };
+                check_position(&received.batch()?, at)?;
+                let mut copy = scenemotion_samples::AlignedBytes::zeroed(received.bytes().len());
+                copy.as_mut_slice().copy_from_slice(received.bytes());
+                micro.push(copy);
+                next = source.position();
+            }
+            if micro.is_empty() {
+                return Ok(None);
+            }
+            let data_wait = wait_started.elapsed();
+            let batches: Vec<_> =
+                micro.iter().map(|b| scenemotion_samples::BatchRef::parse(b.as_slice())).collect::<Result<_, _>>()?;
+            let mut report = self.step(&batches)?;
+            report.data_wait = data_wait;
+            report
+        };
+        report.duration += report.data_wait;
+        Ok(Some(report))
+    }
+
+    /// Moves the run's state to the batch after the step (`next`) and records the step in the
+    /// metrics and the history.
+    fn record_step(&mut self, report: &StepReport, next: Option<Position>) -> Result<(), TrainError> {
+        self.state.next = next;
+        self.state.epoch = next.map_or(report.position.epoch, |p| p.epoch);
+        self.state.stage = stage_name(stage_of(&self.config, self.state.epoch)).into();
+        self.observe(report);
+        if let Some(history) = &mut self.history {
+            history.step(report, self.state.skipped_steps)?;
+        }
+        Ok(())
+    }
+
+    /// The non-finite guard, then (every `hash_every_steps`) the ranks' agreement.
+    fn check_health(&self, batch: Position) -> Result<(), TrainError> {
+        if self.state.nonfinite_in_row >= self.config.guard.max_nonfinite_in_row {
+            return Err(TrainError::NonFinite {
+                count: self.state.nonfinite_in_row,
+                step: self.state.step,
+                batch: batch.to_string(),
+            });
+        }
+        self.check_parameters_agree()
+    }
+
+    /// Validates after epoch `finished` (counted from 1) where `validation.every_epochs` asks;
+    /// returns whether it did.
+    fn validate_if_due(&mut self, validation: Option<&mut ValidationSet>, finished: u64) -> Result<bool, TrainError> {
+        let every = self.config.validation.every_epochs;
+        let Some(set) = validation.filter(|_| every > 0 && finished.is_multiple_of(every)) else { return Ok(false) };
+        self.validate(set)?;
+        self.state.validated_epochs = finished;
+        Ok(true)
+    }
+
+    /// A finished run validates the model it ends with unless its last epoch did; so does a run
+    /// cut short by the step limit, unless the epoch that just ended validated it. A stopped
+    /// run does not: it goes on later.
+    fn validate_at_end(
+        &mut self,
+        end: &RunEnd,
+        set: &mut ValidationSet,
+        validated_at_step: Option<u64>,
+    ) -> Result<(), TrainError> {
         match end {
             RunEnd::Stopped => {}
             RunEnd::Finished => {
-                if let Some(set) = validation
-                    && self.state.validated_epochs < self.config.epochs()
-                {
+                if self.state.validated_epochs < self.config.epochs() {
                     self.validate(set)?;
                     self.state.validated_epochs = self.config.epochs();
                 }
             }
-            // A run cut short by the step limit still reports on the model it stops with,
-            // unless the epoch that just ended validated it.
             RunEnd::StepLimit => {
-                let validated_now = validated_at_step == Some(self.state.step);
-                if let Some(set) = validation
-                    && !validated_now
-                {
+                if validated_at_step != Some(self.state.step) {
                     self.validate(set)?;
                 }
             }
         }
-        Ok(end)
+        Ok(())
     }
 
     /// Whether to stop before the next step: this rank's request, or any rank's in a job.
