@@ -515,11 +515,11 @@ fn a_resume_that_would_change_the_computation_is_refused_and_a_fork_is_a_new_run
     let second = out.join("checkpoints/step-00000002");
     assert!(second.is_dir());
 
-    let changed = run(&refs(&train_args(&out, &train, &["schedule.max_steps=4", "optim.lr=1e-3"])));
+    let changed = run(&refs(&train_args(&out, &train, &["schedule.max_steps=4", "optim.lr=5e-4"])));
     let stderr = String::from_utf8_lossy(&changed.stderr);
     assert_eq!(changed.status.code(), Some(1), "{stderr}");
     assert!(
-        stderr.contains("would change what the run computes: optim.lr (0.0002 in the checkpoint, 0.001 given)"),
+        stderr.contains("would change what the run computes: optim.lr (0.001 in the checkpoint, 0.0005 given)"),
         "{stderr}"
     );
     assert!(stderr.contains("--fork"), "{stderr}");
@@ -528,7 +528,7 @@ fn a_resume_that_would_change_the_computation_is_refused_and_a_fork_is_a_new_run
     run_ok(&refs(&train_args(&out, &train, &["schedule.max_steps=3", "checkpoint.every_steps=1"])));
     assert_eq!(newest_checkpoint(&out).unwrap(), out.join("checkpoints/step-00000003"));
 
-    let mut into_itself = train_args(&out, &train, &["optim.lr=1e-3"]);
+    let mut into_itself = train_args(&out, &train, &["optim.lr=5e-4"]);
     into_itself.extend(["--resume".into(), second.display().to_string(), "--fork".into()]);
     let refused = run(&refs(&into_itself));
     let stderr = String::from_utf8_lossy(&refused.stderr);
@@ -536,10 +536,10 @@ fn a_resume_that_would_change_the_computation_is_refused_and_a_fork_is_a_new_run
     assert!(stderr.contains("give it a run.out of its own"), "{stderr}");
 
     let fork = dir.path().join("fork");
-    let mut forked = train_args(&fork, &train, &["optim.lr=1e-3", "schedule.max_steps=1"]);
+    let mut forked = train_args(&fork, &train, &["optim.lr=5e-4", "schedule.max_steps=1"]);
     forked.extend(["--resume".into(), second.display().to_string(), "--fork".into()]);
     run_ok(&refs(&forked));
     assert_eq!(newest_checkpoint(&fork).unwrap(), fork.join("checkpoints/step-00000001"), "a new run counts from 0");
     let config = std::fs::read_to_string(fork.join("checkpoints/step-00000001/config.toml")).unwrap();
-    assert!(config.contains("lr = 0.001"), "{config}");
+    assert!(config.contains("lr = 0.0005"), "{config}");
 }
