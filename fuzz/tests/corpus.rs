@@ -1,13 +1,14 @@
 //! Every fuzz target's committed inputs, run as ordinary tests on stable Rust: the seeds the
-//! fuzzer starts from (`corpus/<target>/`) and every input that once failed
-//! (`regressions/<target>/`, added with the fix).
+//! fuzzer starts from (`seeds/<target>/`; `cargo fuzz run <target> fuzz/seeds/<target>` grows
+//! its own `corpus/` from them, which is not committed) and every input that once failed
+//! (`regressions/<target>/`, committed with the fix).
 
 use std::path::{Path, PathBuf};
 
 fn inputs(target: &str) -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut files = Vec::new();
-    for folder in ["corpus", "regressions"] {
+    for folder in ["seeds", "regressions"] {
         let Ok(entries) = std::fs::read_dir(root.join(folder).join(target)) else { continue };
         files.extend(entries.map(|e| e.expect("a readable folder entry").path()).filter(|p| p.is_file()));
     }
