@@ -271,8 +271,13 @@ fn run_configs_the_network_or_the_data_cannot_take_are_refused_before_any_work()
             "the model's token counts differ from the data's views: model.nodes = 10 where the data has 20",
         ),
         ("model.views_per_scene=3", "has 8 views a scene but model.views_per_scene = 3"),
-        ("optim.weight_decay=nan", "optim.weight_decay and optim.clip_norm must be finite and not negative"),
-        ("optim.clip_norm=-1", "optim.weight_decay and optim.clip_norm must be finite and not negative"),
+        ("optim.weight_decay=nan", "optim.weight_decay = NaN: it must be finite and not negative"),
+        ("optim.clip_norm=-1", "optim.clip_norm = -1: it must be finite and not negative"),
+        ("checkpoint.keep_last=0", "checkpoint.keep_last = 0: at least 1"),
+        (
+            "backend.device_index=1",
+            "backend.device_index = 1 (--device-index) picks a GPU, and the cpu backend has none",
+        ),
         ("distributed.bucket_mb=0", "distributed.bucket_mb must be positive and finite"),
         ("distributed.chunk_kb=0", "distributed.chunk_kb at least 1"),
         (

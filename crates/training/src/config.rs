@@ -105,7 +105,7 @@ pub enum DataSource {
 pub struct OptimConfig {
     pub lr: f64,
     pub weight_decay: f32,
-    /// The learning rate halves every this many epochs of a stage.
+    /// The learning rate halves every this many epochs of a stage (0: it never halves).
     pub halve_every_epochs: u64,
     /// Global gradient-norm clipping (0 turns it off).
     pub clip_norm: f64,
@@ -126,7 +126,7 @@ pub struct ScheduleConfig {
 pub struct CheckpointConfig {
     /// Write a checkpoint every this many steps (0: only at stage ends and the end of the run).
     pub every_steps: u64,
-    /// Checkpoints to keep; the newest valid one is never deleted.
+    /// Checkpoints to keep, at least 1; the newest valid one is never deleted.
     pub keep_last: usize,
 }
 
@@ -358,8 +358,15 @@ impl TrainConfig {
         }
         // NaN fails every comparison: `usable` reads "finite and at least 0".
         let usable = |v: f64| v >= 0.0 && v.is_finite();
-        if !(usable(f64::from(o.weight_decay)) && usable(o.clip_norm)) {
-            return bad("optim.weight_decay and optim.clip_norm must be finite and not negative");
+        for (key, value) in [("optim.weight_decay", f64::from(o.weight_decay)), ("optim.clip_norm", o.clip_norm)] {
+            if !usable(value) {
+                return Err(TrainError::Config(format!("{key} = {value}: it must be finite and not negative")));
+            }
+        }
+        if self.checkpoint.keep_last == 0 {
+            return bad(
+                "checkpoint.keep_last = 0: at least 1 (the newest checkpoint is what a resume takes, and is never deleted)",
+            );
         }
         let d = &self.distributed;
         // A bucket or a ring message of a few floats would make a step millions of exchanges.
@@ -551,6 +558,18 @@ mod tests {
         let bad = TrainConfig::parse(BASE, &["data.sampling=\"draws=0\"".into()]).unwrap_err();
         assert!(bad.to_string().contains("draws=0"), "{bad}");
         assert!(TrainConfig::parse("", &[]).is_err(), "no training data");
+    }
+
+    #[test]
+    fn a_setting_out_of_range_is_refused_by_its_own_name() {
+        let refused = |item: &str| TrainConfig::parse(BASE, &[item.to_string()]).unwrap_err().to_string();
+        assert!(refused("optim.clip_norm=nan").contains("optim.clip_norm = NaN"), "{}", refused("optim.clip_norm=nan"));
+        let decay = refused("optim.weight_decay=-1.0");
+        assert!(decay.contains("optim.weight_decay = -1") && !decay.contains("clip_norm"), "{decay}");
+        assert!(refused("checkpoint.keep_last=0").contains("checkpoint.keep_last = 0: at least 1"));
+        for meaningful in ["checkpoint.every_steps=0", "optim.halve_every_epochs=0", "optim.clip_norm=0.0"] {
+            TrainConfig::parse(BASE, &[meaningful.to_string()]).unwrap_or_else(|e| panic!("{meaningful}: {e}"));
+        }
     }
 
     #[test]

@@ -43,6 +43,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut overrides = args.overrides.clone();
     overrides.extend(args.backend.map(|b| format!("backend.name={b:?}")));
     overrides.extend(args.device_index.map(|i| format!("backend.device_index={i}")));
+    if let Some(path) = &args.json {
+        crate::shared::check_writable(path)?;
+    }
     stop::install(Signals::StopAndSave);
     let from_checkpoint = if args.fork { FromCheckpoint::Fork } else { FromCheckpoint::Resume };
     let outcome = train(&text, &overrides, &args.resume, from_checkpoint, stop::flag())?;

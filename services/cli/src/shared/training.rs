@@ -243,6 +243,11 @@ pub fn train(
         }
         None => {}
     }
+    if let (Some(index), "cpu") = (config.backend.device_index, config.backend.name.as_str()) {
+        bail!(
+            "backend.device_index = {index} (--device-index) picks a GPU, and the cpu backend has none: drop it, or run with --backend wgpu"
+        );
+    }
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
     let device =
         crate::shared::device::device_for(&config.backend.name, config.backend.device_index.unwrap_or(rv.local_rank))?;

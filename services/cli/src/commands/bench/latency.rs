@@ -44,6 +44,9 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(path) = &args.json {
+        crate::shared::check_writable(path)?;
+    }
     crate::shared::device::use_precision(&args.backend, args.precision)?;
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {

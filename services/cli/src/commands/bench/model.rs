@@ -203,6 +203,9 @@ impl Runs {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(path) = &args.json {
+        crate::shared::check_writable(path)?;
+    }
     let config = load_config(args.config.as_ref())?;
     config.reads(&Dims::WOMD)?;
     if !args.train_scenes.is_empty() && config.future != Dims::WOMD.future {
@@ -217,6 +220,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let tiles =
         if args.backend == "cpu" { String::new() } else { format!(", attention tiles {}", args.attention_tiles) };
+    anyhow::ensure!(
+        args.backend != "cpu" || args.device_index == 0,
+        "--device-index {} picks a GPU, and the cpu backend has none: drop it, or run with --backend wgpu",
+        args.device_index
+    );
     let device = crate::shared::device::device_for(&args.backend, args.device_index)?;
     let runtime = crate::shared::device::runtime_name(&device);
     println!("{}", super::processor());
