@@ -15,6 +15,9 @@ pub enum FormatError {
     },
     #[error("{}: empty file", path.display())]
     EmptyFile { path: PathBuf },
+    /// Shards are read by their length, which only a regular file has.
+    #[error("{}: {what}, not a regular file: a shard is read by its length; copy it to a file first", path.display())]
+    NotRegular { path: PathBuf, what: &'static str },
     #[error("{}: record {record} at byte {offset}: {kind}", path.display())]
     Record { path: PathBuf, record: u64, offset: u64, kind: RecordErrorKind },
     #[error("{}: {message}", path.display())]

@@ -10,6 +10,7 @@
 //! record, offset and length are 0: the folder is the scenario.
 
 use std::fs::File;
+use std::io::{Read, Seek};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -185,11 +186,24 @@ pub fn write_index(path: &Path, rows: &[IndexRow]) -> Result<(), FormatError> {
 
 /// Reads an index written by `write_index` (or any Arrow IPC file with its schema).
 pub fn read_index(path: &Path) -> Result<Vec<IndexRow>, FormatError> {
-    let file = File::open(path).map_err(|e| FormatError::io(path, e))?;
-    let reader = FileReader::try_new(file, None).map_err(|e| index_error(path, e))?;
+    let mut file = File::open(path).map_err(|e| FormatError::io(path, e))?;
+    // Arrow's reader seeks to a footer first: an empty or text file failed with "Invalid
+    // argument", which named neither the file nor what is wrong with it.
+    let mut magic = [0u8; 6];
+    let starts = file.read_exact(&mut magic).is_ok() && &magic == b"ARROW1";
+    if !starts {
+        return Err(index_error(
+            path,
+            "not a scenario index: an index is an Arrow IPC file (`scenemotion index` writes one), and this one does not start as one",
+        ));
+    }
+    file.rewind().map_err(|e| FormatError::io(path, e))?;
+    let damaged =
+        |e: arrow_schema::ArrowError| index_error(path, format!("not a readable scenario index (damaged?): {e}"));
+    let reader = FileReader::try_new(file, None).map_err(damaged)?;
     let mut rows = Vec::new();
     for batch in reader {
-        let batch = batch.map_err(|e| index_error(path, e))?;
+        let batch = batch.map_err(damaged)?;
         let col = |name: &str| {
             batch.column_by_name(name).ok_or_else(|| index_error(path, format!("missing column `{name}`")))
         };

@@ -61,11 +61,7 @@ pub struct RecordReader<R: Read> {
 impl RecordReader<BufReader<File>> {
     /// Opens a file; an empty file is an error, since no shard is ever legitimately empty.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
-        let file = File::open(path).map_err(|e| FormatError::io(path, e))?;
-        let file_len = file.metadata().map_err(|e| FormatError::io(path, e))?.len();
-        if file_len == 0 {
-            return Err(FormatError::EmptyFile { path: path.to_owned() });
-        }
+        let (file, file_len) = open_shard(path)?;
         Ok(Self::new(BufReader::with_capacity(READ_BUFFER_BYTES, file), path, file_len))
     }
 }
@@ -209,14 +205,37 @@ impl<R: Read> RecordReader<R> {
     }
 }
 
+/// Opens a shard and gives its length, which the reader checks every record against: a pipe, a
+/// device or a folder has none, and neither has a `/proc` file (0 bytes that still read).
+fn open_shard(path: &Path) -> Result<(File, u64), FormatError> {
+    use std::os::unix::fs::FileTypeExt;
+    let mut file = File::open(path).map_err(|e| FormatError::io(path, e))?;
+    let meta = file.metadata().map_err(|e| FormatError::io(path, e))?;
+    let kind = meta.file_type();
+    let not_regular = |what| Err(FormatError::NotRegular { path: path.to_owned(), what });
+    if kind.is_dir() {
+        return not_regular("a folder");
+    }
+    if kind.is_fifo() || kind.is_socket() {
+        return not_regular("a pipe");
+    }
+    if kind.is_char_device() || kind.is_block_device() {
+        return not_regular("a device");
+    }
+    if meta.len() == 0 {
+        let mut first = [0u8; 1];
+        if file.read(&mut first).is_ok_and(|n| n > 0) {
+            return not_regular("a file whose length reads 0 though it holds bytes (a /proc file?)");
+        }
+        return Err(FormatError::EmptyFile { path: path.to_owned() });
+    }
+    Ok((file, meta.len()))
+}
+
 /// Scans a file's record boundaries by reading headers and seeking past the data, which is
 /// neither read nor checked. Header CRCs and lengths are checked.
 pub fn scan_records(path: &Path) -> Result<Vec<RecordSpan>, FormatError> {
-    let file = File::open(path).map_err(|e| FormatError::io(path, e))?;
-    let file_len = file.metadata().map_err(|e| FormatError::io(path, e))?.len();
-    if file_len == 0 {
-        return Err(FormatError::EmptyFile { path: path.to_owned() });
-    }
+    let (file, file_len) = open_shard(path)?;
     let mut reader = BufReader::with_capacity(64 << 10, file);
     let mut spans = Vec::new();
     let mut offset = 0u64;

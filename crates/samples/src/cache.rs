@@ -168,6 +168,18 @@ impl SampleCache {
         let [views, history, others, lights, polylines, nodes, future] = manifest.dims;
         let dims = Dims { views, history, others, lights, polylines, nodes, future };
         let shards = manifest.shards;
+        // A shard cut short (a copy stopped midway) loses its footer: found here, before a run
+        // starts, and not at its first read of that shard.
+        for shard in &shards {
+            let path = dir.join(&shard.file);
+            let file = File::open(&path).map_err(|e| cache_error(&path, e))?;
+            let reader = FileReader::try_new(file, None)
+                .map_err(|e| cache_error(&path, format!("not a whole shard (cut short or damaged?): {e}")))?;
+            if reader.num_batches() != shard.scenes {
+                let message = format!("{} scenes, the manifest says {}", reader.num_batches(), shard.scenes);
+                return Err(cache_error(&path, message));
+            }
+        }
         Ok(SampleCache { dir: dir.to_owned(), dims, ranking, shards, open: None })
     }
 

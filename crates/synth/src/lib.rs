@@ -327,8 +327,24 @@ pub fn shard_range(scenarios: u64, shard: usize, shards: usize) -> Range<u64> {
     start..start + per + u64::from(k < extra)
 }
 
-/// Writes the scenarios `indices` of the set seeded with `seed` to one shard; returns bytes written.
+/// Writes the scenarios `indices` of the set seeded with `seed` to one shard; returns bytes
+/// written. The shard is written as `.partial-<name>` beside `path`, synced and renamed, so a
+/// file under the shard's name is always whole; a failed write removes the partial file (one
+/// left by a killed process is overwritten by the next write of that shard).
 pub fn write_shard(path: &Path, seed: u64, indices: Range<u64>) -> Result<u64, FormatError> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let partial = path.with_file_name(format!(".partial-{name}"));
+    let written = write_records(&partial, seed, indices).and_then(|bytes| {
+        std::fs::rename(&partial, path).map_err(|e| FormatError::io(path, e))?;
+        Ok(bytes)
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
+}
+
+fn write_records(path: &Path, seed: u64, indices: Range<u64>) -> Result<u64, FormatError> {
     let mut writer = RecordWriter::create(path)?;
     let mut bytes = 0;
     for index in indices {
@@ -358,6 +374,24 @@ mod tests {
             assert_eq!(decode_scenario(&encode_scenario(&a)).unwrap(), a);
         }
         assert_ne!(generate(7, 0).scenario_id, generate(8, 0).scenario_id);
+    }
+
+    #[test]
+    fn a_shard_appears_under_its_name_only_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = shard_path(dir.path(), "training", 0, 1);
+        write_shard(&path, 3, 0..2).unwrap();
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, [path.file_name().unwrap()], "no partial file is left");
+        let mut reader = scenemotion_formats::tfrecord::RecordReader::open(&path).unwrap();
+        let mut records = Vec::new();
+        while let Some(record) = reader.next() {
+            records.push(record.unwrap().data.to_vec());
+        }
+        assert_eq!(records, [encode_scenario(&generate(3, 0)), encode_scenario(&generate(3, 1))]);
+
+        let into_nothing = dir.path().join("missing-folder").join("x.tfrecord-00000-of-00001");
+        assert!(write_shard(&into_nothing, 3, 0..1).is_err());
     }
 
     #[test]

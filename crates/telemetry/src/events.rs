@@ -326,6 +326,33 @@ pub fn read_scalars(dir: &Path) -> Result<BTreeMap<String, Vec<(i64, f64)>>, Eve
     Ok(series)
 }
 
+/// An event file whose history stops before its end: a record cut short or failing its
+/// checksums, and everything after it, is not read.
+#[derive(Debug, PartialEq)]
+pub struct TornFile {
+    pub path: PathBuf,
+    /// Where the first unreadable record starts, in bytes.
+    pub whole_bytes: usize,
+    pub torn_bytes: usize,
+    /// The step of the last event read, if any.
+    pub last_step: Option<i64>,
+}
+
+/// The event files of `dir` whose history stops early, so that a reader can say what it did
+/// not show.
+pub fn torn_files(dir: &Path) -> Result<Vec<TornFile>, EventsError> {
+    let mut torn = Vec::new();
+    for path in event_files(dir)? {
+        let file = read_file(&path)?;
+        if file.torn_bytes > 0 {
+            let whole_bytes = std::fs::metadata(&path).map_err(io(&path))?.len() as usize - file.torn_bytes;
+            let last_step = file.events.iter().rev().find(|e| !matches!(e.what, What::FileVersion(_))).map(|e| e.step);
+            torn.push(TornFile { path, whole_bytes, torn_bytes: file.torn_bytes, last_step });
+        }
+    }
+    Ok(torn)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -405,6 +432,9 @@ mod tests {
         let file = read_file(w.path()).unwrap();
         assert_eq!(file.events.len(), 2);
         assert!(file.torn_bytes > 0);
+        let torn = torn_files(dir.path()).unwrap();
+        assert_eq!(torn.len(), 1);
+        assert_eq!((torn[0].torn_bytes, torn[0].last_step), (file.torn_bytes, Some(file.events[1].step)));
         assert!(read_scalars(&dir.path().join("none")).unwrap().is_empty());
     }
 }

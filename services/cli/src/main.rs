@@ -94,6 +94,30 @@ fn error_text(e: &anyhow::Error) -> String {
     text
 }
 
+/// clap says only "invalid UTF-8 was detected in one or more arguments": name them, as the
+/// user sees them, and say why they must be text.
+fn name_the_non_utf8_arguments(error: clap::Error) -> clap::Error {
+    if error.kind() != clap::error::ErrorKind::InvalidUtf8 {
+        return error;
+    }
+    let named: Vec<String> = std::env::args_os()
+        .skip(1)
+        .filter(|a| a.to_str().is_none())
+        .map(|a| format!("`{}`", a.to_string_lossy()))
+        .collect();
+    clap::Error::raw(
+        clap::error::ErrorKind::InvalidUtf8,
+        format!(
+            "{} not UTF-8 (shown with \u{FFFD} for what is not); this option reads text (a glob, a key=value override or a name): rename the file, or give its folder",
+            if named.len() == 1 {
+                format!("the argument {} is", named[0])
+            } else {
+                format!("the arguments {} are", named.join(", "))
+            }
+        ),
+    )
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
     tracing_subscriber::fmt()
@@ -104,7 +128,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let cli = Cli::parse();
+    let cli = Cli::try_parse().unwrap_or_else(|e| name_the_non_utf8_arguments(e).exit());
     let result = match cli.command {
         Command::Synth(args) => commands::synth::run(args),
         Command::Index(args) => commands::index::run(args),

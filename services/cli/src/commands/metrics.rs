@@ -1,7 +1,8 @@
 //! `scenemotion metrics`: Waymo's (or AV2's) metrics of a submission, the ground truth streamed
 //! past it.
 
-use std::path::PathBuf;
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
 use scenemotion_evaluation::av2_submission::read_av2_submission;
 use scenemotion_evaluation::submission::SubmissionFiles;
@@ -36,6 +37,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if files.dataset() == Dataset::Av2 {
         return metrics_av2(args, files);
     }
+    for file in &args.submission {
+        anyhow::ensure!(
+            !is_parquet(file)?,
+            "{} is a parquet file, an AV2 submission, but --data holds WOMD scenarios: score it against AV2 scenario folders",
+            file.display()
+        );
+    }
     let mut submission = SubmissionFiles::open(&args.submission)?;
     let mut scoring = Scoring::new(args.per_scenario.as_deref())?;
     let bar = progress(files.len() as u64, "scoring");
@@ -65,6 +73,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn metrics_av2(args: Args, files: ScenarioFiles) -> anyhow::Result<()> {
     let [file] = args.submission.as_slice() else { anyhow::bail!("an AV2 submission is one parquet file") };
     anyhow::ensure!(args.per_scenario.is_none(), "--per-scenario is for WOMD submissions");
+    anyhow::ensure!(
+        is_parquet(file)?,
+        "{} is not a parquet file, which an AV2 submission is (a WOMD submission is scored against WOMD shards)",
+        file.display()
+    );
     let mut entries = read_av2_submission(file)?;
     // A submission that predicts more than the focal track anywhere is a multi-agent one: then
     // every scenario must predict every scored track.
@@ -88,4 +101,12 @@ fn metrics_av2(args: Args, files: ScenarioFiles) -> anyhow::Result<()> {
         anyhow::bail!("scenario {id}: in {} but not in the ground truth", file.display());
     }
     print_av2(&acc.report(), args.json)
+}
+
+/// Whether a file starts with parquet's magic bytes, `PAR1`.
+fn is_parquet(path: &Path) -> anyhow::Result<bool> {
+    let mut magic = [0u8; 4];
+    let mut file = std::fs::File::open(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let read = file.read(&mut magic).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(read == 4 && &magic == b"PAR1")
 }

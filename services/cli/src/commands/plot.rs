@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use scenemotion_render::plot::{Panel, Series, write_plot_png};
-use scenemotion_telemetry::events::read_scalars;
+use scenemotion_telemetry::events::{read_scalars, torn_files};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -64,6 +64,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for run in &args.runs {
         let events = events_of(run);
         let history = read_scalars(&events)?;
+        for torn in torn_files(&events)? {
+            let after =
+                torn.last_step.map_or_else(|| "before its first step".to_string(), |s| format!("after step {s}"));
+            tracing::warn!(
+                "{}: the history stops early, {after}: the {} bytes from byte {} on are damaged or cut short and are not drawn",
+                torn.path.display(),
+                torn.torn_bytes,
+                torn.whole_bytes
+            );
+        }
         if history.is_empty() {
             bail!("{}: no TensorBoard event files with scalars", events.display());
         }

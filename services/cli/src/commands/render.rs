@@ -6,7 +6,6 @@ use scenemotion_evaluation::{EvalError, Forecaster, Options};
 
 use crate::shared::device::load_checkpoint;
 use crate::shared::evaluation::{GroundTruth, agent_forecasts, run_with_progress};
-use crate::shared::numbers;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -21,9 +20,10 @@ pub struct Args {
     /// Draw at most this many scenes (0: all).
     #[arg(long, default_value_t = 0)]
     scenes: usize,
-    /// Pixels per side.
-    #[arg(long, default_value_t = 1024, value_parser = numbers::count::<u32>)]
+    /// Pixels per side, 16 to 8192 (a picture is drawn in memory whole: 200 MB at 8192).
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u32).range(16..=8192))]
     size: u32,
+    /// `cpu` or `wgpu` (a build with the `wgpu` feature): where the model runs.
     #[arg(long, default_value = "cpu")]
     backend: String,
 }
@@ -47,6 +47,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             })
             .collect();
         let clustered = scenemotion_metrics::interactions::clustered_waypoints(&agents);
+        if !crate::shared::is_plain_name(&scenario.scenario_id) {
+            return Err(EvalError::Input(format!(
+                "scenario {} (record {}): its id cannot name a picture file under --out",
+                scenario.scenario_id.escape_debug(),
+                s.index
+            )));
+        }
         // Made with the first picture, so that data the model refuses leaves no folder behind.
         if drawn == 0 {
             std::fs::create_dir_all(&args.out)

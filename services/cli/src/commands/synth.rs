@@ -1,5 +1,7 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+use anyhow::Context;
 
 use crate::shared::generated::{write_av2_set, write_set};
 
@@ -8,8 +10,10 @@ pub struct Args {
     /// Folder to write the shards into (created if missing).
     #[arg(long)]
     out: PathBuf,
-    /// Number of scenarios in all.
-    #[arg(long)]
+    /// Number of scenarios in all, up to 2,000,000 (four times WOMD's training split). A
+    /// generated scenario takes about 0.3 MB, which the file system of --out must have free
+    /// (checked before writing).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=2_000_000))]
     scenarios: u64,
     /// Number of shards; scenarios are spread evenly over them.
     #[arg(long, default_value_t = 1)]
@@ -30,6 +34,12 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.shards > 0, "--shards must be at least 1");
     anyhow::ensure!(args.scenarios >= args.shards as u64, "--scenarios must be at least --shards");
+    anyhow::ensure!(
+        crate::shared::is_plain_name(&args.split),
+        "--split {:?} must be a plain name (letters, digits, `-`, `_`, `.`): it becomes part of the file names under --out",
+        args.split
+    );
+    check_free_space(&args.out, args.scenarios)?;
     let started = Instant::now();
     if args.dataset == "av2" {
         let (dir, skipped) = write_av2_set(&args.out, &args.split, args.scenarios, args.seed)?;
@@ -52,6 +62,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         seconds = format!("{seconds:.2}"),
         "wrote {}",
         args.out.display()
+    );
+    Ok(())
+}
+
+/// An upper bound of a generated scenario's size on disk (WOMD's average is 0.31 MB, AV2's
+/// 0.22 MB).
+const BYTES_PER_SCENARIO: u64 = 320 << 10;
+
+/// Refuses a set that would fill the file system of `out` (or of its nearest existing folder),
+/// before any of it is written.
+fn check_free_space(out: &Path, scenarios: u64) -> anyhow::Result<()> {
+    let existing = out.ancestors().find(|p| p.is_dir()).unwrap_or(Path::new("."));
+    let stat =
+        rustix::fs::statvfs(existing).with_context(|| format!("measuring the free space of {}", existing.display()))?;
+    let free = stat.f_bavail.saturating_mul(stat.f_frsize);
+    let needed = scenarios.saturating_mul(BYTES_PER_SCENARIO);
+    anyhow::ensure!(
+        needed <= free,
+        "--scenarios {scenarios} needs about {:.1} GB ({} KB a scenario), and {} has {:.1} GB free",
+        needed as f64 / 1e9,
+        BYTES_PER_SCENARIO >> 10,
+        existing.display(),
+        free as f64 / 1e9
     );
     Ok(())
 }
