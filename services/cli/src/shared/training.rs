@@ -243,7 +243,8 @@ pub fn train(
         }
         None => {}
     }
-    if let (Some(index), "cpu") = (config.backend.device_index, config.backend.name.as_str()) {
+    // 0 is the CPU's one device (the Slurm task script sets it whatever the backend).
+    if let (Some(index @ 1..), "cpu") = (config.backend.device_index, config.backend.name.as_str()) {
         bail!(
             "backend.device_index = {index} (--device-index) picks a GPU, and the cpu backend has none: drop it, or run with --backend wgpu"
         );
