@@ -204,3 +204,31 @@ fn an_argument_that_is_not_utf8_is_named() {
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("the argument `/nowhere/a\u{FFFD}.tfrecord` is not UTF-8"), "{stderr}");
 }
+
+#[test]
+fn a_womd_model_on_argoverse_2_says_which_steps_are_scored() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("womd");
+    run_ok(&["synth", "--out", data.to_str().unwrap(), "--scenarios", "2"]);
+    let run_out = dir.path().join("run");
+    let mut args = vec![
+        "train".to_string(),
+        "--config".into(),
+        workspace_root().join("configs/smoke.toml").display().to_string(),
+        format!("run.out={:?}", run_out.display().to_string()),
+        format!("data.train=[{:?}]", format!("{}/training.tfrecord-*", data.display())),
+        "data.val=[]".into(),
+        "data.batch_scenes=2".into(),
+        "schedule.max_steps=1".into(),
+        "metrics.addr=\"\"".into(),
+    ];
+    args.extend(TINY_MODEL.iter().map(|s| s.to_string()));
+    run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let checkpoint = std::fs::read_dir(run_out.join("checkpoints")).unwrap().next().unwrap().unwrap().path();
+    let av2 = dir.path().join("av2");
+    run_ok(&["synth", "--dataset", "av2", "--out", av2.to_str().unwrap(), "--split", "val", "--scenarios", "2"]);
+    let out = run(&["eval", "--checkpoint", checkpoint.to_str().unwrap(), "--data", av2.join("val").to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("the model predicts 80 future steps (model.future) and Argoverse 2's challenge scores 60: the first 60 are scored"), "{stderr}");
+}

@@ -53,6 +53,12 @@ impl Model {
                 self.config.future
             )));
         }
+        if self.config.future > horizon {
+            tracing::warn!(
+                "the model predicts {} future steps (model.future) and {name}'s challenge scores {horizon}: the first {horizon} are scored",
+                self.config.future
+            );
+        }
         Ok(())
     }
 
