@@ -232,3 +232,18 @@ fn a_womd_model_on_argoverse_2_says_which_steps_are_scored() {
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("the model predicts 80 future steps (model.future) and Argoverse 2's challenge scores 60: the first 60 are scored"), "{stderr}");
 }
+
+#[test]
+fn model_import_names_the_tensor_a_lying_header_describes() {
+    let dir = tempfile::tempdir().unwrap();
+    let header = r#"{"model.a":{"dtype":"F32","shape":[4],"data_offsets":[0,12]}}"#;
+    let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+    bytes.extend(header.as_bytes());
+    bytes.extend([0u8; 12]);
+    let weights = dir.path().join("lying.safetensors");
+    std::fs::write(&weights, bytes).unwrap();
+    let out = dir.path().join("imported");
+    let args = ["model", "import", "--from", weights.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    refused(&args, 1, "tensor `model.a`: shape [4] of F32 takes 16 bytes, and the header gives it 12");
+    assert!(!out.exists());
+}

@@ -139,6 +139,7 @@ fn to_f32(bytes: &[u8], width: usize, decode: impl Fn(&[u8]) -> f32) -> Vec<f32>
 
 /// A safetensors file's tensors as f32, and the dtype they were stored in when not f32.
 fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(Tensors, Option<String>), WeightsError> {
+    check_header(bytes, path)?;
     let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| error(path, e))?;
     let mut converted = None;
     let mut tensors = Tensors::new();
@@ -157,6 +158,79 @@ fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(Tensors, Option<Strin
         tensors.insert(name.to_owned(), HostTensor { shape: view.shape().to_vec(), data: values });
     }
     Ok((tensors, converted))
+}
+
+/// Checks what a safetensors header says of each tensor against the data, naming the tensor
+/// (the crate's own errors name none where a size does not fit its shape, and blame a tensor
+/// missing from the header on the one after it).
+fn check_header(bytes: &[u8], path: &Path) -> Result<(), WeightsError> {
+    let bad = |message: String| error(path, message);
+    let length = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        .ok_or_else(|| bad(format!("{} bytes: too short for a safetensors header", bytes.len())))?;
+    let data = (bytes.len() as u64 - 8).checked_sub(length).ok_or_else(|| {
+        bad(format!("the header's length, {length} bytes, runs past the end of the file ({} bytes)", bytes.len()))
+    })?;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + length as usize])
+        .map_err(|e| bad(format!("the header is not a JSON object: {e}")))?;
+    let mut spans = Vec::new();
+    for (name, info) in header.iter().filter(|(name, _)| *name != "__metadata__") {
+        let field = |key: &str| info.get(key).ok_or_else(|| bad(format!("tensor `{name}` has no `{key}`")));
+        let numbers = |key: &str| -> Result<Vec<u64>, WeightsError> {
+            field(key)?
+                .as_array()
+                .and_then(|items| items.iter().map(serde_json::Value::as_u64).collect())
+                .ok_or_else(|| bad(format!("tensor `{name}`: `{key}` is not a list of whole numbers")))
+        };
+        let dtype = field("dtype")?.as_str().unwrap_or_default();
+        let width = match dtype {
+            "F64" | "I64" | "U64" => 8,
+            "F32" | "I32" | "U32" => 4,
+            "F16" | "BF16" | "I16" | "U16" => 2,
+            "I8" | "U8" | "BOOL" | "F8_E4M3" | "F8_E5M2" => 1,
+            other => return Err(bad(format!("tensor `{name}` has an unknown dtype `{other}`"))),
+        };
+        let shape = numbers("shape")?;
+        let &[begin, end] = numbers("data_offsets")?.as_slice() else {
+            return Err(bad(format!("tensor `{name}`: `data_offsets` is not [begin, end]")));
+        };
+        if begin > end || end > data {
+            return Err(bad(format!(
+                "tensor `{name}`: its bytes {begin}..{end} are not within the data ({data} bytes)"
+            )));
+        }
+        let needed = shape.iter().try_fold(width, |n: u64, &d| n.checked_mul(d));
+        if needed != Some(end - begin) {
+            return Err(bad(format!(
+                "tensor `{name}`: shape {shape:?} of {dtype} takes {} bytes, and the header gives it {}",
+                needed.map_or_else(|| "more than 2^64".to_string(), |n| n.to_string()),
+                end - begin
+            )));
+        }
+        spans.push((begin, end, name));
+    }
+    spans.sort();
+    let mut covered = 0;
+    for (begin, end, name) in spans {
+        if begin > covered {
+            return Err(bad(format!(
+                "bytes {covered}..{begin} of the data belong to no tensor the header lists (the next is `{name}`): a tensor is missing from the header"
+            )));
+        }
+        if begin < covered {
+            return Err(bad(format!(
+                "tensor `{name}` overlaps the tensor before it (its bytes start at {begin}, before {covered})"
+            )));
+        }
+        covered = end;
+    }
+    if covered != data {
+        return Err(bad(format!(
+            "bytes {covered}..{data} of the data belong to no tensor the header lists: a tensor is missing from the header"
+        )));
+    }
+    Ok(())
 }
 
 /// What holds a reference model's weights.
@@ -365,10 +439,55 @@ fn canonical_header(path: &Path) -> Result<(), WeightsError> {
 
 /// Imports safetensors written by `export_safetensors` (or by PyTorch under the same names).
 pub fn import_safetensors(model: &mut SceneMotion, path: &Path) -> Result<(), WeightsError> {
+    check_header(&std::fs::read(path).map_err(|e| error(path, e))?, path)?;
     let mut store = SafetensorsStore::from_file(path).with_from_adapter(PyTorchToBurnAdapter);
     let result = model.load_from(&mut store).map_err(|e| error(path, format!("{e:?}")))?;
     if !result.missing.is_empty() {
         return Err(error(path, format!("missing tensors: {:?}", result.missing)));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A safetensors file of the header given and `data` bytes of data.
+    fn file(header: serde_json::Value, data: usize) -> Vec<u8> {
+        let text = header.to_string();
+        let mut bytes = (text.len() as u64).to_le_bytes().to_vec();
+        bytes.extend(text.as_bytes());
+        bytes.extend(vec![0u8; data]);
+        bytes
+    }
+
+    fn refused(header: serde_json::Value, data: usize) -> String {
+        check_header(&file(header, data), Path::new("w.safetensors")).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_lying_header_is_refused_naming_the_tensor() {
+        let tensor = |shape: &[u64], begin: u64, end: u64| serde_json::json!({ "dtype": "F32", "shape": shape, "data_offsets": [begin, end] });
+        let whole = serde_json::json!({ "a": tensor(&[2], 0, 8), "b": tensor(&[3], 8, 20) });
+        check_header(&file(whole, 20), Path::new("w.safetensors")).unwrap();
+        let wrong_size = refused(serde_json::json!({ "a": tensor(&[2], 0, 8), "b": tensor(&[4], 8, 20) }), 20);
+        assert!(
+            wrong_size.contains("tensor `b`: shape [4] of F32 takes 16 bytes, and the header gives it 12"),
+            "{wrong_size}"
+        );
+        // `a` left out of the header: its bytes are named as nobody's, not blamed on `b`.
+        let missing = refused(serde_json::json!({ "b": tensor(&[3], 8, 20) }), 20);
+        assert!(
+            missing.contains("bytes 0..8 of the data belong to no tensor the header lists (the next is `b`)"),
+            "{missing}"
+        );
+        let past = refused(serde_json::json!({ "a": tensor(&[2], 0, 8), "b": tensor(&[3], 8, 20) }), 16);
+        assert!(past.contains("tensor `b`: its bytes 8..20 are not within the data (16 bytes)"), "{past}");
+        let overlap = refused(serde_json::json!({ "a": tensor(&[2], 0, 8), "b": tensor(&[2], 4, 12) }), 12);
+        assert!(overlap.contains("tensor `b` overlaps"), "{overlap}");
+        let dtype = refused(serde_json::json!({ "a": { "dtype": "F33", "shape": [2], "data_offsets": [0, 8] } }), 8);
+        assert!(dtype.contains("tensor `a` has an unknown dtype `F33`"), "{dtype}");
+        let length = check_header(&[255; 12], Path::new("w.safetensors")).unwrap_err().to_string();
+        assert!(length.contains("runs past the end of the file (12 bytes)"), "{length}");
+    }
 }
