@@ -1,0 +1,147 @@
+//! Every `scenemotion` command that README.md and docs/ show in a code block parses as written:
+//! each is run with `--help` appended, which clap reaches only after every argument before it
+//! has been read, so a flag that does not exist, a value that does not parse or a subcommand
+//! that is gone fails here. (What the commands do on data is tested by the other tests; the
+//! tour's paper-sized runs do not fit a test.)
+
+use std::path::Path;
+use std::process::Command;
+
+use scenemotion_e2e::{scenemotion_bin, workspace_root};
+
+/// A command of a document: where it is, and its arguments after `scenemotion`.
+struct Shown {
+    place: String,
+    args: Vec<String>,
+}
+
+/// Splits a shell line into words as sh would (quotes, backslashes; a `#` word starts a
+/// comment), with `$NAME` and `${NAME}` left as the name: a placeholder parses like a value.
+fn words(line: &str) -> Vec<String> {
+    let (mut words, mut word, mut in_word) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '\'' => {
+                in_word = true;
+                word.extend(chars.by_ref().take_while(|&c| c != '\''));
+            }
+            '"' => {
+                in_word = true;
+                while let Some(c) = chars.next() {
+                    match c {
+                        '"' => break,
+                        '\\' => word.extend(chars.next()),
+                        c => word.push(c),
+                    }
+                }
+            }
+            '\\' => {
+                in_word = true;
+                word.extend(chars.next());
+            }
+            '$' => {
+                in_word = true;
+                let braced = chars.next_if_eq(&'{').is_some();
+                while let Some(c) = chars.next_if(|c| c.is_ascii_alphanumeric() || *c == '_') {
+                    word.push(c);
+                }
+                if braced {
+                    chars.next_if_eq(&'}');
+                }
+            }
+            '#' if !in_word => break,
+            c if c.is_whitespace() => {
+                if in_word {
+                    words.push(std::mem::take(&mut word));
+                    in_word = false;
+                }
+            }
+            c => {
+                in_word = true;
+                word.push(c);
+            }
+        }
+    }
+    if in_word {
+        words.push(word);
+    }
+    words
+}
+
+/// The `scenemotion` commands of a Markdown file's code blocks (continued lines joined), and
+/// the `cargo run ... -- ARGS` ones, as the arguments after the program.
+fn shown_in(path: &Path) -> Vec<Shown> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let name = path.strip_prefix(workspace_root()).unwrap_or(path).display().to_string();
+    let (mut shown, mut in_block, mut pending, mut start) = (Vec::new(), false, String::new(), 0);
+    for (number, line) in text.lines().enumerate() {
+        if line.trim_start().starts_with("```") {
+            in_block = !in_block;
+            continue;
+        }
+        if !in_block {
+            continue;
+        }
+        if pending.is_empty() {
+            start = number + 1;
+        }
+        match line.strip_suffix('\\') {
+            Some(head) => {
+                pending.push_str(head);
+                continue;
+            }
+            None => pending.push_str(line),
+        }
+        let all = words(&std::mem::take(&mut pending));
+        // Environment assignments before the program are the shell's.
+        let mut rest = all.iter().skip_while(|w| w.contains('=') && !w.starts_with('-'));
+        let args: Option<Vec<String>> = match rest.next().map(String::as_str) {
+            Some("scenemotion") => Some(rest.cloned().collect()),
+            Some("cargo") if all.iter().any(|w| w == "scenemotion") => {
+                all.iter().position(|w| w == "--").map(|at| all[at + 1..].to_vec())
+            }
+            _ => None,
+        };
+        if let Some(args) = args {
+            shown.push(Shown { place: format!("{name}:{start}"), args });
+        }
+    }
+    shown
+}
+
+#[test]
+fn the_splitter_reads_quotes_continuations_variables_and_comments() {
+    assert_eq!(
+        words(r#"eval --checkpoint $C --data 'a/*' "x=\"y\"" ${OUT}/f  # a comment"#),
+        ["eval", "--checkpoint", "C", "--data", "a/*", "x=\"y\"", "OUT/f"]
+    );
+}
+
+#[test]
+fn every_command_in_the_readme_and_docs_parses_as_written() {
+    let root = workspace_root();
+    let mut documents = vec![root.join("README.md")];
+    let mut docs: Vec<_> = std::fs::read_dir(root.join("docs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "md"))
+        .collect();
+    docs.sort();
+    documents.extend(docs);
+    let shown: Vec<Shown> = documents.iter().flat_map(|d| shown_in(d)).collect();
+    assert!(shown.len() >= 10, "the README's tour alone shows more commands than {}", shown.len());
+    let mut failures = Vec::new();
+    for command in &shown {
+        let out = Command::new(scenemotion_bin()).args(&command.args).arg("--help").output().unwrap();
+        if !out.status.success() {
+            failures.push(format!(
+                "{}: scenemotion {}\n{}",
+                command.place,
+                command.args.join(" "),
+                String::from_utf8_lossy(&out.stderr)
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "commands that do not parse as written:\n{}", failures.join("\n"));
+}
