@@ -3,7 +3,8 @@
 //! only their compact ground truth; the model (or the constant-velocity baseline) forecasts
 //! a chunk while the next is prepared (`pipeline`); each scenario's predictions then feed
 //! Waymo's metrics (`scenemotion_metrics::Accumulator`), a challenge submission
-//! (`submission`) and per-scenario results (`per_scenario`).
+//! (`submission`) and per-scenario results (`per_scenario`); `official` names the benchmark's
+//! figures of a split, as a training run's validation reports them.
 //!
 //! Invariants: memory is bounded by the chunks in flight and the metrics' compact state,
 //! never by the split; scenarios reach the consumer in the split's order, so results are the
@@ -11,6 +12,7 @@
 
 pub mod av2_submission;
 pub mod forecast;
+pub mod official;
 pub mod per_scenario;
 pub mod pipeline;
 pub mod source;

@@ -16,12 +16,14 @@ use scenemotion_samples::{AlignedBytes, BatchMut, Layout, Ranking, build_scene, 
 use crate::EvalError;
 
 /// Where one scenario is: a record of a WOMD shard, or an Argoverse 2 scenario folder.
+#[derive(Clone)]
 enum Entry {
     Record { file: usize, record: u64, span: RecordSpan },
     Folder(PathBuf),
 }
 
 /// Where each scenario of a split is; one dataset.
+#[derive(Clone)]
 pub struct ScenarioFiles {
     files: Vec<PathBuf>,
     entries: Vec<Entry>,

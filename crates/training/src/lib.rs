@@ -51,7 +51,7 @@ pub enum TrainError {
     )]
     NonFinite { count: u64, step: u64, batch: String },
     #[error("the official metrics of the validation: {0}")]
-    Official(Box<dyn std::error::Error + Send + Sync>),
+    Official(scenemotion_evaluation::EvalError),
     #[error(transparent)]
     History(#[from] scenemotion_telemetry::events::EventsError),
 }

@@ -24,6 +24,7 @@ use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
 use crate::{TrainConfig, TrainError};
 use scenemotion_checkpoint::loss_scale::LossScaler;
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
+use scenemotion_evaluation::{Forecaster, Model};
 
 /// The gradients of this rank's micro-batches, before any peer's are added.
 enum LocalGradients {
@@ -717,7 +718,12 @@ impl Trainer {
         }
         let mut report = sums.report();
         if let Some(official) = &mut set.official {
-            report.official = official.score(&model, &self.config.model, &device).map_err(TrainError::Official)?;
+            let forecaster = Forecaster::Model(Box::new(Model {
+                model: model.clone(),
+                config: self.config.model.clone(),
+                device: device.clone(),
+            }));
+            report.official = official.score(&forecaster).map_err(TrainError::Official)?;
         }
         tracing::info!(
             step = self.state.step,

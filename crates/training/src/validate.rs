@@ -1,9 +1,10 @@
 //! Validation on a held-out split: the loss of the current stage and displacement errors
 //! (minADE, minFDE over the modes) of the agents with a role, with a constant-velocity
-//! baseline on the same agents for comparison. The full Waymo metrics are the evaluation
-//! crate's business.
+//! baseline on the same agents for comparison; where asked, the benchmark's official metrics
+//! of the same scenes, scored by the evaluation crate (`ValidationScoring`).
 
 use burn::prelude::*;
+use scenemotion_evaluation::official::ValidationScoring;
 use scenemotion_model::network::loss::{Winner, loss};
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::{AlignedBytes, Array, BatchRef, Dims, Layout, SceneSource, collate};
@@ -106,7 +107,8 @@ pub struct ValidationReport {
     pub min_fde: f64,
     pub constant_velocity_ade: f64,
     pub constant_velocity_fde: f64,
-    /// The benchmark's own metrics of the same scenes (see `OfficialMetrics`), by name.
+    /// The benchmark's own metrics of the same scenes (`scenemotion_evaluation::official`), by
+    /// name.
     pub official: Vec<(String, f64)>,
 }
 
@@ -165,18 +167,6 @@ impl ValidationSums {
     }
 }
 
-/// A benchmark's own metrics of weights on the validation scenes (the official Waymo or AV2
-/// metrics, which live above this crate): named figures, the model's and the constant-velocity
-/// baseline's.
-pub trait OfficialMetrics: Send {
-    fn score(
-        &mut self,
-        model: &SceneMotion,
-        config: &ModelConfig,
-        device: &Device,
-    ) -> Result<Vec<(String, f64)>, Box<dyn std::error::Error + Send + Sync>>;
-}
-
 /// A held-out split: scenes built with the evaluation ranking and no augmentation.
 pub struct ValidationSet {
     pub source: Box<dyn SceneSource + Send>,
@@ -186,7 +176,7 @@ pub struct ValidationSet {
     pub batch_scenes: usize,
     /// Scores the same scenes with the benchmark's metrics, where set. Every rank scores all of
     /// them: the metrics do not add up over shares, and the ranks would wait for one anyway.
-    pub official: Option<Box<dyn OfficialMetrics>>,
+    pub official: Option<ValidationScoring>,
 }
 
 impl ValidationSet {

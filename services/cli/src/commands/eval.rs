@@ -3,11 +3,12 @@
 use std::path::PathBuf;
 
 use scenemotion_evaluation::forecast::submission_entry;
+use scenemotion_evaluation::official::{Scoring, womd};
 use scenemotion_evaluation::submission::{SubmissionWriter, check_entry};
 use scenemotion_formats::Dataset;
 
 use crate::shared::evaluation::{
-    GroundTruth, Metadata, ModelChoice, Scoring, eval_av2, print, print_av2, report_timing, run_with_progress, womd,
+    GroundTruth, Metadata, ModelChoice, eval_av2, print, print_av2, report_timing, run_with_progress,
 };
 
 #[derive(clap::Args)]

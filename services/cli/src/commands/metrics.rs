@@ -5,13 +5,14 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use scenemotion_evaluation::av2_submission::read_av2_submission;
+use scenemotion_evaluation::official::{Scoring, av2, womd};
 use scenemotion_evaluation::submission::SubmissionFiles;
 use scenemotion_evaluation::{EvalError, ScenarioFiles};
 use scenemotion_formats::Dataset;
 use scenemotion_metrics::av2::Av2Accumulator;
 use scenemotion_metrics::submission::{missing_scenario, scenario_groups};
 
-use crate::shared::evaluation::{GroundTruth, Scoring, av2, print, print_av2, womd};
+use crate::shared::evaluation::{GroundTruth, print, print_av2};
 use crate::shared::progress;
 
 #[derive(clap::Args)]

@@ -5,10 +5,11 @@ use std::path::PathBuf;
 
 use scenemotion_evaluation::av2_submission::{Av2Entry, Av2SubmissionWriter};
 use scenemotion_evaluation::forecast::submission_entry;
+use scenemotion_evaluation::official::{av2, womd};
 use scenemotion_evaluation::submission::SubmissionWriter;
 use scenemotion_formats::Dataset;
 
-use crate::shared::evaluation::{GroundTruth, Metadata, ModelChoice, av2, report_timing, run_with_progress, womd};
+use crate::shared::evaluation::{GroundTruth, Metadata, ModelChoice, report_timing, run_with_progress};
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -5,22 +5,18 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::prelude::Device;
 use scenemotion_evaluation::av2_submission::{Av2Entry, Av2SubmissionWriter};
-use scenemotion_evaluation::forecast::{Model, submission_entry};
-use scenemotion_evaluation::per_scenario::PerScenarioWriter;
-use scenemotion_evaluation::source::Truth;
+use scenemotion_evaluation::forecast::submission_entry;
+use scenemotion_evaluation::official::{Scoring, av2, womd};
 use scenemotion_evaluation::submission::{DEFAULT_SHARD_BYTES, check_entry};
 use scenemotion_evaluation::{EvalError, Forecaster, Options, ScenarioFiles, Scored, Timing};
 use scenemotion_formats::Dataset;
 use scenemotion_formats::submission::Submission;
-use scenemotion_metrics::av2::{Av2Accumulator, Av2Report, Av2Truth};
+use scenemotion_metrics::Report;
+use scenemotion_metrics::av2::{Av2Accumulator, Av2Report};
 use scenemotion_metrics::interactions::AgentForecast;
-use scenemotion_metrics::{Accumulator, REPORTED_TYPES, Report};
 use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::precision::Precision;
-use scenemotion_model::{ModelConfig, SceneMotion};
-use scenemotion_training::validate::OfficialMetrics;
 
 use super::device::load_checkpoint;
 use super::inputs::{Source, sources};
@@ -256,56 +252,6 @@ pub fn print(report: &Report, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Metrics and per-object results, fed scenario by scenario.
-pub struct Scoring {
-    metrics: Accumulator,
-    per_scenario: Option<PerScenarioWriter>,
-    pub ignored: usize,
-}
-
-impl Scoring {
-    pub fn new(per_scenario: Option<&Path>) -> anyhow::Result<Self> {
-        let per_scenario = per_scenario.map(PerScenarioWriter::create).transpose()?;
-        Ok(Scoring { metrics: Accumulator::new(), per_scenario, ignored: 0 })
-    }
-
-    pub fn add(
-        &mut self,
-        truth: &scenemotion_metrics::ScenarioTruth,
-        groups: &[scenemotion_metrics::GroupPrediction],
-    ) -> Result<(), EvalError> {
-        let results = self.metrics.add(truth, groups);
-        if let Some(w) = &mut self.per_scenario {
-            w.add(truth, &results)?;
-        }
-        Ok(())
-    }
-
-    pub fn finish(self) -> anyhow::Result<Report> {
-        if self.ignored > 0 {
-            tracing::info!(ignored = self.ignored, "predictions of tracks that are not to be predicted were left out");
-        }
-        if let Some(w) = self.per_scenario {
-            w.finish()?;
-        }
-        Ok(self.metrics.report())
-    }
-}
-
-pub fn womd(truth: &Truth) -> &scenemotion_metrics::ScenarioTruth {
-    match truth {
-        Truth::Womd(t) => t,
-        Truth::Av2(_) => unreachable!("the split's dataset decides the path"),
-    }
-}
-
-pub fn av2(truth: &Truth) -> &Av2Truth {
-    match truth {
-        Truth::Av2(t) => t,
-        Truth::Womd(_) => unreachable!("the split's dataset decides the path"),
-    }
-}
-
 pub fn print_av2(report: &Av2Report, json: bool) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string_pretty(report)?);
@@ -364,7 +310,7 @@ pub fn waymo_metrics(checkpoint: Option<&Path>, data: &GroundTruth) -> anyhow::R
         let groups = check_entry(&entry, s.index, truth)?;
         scoring.add(truth, &groups)
     })?;
-    scoring.finish()
+    Ok(scoring.finish()?)
 }
 
 /// The AV2 metrics of a checkpoint, or of constant velocity without one, on a split.
@@ -391,98 +337,4 @@ pub fn agent_forecasts(scene: &ScenePrediction) -> Vec<AgentForecast> {
             modes: a.modes.iter().map(|m| (m.scene_mode, m.score, m.positions.clone())).collect(),
         })
         .collect()
-}
-
-/// The official metrics of a training run's validation scenes (Waymo's or AV2's, whichever the
-/// split is): the model's overall and per object type, and constant velocity's overall, which is
-/// scored once (it does not learn).
-pub struct OfficialOnValidation {
-    data: GroundTruth,
-    scenes: usize,
-    baseline: Option<Vec<(String, f64)>>,
-}
-
-impl OfficialOnValidation {
-    /// `scenes`: the first this many of the split, as the validation takes them.
-    pub fn new(data: &[String], scenes: usize) -> Self {
-        OfficialOnValidation { data: GroundTruth { data: data.to_vec(), dataset: None }, scenes, baseline: None }
-    }
-
-    /// The forecaster's figures, overall and (`per_type`) per object type.
-    fn figures(&self, forecaster: &Forecaster, per_type: bool) -> anyhow::Result<Vec<(String, f64)>> {
-        let mut files = self.data.files()?;
-        files.truncate(self.scenes);
-        anyhow::ensure!(
-            files.len() == self.scenes,
-            "the validation takes {} scenes, the metrics found {} in {}",
-            self.scenes,
-            files.len(),
-            self.data.data.join(" ")
-        );
-        let options = Options { batch_scenes: 8, keep_scenarios: false };
-        if files.dataset() == Dataset::Av2 {
-            let report = eval_av2(files, forecaster, options, None, false)?.0;
-            let mut figures = Vec::new();
-            for (k, m) in [("k6", report.k6), ("k1", report.k1)] {
-                figures.extend([
-                    (format!("av2/{k}/min_ade"), m.min_ade),
-                    (format!("av2/{k}/min_fde"), m.min_fde),
-                    (format!("av2/{k}/miss_rate"), m.miss_rate),
-                    (format!("av2/{k}/brier_min_fde"), m.brier_min_fde),
-                ]);
-            }
-            return Ok(figures);
-        }
-        let mut scoring = Scoring::new(None)?;
-        scenemotion_evaluation::run(files, forecaster, options, &mut |s| {
-            let truth = womd(&s.truth);
-            let entry = submission_entry(&truth.scenario_id, s.tracks, false);
-            let groups = check_entry(&entry, s.index, truth)?;
-            scoring.add(truth, &groups)
-        })?;
-        let report = scoring.finish()?;
-        let mut figures = Vec::new();
-        let types = REPORTED_TYPES
-            .iter()
-            .filter(|_| per_type)
-            .map(|(_, name)| (format!("TYPE_{name}"), format!("waymo/{}", name.to_lowercase())));
-        for (group, prefix) in std::iter::once(("ALL".to_string(), "waymo".to_string())).chain(types) {
-            // Waymo's -1s of a type the scenes do not have are left out.
-            let Some(m) = report.get(&group).filter(|m| m.min_ade >= 0.0) else { continue };
-            figures.extend([
-                (format!("{prefix}/mAP"), m.mean_average_precision),
-                (format!("{prefix}/soft_mAP"), m.soft_mean_average_precision),
-                (format!("{prefix}/min_ade"), m.min_ade),
-                (format!("{prefix}/min_fde"), m.min_fde),
-                (format!("{prefix}/miss_rate"), m.miss_rate),
-                (format!("{prefix}/overlap_rate"), m.overlap_rate),
-            ]);
-        }
-        Ok(figures)
-    }
-}
-
-impl OfficialMetrics for OfficialOnValidation {
-    fn score(
-        &mut self,
-        model: &SceneMotion,
-        config: &ModelConfig,
-        device: &Device,
-    ) -> Result<Vec<(String, f64)>, Box<dyn std::error::Error + Send + Sync>> {
-        let model = Model { model: model.clone(), config: config.clone(), device: device.clone() };
-        let mut figures = self.figures(&Forecaster::Model(Box::new(model)), true)?;
-        let overall: Vec<String> = figures
-            .iter()
-            .filter(|(name, _)| name.starts_with("av2/k6/") || name.matches('/').count() == 1)
-            .map(|(name, v)| format!("{name} {v:.3}"))
-            .collect();
-        tracing::info!("official metrics of the validation: {}", overall.join(", "));
-        if self.baseline.is_none() {
-            let overall = self.figures(&Forecaster::ConstantVelocity, false)?;
-            self.baseline =
-                Some(overall.into_iter().map(|(name, v)| (format!("constant_velocity/{name}"), v)).collect());
-        }
-        figures.extend(self.baseline.iter().flatten().cloned());
-        Ok(figures)
-    }
 }

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint};
 use scenemotion_collective::{Collective, Options, Rendezvous};
+use scenemotion_evaluation::official::ValidationScoring;
 use scenemotion_samples::cache::SampleCache;
 use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Ranking, SceneSource};
@@ -20,7 +21,7 @@ use scenemotion_training::{StepReport, TrainConfig, Trainer, ValidationSet};
 use scenemotion_transport::shm::ShmSource;
 use scenemotion_transport::{BatchSource, InProcess, IndexedSource, Plan, Position};
 
-use super::evaluation::OfficialOnValidation;
+use super::evaluation::GroundTruth;
 use super::inputs::open_scenarios;
 use super::progress;
 
@@ -306,7 +307,8 @@ pub fn train(
         let mut set =
             ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes);
         if config.validation.official_metrics {
-            set.official = Some(Box::new(OfficialOnValidation::new(&config.data.val, set.scenes)));
+            let files = GroundTruth { data: config.data.val.clone(), dataset: None }.files()?;
+            set.official = Some(ValidationScoring::new(files, set.scenes)?);
         }
         Some(set)
     };
