@@ -26,6 +26,21 @@ fn entries(dir: &Path) -> Vec<String> {
     names
 }
 
+/// `train` on the smoke config with the tiny model into `run_out`, no validation and no metrics
+/// endpoint, with `extra` overrides.
+fn train_args(run_out: &Path, extra: &[String]) -> Vec<String> {
+    let mut args = vec![
+        "train".to_string(),
+        "--config".into(),
+        workspace_root().join("configs/smoke.toml").display().to_string(),
+        format!("run.out={:?}", run_out.display().to_string()),
+        "data.val=[]".into(),
+        "metrics.addr=\"\"".into(),
+    ];
+    args.extend(TINY_MODEL.iter().map(|s| s.to_string()).chain(extra.iter().cloned()));
+    args
+}
+
 #[test]
 fn a_split_name_cannot_write_outside_the_output_folder() {
     let dir = tempfile::tempdir().unwrap();
@@ -107,18 +122,8 @@ fn train_refuses_a_cut_cache_shard_before_writing_a_run() {
     std::fs::OpenOptions::new().write(true).open(&shard).unwrap().set_len(length / 2).unwrap();
 
     let run_out = dir.path().join("run");
-    let mut args = vec![
-        "train".to_string(),
-        "--config".into(),
-        workspace_root().join("configs/smoke.toml").display().to_string(),
-        format!("run.out={:?}", run_out.display().to_string()),
-        format!("data.train_cache={:?}", cache.display().to_string()),
-        "data.val=[]".into(),
-        "metrics.addr=\"\"".into(),
-    ];
-    args.extend(TINY_MODEL.iter().map(|s| s.to_string()));
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let stderr = refused(&args, 1, "not a whole shard");
+    let args = train_args(&run_out, &[format!("data.train_cache={:?}", cache.display().to_string())]);
+    let stderr = refused(&args.iter().map(String::as_str).collect::<Vec<_>>(), 1, "not a whole shard");
     assert!(stderr.contains(shard.to_str().unwrap()), "{stderr}");
     assert!(!run_out.exists(), "a refused run leaves no run folder");
 }
@@ -211,18 +216,8 @@ fn a_womd_model_on_argoverse_2_says_which_steps_are_scored() {
     let data = dir.path().join("womd");
     run_ok(&["synth", "--out", data.to_str().unwrap(), "--scenarios", "2"]);
     let run_out = dir.path().join("run");
-    let mut args = vec![
-        "train".to_string(),
-        "--config".into(),
-        workspace_root().join("configs/smoke.toml").display().to_string(),
-        format!("run.out={:?}", run_out.display().to_string()),
-        format!("data.train=[{:?}]", format!("{}/training.tfrecord-*", data.display())),
-        "data.val=[]".into(),
-        "data.batch_scenes=2".into(),
-        "schedule.max_steps=1".into(),
-        "metrics.addr=\"\"".into(),
-    ];
-    args.extend(TINY_MODEL.iter().map(|s| s.to_string()));
+    let train = format!("data.train=[{:?}]", format!("{}/training.tfrecord-*", data.display()));
+    let args = train_args(&run_out, &[train, "data.batch_scenes=2".into(), "schedule.max_steps=1".into()]);
     run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let checkpoint = std::fs::read_dir(run_out.join("checkpoints")).unwrap().next().unwrap().unwrap().path();
     let av2 = dir.path().join("av2");
