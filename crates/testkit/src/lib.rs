@@ -18,10 +18,17 @@ pub const SKIP_LOG: &str = "SCENEMOTION_SKIP_LOG";
 /// The variable that points at the sample data elsewhere than `../shared/data`.
 pub const SHARED_DATA: &str = "SCENEMOTION_SHARED_DATA";
 
-/// The workspace root (the folder holding the workspace `Cargo.toml`).
+/// The workspace root (the folder holding the workspace `Cargo.toml`), found from the running
+/// test's package (`cargo test` sets `CARGO_MANIFEST_DIR`): a path compiled in would go stale
+/// when the same build folder serves a checkout elsewhere, which cargo does not rebuild for.
 pub fn workspace_root() -> PathBuf {
-    let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
-    crate_dir.ancestors().nth(2).expect("crates/testkit lies two folders below the root").to_owned()
+    let package =
+        std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    package
+        .ancestors()
+        .find(|dir| std::fs::read_to_string(dir.join("Cargo.toml")).is_ok_and(|toml| toml.contains("[workspace]")))
+        .unwrap_or_else(|| panic!("no workspace Cargo.toml above {}", package.display()))
+        .to_owned()
 }
 
 /// Whether skips are failures in this run.
