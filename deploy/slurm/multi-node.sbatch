@@ -25,6 +25,8 @@ export SCENEMOTION_JOB_TOKEN=${SCENEMOTION_JOB_TOKEN:-$(head -c 16 /dev/urandom 
 export MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 export MASTER_PORT=${MASTER_PORT:-29500}
 export JOB_NAME="scenemotion-${SLURM_JOB_ID}"
+# The output file is appended to by every start of the job; each says which it is.
+echo "job $SLURM_JOB_ID: start $((${SLURM_RESTART_COUNT:-0} + 1)) on $SLURM_JOB_NODELIST at $(date -Is)"
 
 # run.out must be on a file system every node sees: rank 0 writes checkpoints, all ranks
 # resume from them.

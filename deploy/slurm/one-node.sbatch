@@ -25,6 +25,8 @@ WORKERS=${WORKERS:-4}
 export SCENEMOTION_JOB_TOKEN=${SCENEMOTION_JOB_TOKEN:-$(head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n')}
 export MASTER_PORT=${MASTER_PORT:-29500}
 export JOB_NAME="scenemotion-${SLURM_JOB_ID}"
+# The output file is appended to by every start of the job; each says which it is.
+echo "job $SLURM_JOB_ID: start $((${SLURM_RESTART_COUNT:-0} + 1)) on $SLURM_JOB_NODELIST at $(date -Is)"
 
 # No --kill-on-bad-exit: a stopped rank exits with 75 only after rank 0's checkpoint is written,
 # and a crashed rank stops its peers within distributed.timeout_s anyway.

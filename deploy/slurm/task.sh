@@ -32,6 +32,27 @@ scenemotion train --config "$CONFIG" --resume auto "$JOB" data.source=\"workers\
   "data.workers=$WORKERS" backend.device_index=0 metrics.addr=\"0.0.0.0:19100\" "$@" &
 trainer=$!
 
+# Prometheus: with SCENEMOTION_TARGETS_DIR set (a folder on a file system that Prometheus's
+# file_sd_configs reads, deploy/prometheus/prometheus.yml), each task lists its trainer and
+# workers there while it runs, under this node's name.
+targets=""
+if [ -n "${SCENEMOTION_TARGETS_DIR:-}" ]; then
+  host=$(hostname)
+  worker_targets=""
+  for ((w = 0; w < WORKERS; w++)); do
+    worker_targets="$worker_targets${worker_targets:+, }\"$host:$((19200 + SLURM_LOCALID * WORKERS + w))\""
+  done
+  targets="$SCENEMOTION_TARGETS_DIR/$JOB_NAME-rank$SLURM_PROCID.json"
+  mkdir -p "$SCENEMOTION_TARGETS_DIR"
+  cat > "$targets.partial" <<JSON
+[
+  {"targets": ["$host:$((19100 + SLURM_LOCALID))"], "labels": {"role": "trainer", "slurm_job_id": "$SLURM_JOB_ID"}},
+  {"targets": [$worker_targets], "labels": {"role": "worker", "slurm_job_id": "$SLURM_JOB_ID"}}
+]
+JSON
+  mv "$targets.partial" "$targets"
+fi
+
 # A trapped signal ends `wait` early; wait until the trainer is gone, then take its status.
 while kill -0 "$trainer" 2>/dev/null; do
   wait "$trainer"
@@ -43,4 +64,5 @@ if ((${#workers[@]} > 0)); then
   kill -TERM "${workers[@]}" 2>/dev/null
   wait "${workers[@]}" 2>/dev/null
 fi
+[ -z "$targets" ] || rm -f "$targets"
 exit "$status"
