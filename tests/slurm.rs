@@ -17,8 +17,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use scenemotion_e2e::{
-    TINY_MODEL, assert_same_weights, final_weights, free_port, generated_splits, http_get, newest_checkpoint, program,
-    root, run_ok, scenemotion_bin, workspace_root,
+    TINY_MODEL, assert_same_weights, final_weights, free_port, generated_splits, http_get,
+    largest_difference_from_the_union, newest_checkpoint, program, root, run_ok, scenemotion_bin, workspace_root,
 };
 
 /// The clusters share this machine's two cores: one job at a time keeps the timings honest.
@@ -194,15 +194,16 @@ fn run_overrides(out: &Path, train: &str, steps: u64) -> Vec<String> {
     o
 }
 
-/// The same run started by `scenemotion launch` on this machine: 2 trainers, a worker each.
-fn launched(out: &Path, train: &str, steps: u64) -> PathBuf {
+/// The same run started by `scenemotion launch` on this machine: `trainers` trainers, a worker
+/// each.
+fn launched(out: &Path, train: &str, steps: u64, trainers: usize) -> PathBuf {
     let config = workspace_root().join("configs/smoke.toml");
     let mut args: Vec<String> = vec![
         "launch".into(),
         "--config".into(),
         config.display().to_string(),
         "--trainers".into(),
-        "2".into(),
+        trainers.to_string(),
         "--workers".into(),
         "1".into(),
         "--metrics-base-port".into(),
@@ -247,7 +248,7 @@ fn jobs_on_one_node_and_on_two_complete_with_the_weights_of_launch_and_a_lost_no
     let one_worker = [("WORKERS", "1")];
 
     // The reference: the same world size launched on this machine.
-    let reference = launched(&work.path().join("launched"), &train, SHORT);
+    let reference = launched(&work.path().join("launched"), &train, SHORT, 2);
     let (_, reference) = final_weights(&reference, work.path());
 
     // One node, two tasks: Slurm records it COMPLETED with exit code 0, and the run's
@@ -291,6 +292,26 @@ fn jobs_on_one_node_and_on_two_complete_with_the_weights_of_launch_and_a_lost_no
     let (_, weights) = final_weights(&two, work.path());
     assert_same_weights(&weights, &reference, "the two-node job against the one-node job");
     eprintln!("two-node job {job}: COMPLETED on {}, weights equal to the one-node job's", record["NodeList"]);
+    eprintln!("  {}", cluster.records(job));
+
+    // Two nodes, two tasks each: the hierarchical all-reduce (shared memory within a node, TCP
+    // between the nodes' leaders) against four trainers launched on one machine (the same
+    // epochs: 20 steps at world size 4).
+    let (_, launched_four) = final_weights(&launched(&work.path().join("launched-4"), &train, SHORT, 4), work.path());
+    let four = work.path().join("two-by-two");
+    let job = cluster.sbatch(MULTI_NODE, &["--ntasks-per-node=2"], &run_overrides(&four, &train, SHORT), &one_worker);
+    assert_eq!(cluster.wait_until_done(job, Duration::from_secs(180)), "COMPLETED", "{}", cluster.output(job));
+    let output = cluster.output(job);
+    assert!(output.contains("Hierarchical"), "the ranks did not reduce hierarchically:\n{output}");
+    let (step, weights) = final_weights(&four, work.path());
+    assert_eq!(step, "step-00000020");
+    // The hierarchy sums each node's pair first, one machine's shared memory all four in rank
+    // order: the bits may differ, within the bound docs/distributed.md gives for summation order.
+    let (worst, name) = largest_difference_from_the_union(&weights, &launched_four);
+    assert!(worst <= 2e-4, "{name} differs by {worst:.2e} of its norm");
+    eprintln!(
+        "two-node job {job}, two tasks a node: reduced hierarchically; against 4 launched trainers, the largest difference {worst:.2e} of a tensor's norm ({name})"
+    );
     eprintln!("  {}", cluster.records(job));
 
     // A node lost: node 1's slurmd and its task killed once the job has checkpointed. Rank 0
@@ -345,7 +366,7 @@ fn a_time_limit_a_requeue_and_a_preemption_each_cost_only_the_step_in_flight() {
     let env = [("WORKERS", "1"), ("SCENEMOTION_TARGETS_DIR", targets.to_str().unwrap())];
 
     let started = Instant::now();
-    let reference = launched(&work.path().join("launched"), &train, LONG);
+    let reference = launched(&work.path().join("launched"), &train, LONG, 2);
     eprintln!("the undisturbed run ({LONG} steps, launched): {:?}", started.elapsed());
     let (_, reference) = final_weights(&reference, work.path());
 

@@ -130,8 +130,11 @@ start() {
     echo "MinJobAge=3600"
     # A lost node is marked down after 10 s without an answer.
     echo "SlurmdTimeout=10"
+    # Four CPUs a node whatever the machine has, so that two nodes of a 2-core machine run two
+    # tasks each.
+    echo "SlurmdParameters=config_overrides"
     for ((i = 0; i < nodes; i++)); do
-      echo "NodeName=$(node_name "$i") NodeAddr=$subnet.$((10 + i)) CPUs=2 State=UNKNOWN"
+      echo "NodeName=$(node_name "$i") NodeAddr=$subnet.$((10 + i)) CPUs=4 State=UNKNOWN"
     done
     echo "PartitionName=test Nodes=ALL Default=YES MaxTime=INFINITE State=UP"
   } > "$dir/slurm.conf"
