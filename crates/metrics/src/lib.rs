@@ -358,6 +358,11 @@ impl Mean {
         self.count += 1;
     }
 
+    fn merge(&mut self, other: &Mean) {
+        self.sum += other.sum;
+        self.count += other.count;
+    }
+
     /// 0 without values, as the official implementation reports a metric no group gave.
     fn value(&self) -> f64 {
         if self.count == 0 { 0.0 } else { self.sum / self.count as f64 }
@@ -401,6 +406,19 @@ struct Cell {
 }
 
 impl Cell {
+    fn merge(&mut self, other: &Cell) {
+        self.ade.merge(&other.ade);
+        self.fde.merge(&other.fde);
+        self.misses.merge(&other.misses);
+        self.overlaps.merge(&other.overlaps);
+        for (key, theirs) in &other.buckets {
+            let ours = self.buckets.entry(*key).or_default();
+            ours.confidences.extend_from_slice(&theirs.confidences);
+            ours.flags.extend_from_slice(&theirs.flags);
+            ours.ground_truths += theirs.ground_truths;
+        }
+    }
+
     /// Adds a group; one without a trajectory type (no valid ground truth after the current
     /// step) takes no part in mAP.
     fn add(&mut self, s: &GroupStep, bucket: Option<usize>) {
@@ -510,6 +528,15 @@ impl Accumulator {
             results.push(GroupResult { tracks: group.tracks.clone(), object_type, steps });
         }
         results
+    }
+
+    /// Adds everything `other` has seen (another rank's share of a split, say): the report is
+    /// that of both shares added to one accumulator, up to the order of the running sums.
+    pub fn merge(&mut self, other: &Accumulator) {
+        for (key, cell) in &other.cells {
+            self.cells.entry(*key).or_default().merge(cell);
+        }
+        self.groups += other.groups;
     }
 
     /// The report of everything added so far.

@@ -2,7 +2,8 @@
 
 use scenemotion_formats::{ObjectState, ObjectType, Scenario, Track};
 use scenemotion_metrics::{
-    GroupPrediction, JointMode, PREDICTION_STEPS, TrajectoryType, evaluate, speed_scale, track_step, trajectory_type,
+    Accumulator, GroupPrediction, JointMode, PREDICTION_STEPS, ScenarioTruth, TrajectoryType, evaluate, speed_scale,
+    track_step, trajectory_type,
 };
 
 /// A track driving along +x at `speed` m/s from `(x0, y0)`, valid at every step.
@@ -56,6 +57,56 @@ fn a_perfect_prediction_scores_perfectly_and_empty_breakdowns_are_minus_one() {
     assert_eq!(report["TYPE_PEDESTRIAN_5"].min_ade, -1.0);
     assert_eq!(report["TYPE_CYCLIST"].mean_average_precision, -1.0);
     assert_eq!(report["ALL"].min_ade, 0.0, "the average skips empty cells");
+}
+
+#[test]
+fn two_accumulators_merged_report_what_one_accumulator_of_both_shares_reports() {
+    // Four scenarios of a vehicle and a pedestrian, predicted 0.5 to 8 m off, so that every
+    // breakdown of both types has misses, hits and mAP candidates.
+    let shares: Vec<(ScenarioTruth, Vec<GroupPrediction>)> = (0..4)
+        .map(|i| {
+            let s = scenario(vec![
+                straight(1, ObjectType::Vehicle, 0.0, 0.0, 10.0),
+                straight(2, ObjectType::Pedestrian, 0.0, 20.0, 1.5),
+            ]);
+            let off = 0.5 + 2.5 * i as f32;
+            let groups = (0..2)
+                .map(|t| {
+                    let modes = vec![
+                        (0.6, vec![truth_shifted(&s.tracks[t], 0.0, off)]),
+                        (0.4, vec![truth_shifted(&s.tracks[t], off, 0.0)]),
+                    ];
+                    group(vec![t], modes)
+                })
+                .collect();
+            (ScenarioTruth::of(&s), groups)
+        })
+        .collect();
+    let mut one = Accumulator::new();
+    let mut ranks = [Accumulator::new(), Accumulator::new()];
+    for (i, (truth, groups)) in shares.iter().enumerate() {
+        one.add(truth, groups);
+        ranks[i % 2].add(truth, groups);
+    }
+    let [mut merged, other] = ranks;
+    merged.merge(&other);
+    assert_eq!(merged.groups(), one.groups());
+    let (a, b) = (one.report(), merged.report());
+    for (name, x) in &a {
+        let y = b[name];
+        let pairs = [
+            (x.min_ade, y.min_ade),
+            (x.min_fde, y.min_fde),
+            (x.miss_rate, y.miss_rate),
+            (x.overlap_rate, y.overlap_rate),
+            (x.mean_average_precision, y.mean_average_precision),
+            (x.soft_mean_average_precision, y.soft_mean_average_precision),
+        ];
+        for (p, q) in pairs {
+            assert!((p - q).abs() < 1e-12, "{name}: {x:?} against {y:?}");
+        }
+    }
+    assert!(a["TYPE_VEHICLE_15"].miss_rate > 0.0 && a["TYPE_VEHICLE_15"].miss_rate < 1.0, "{:?}", a["TYPE_VEHICLE_15"]);
 }
 
 #[test]
