@@ -92,6 +92,24 @@ fn synth_refuses_counts_past_its_limit_and_a_stopped_run_leaves_no_shard_under_i
     child.wait().unwrap();
     let names = entries(dir.path());
     assert!(!names.iter().any(|n| n.starts_with("training")), "a cut shard under its final name: {names:?}");
+
+    // Ctrl-C: the shards in progress are removed, partial files included, and the run exits as
+    // stopped on request.
+    let interrupted = dir.path().join("interrupted");
+    let child = Command::new(scenemotion_bin())
+        .args(["synth", "--out", interrupted.to_str().unwrap(), "--scenarios", "20000", "--shards", "4"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    // SAFETY: signalling the child this test started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let result = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert_eq!(result.status.code(), Some(75), "{stderr}");
+    assert!(stderr.contains("stopped on request (SIGINT): 0 of 4 shards written whole"), "{stderr}");
+    let names = entries(&interrupted);
+    assert!(names.is_empty(), "left behind: {names:?}");
 }
 
 #[test]

@@ -18,7 +18,7 @@ const SEED: u64 = 41;
 
 fn shard(dir: &Path, scenes: u64) -> (PathBuf, Vec<Scenario>) {
     let path = dir.join("validation.tfrecord-00000-of-00001");
-    scenemotion_synth::write_shard(&path, SEED, 0..scenes).unwrap();
+    scenemotion_synth::write_shard(&path, SEED, 0..scenes, None).unwrap();
     (path, (0..scenes).map(|i| scenemotion_synth::generate(SEED, i)).collect())
 }
 

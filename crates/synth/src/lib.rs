@@ -16,6 +16,7 @@ mod world;
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use scenemotion_formats::tfrecord::RecordWriter;
 use scenemotion_formats::{
@@ -328,26 +329,42 @@ pub fn shard_range(scenarios: u64, shard: usize, shards: usize) -> Range<u64> {
 }
 
 /// Writes the scenarios `indices` of the set seeded with `seed` to one shard; returns bytes
-/// written. The shard is written as `.partial-<name>` beside `path`, synced and renamed, so a
-/// file under the shard's name is always whole; a failed write removes the partial file (one
-/// left by a killed process is overwritten by the next write of that shard).
-pub fn write_shard(path: &Path, seed: u64, indices: Range<u64>) -> Result<u64, FormatError> {
+/// written, or `None` when `stop` was set before the shard was complete. The shard is written as
+/// `.partial-<name>` beside `path`, synced and renamed, so a file under the shard's name is
+/// always whole; a failed or stopped write removes the partial file (one left by a killed
+/// process is overwritten by the next write of that shard).
+pub fn write_shard(
+    path: &Path,
+    seed: u64,
+    indices: Range<u64>,
+    stop: Option<&AtomicBool>,
+) -> Result<Option<u64>, FormatError> {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let partial = path.with_file_name(format!(".partial-{name}"));
-    let written = write_records(&partial, seed, indices).and_then(|bytes| {
-        std::fs::rename(&partial, path).map_err(|e| FormatError::io(path, e))?;
+    let written = write_records(&partial, seed, indices, stop).and_then(|bytes| {
+        if bytes.is_some() {
+            std::fs::rename(&partial, path).map_err(|e| FormatError::io(path, e))?;
+        }
         Ok(bytes)
     });
-    if written.is_err() {
+    if !matches!(written, Ok(Some(_))) {
         let _ = std::fs::remove_file(&partial);
     }
     written
 }
 
-fn write_records(path: &Path, seed: u64, indices: Range<u64>) -> Result<u64, FormatError> {
+fn write_records(
+    path: &Path,
+    seed: u64,
+    indices: Range<u64>,
+    stop: Option<&AtomicBool>,
+) -> Result<Option<u64>, FormatError> {
     let mut writer = RecordWriter::create(path)?;
     let mut bytes = 0;
     for index in indices {
+        if stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
+            return Ok(None);
+        }
         let record = encode_scenario(&generate(seed, index));
         bytes += record.len() as u64 + 16;
         writer.write(&record)?;
@@ -357,7 +374,7 @@ fn write_records(path: &Path, seed: u64, indices: Range<u64>) -> Result<u64, For
         .map_err(|e| FormatError::io(path, e.into_error()))?
         .sync_all()
         .map_err(|e| FormatError::io(path, e))?;
-    Ok(bytes)
+    Ok(Some(bytes))
 }
 
 #[cfg(test)]
@@ -380,7 +397,7 @@ mod tests {
     fn a_shard_appears_under_its_name_only_whole() {
         let dir = tempfile::tempdir().unwrap();
         let path = shard_path(dir.path(), "training", 0, 1);
-        write_shard(&path, 3, 0..2).unwrap();
+        assert!(write_shard(&path, 3, 0..2, None).unwrap().is_some());
         let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, [path.file_name().unwrap()], "no partial file is left");
         let mut reader = scenemotion_formats::tfrecord::RecordReader::open(&path).unwrap();
@@ -391,7 +408,15 @@ mod tests {
         assert_eq!(records, [encode_scenario(&generate(3, 0)), encode_scenario(&generate(3, 1))]);
 
         let into_nothing = dir.path().join("missing-folder").join("x.tfrecord-00000-of-00001");
-        assert!(write_shard(&into_nothing, 3, 0..1).is_err());
+        assert!(write_shard(&into_nothing, 3, 0..1, None).is_err());
+    }
+
+    #[test]
+    fn a_stopped_shard_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = shard_path(dir.path(), "training", 0, 1);
+        assert_eq!(write_shard(&path, 3, 0..2, Some(&AtomicBool::new(true))).unwrap(), None);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "neither the shard nor its partial file");
     }
 
     #[test]

@@ -41,7 +41,7 @@ fn ensure_set(dir: &Path, split: &str, scenarios: u64, seed: u64) -> anyhow::Res
     let present = (0..shards).all(|s| scenemotion_synth::shard_path(dir, split, s, shards).is_file());
     if !present {
         tracing::info!(scenarios, "generating the {split} set in {}", dir.display());
-        write_set(dir, split, scenarios, shards, seed)?;
+        write_set(dir, split, scenarios, shards, seed, None)?;
     }
     Ok(dir.join(format!("{split}.tfrecord-*-of-{shards:05}")).display().to_string())
 }

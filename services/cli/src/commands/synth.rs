@@ -4,6 +4,7 @@ use std::time::Instant;
 use anyhow::Context;
 
 use crate::shared::generated::{write_av2_set, write_set};
+use crate::shared::stop::{self, Signals};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,7 +54,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     anyhow::ensure!(args.dataset == "womd", "unknown dataset `{}`: expected womd or av2", args.dataset);
-    let bytes = write_set(&args.out, &args.split, args.scenarios, args.shards, args.seed)?;
+    // Ctrl-C or SIGTERM: the shards in progress are given up and removed, the whole ones kept.
+    stop::install(Signals::Stop);
+    let bytes = write_set(&args.out, &args.split, args.scenarios, args.shards, args.seed, Some(stop::flag()))?;
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!(
         scenarios = args.scenarios,

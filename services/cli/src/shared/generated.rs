@@ -2,30 +2,48 @@
 
 use std::path::{Path, PathBuf};
 
+use std::sync::atomic::AtomicBool;
+
 use anyhow::Context;
 use rayon::prelude::*;
 
 use super::progress;
+use super::stop::StoppedOnRequest;
 
 /// Writes `scenarios` generated scenarios of `split` into `shards` shards under `out`, in
-/// parallel; returns the bytes written.
-pub fn write_set(out: &Path, split: &str, scenarios: u64, shards: usize, seed: u64) -> anyhow::Result<u64> {
+/// parallel; returns the bytes written. Once `stop` is set, the shards in progress are given up
+/// and removed, and it fails with `StoppedOnRequest` saying how many were written whole.
+pub fn write_set(
+    out: &Path,
+    split: &str,
+    scenarios: u64,
+    shards: usize,
+    seed: u64,
+    stop: Option<&AtomicBool>,
+) -> anyhow::Result<u64> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let bar = progress(shards as u64, "synth shards");
-    let bytes: u64 = (0..shards)
+    let written: Vec<Option<u64>> = (0..shards)
         .into_par_iter()
         .map(|shard| {
             let path = scenemotion_synth::shard_path(out, split, shard, shards);
             let range = scenemotion_synth::shard_range(scenarios, shard, shards);
-            let bytes = scenemotion_synth::write_shard(&path, seed, range)?;
+            let bytes = scenemotion_synth::write_shard(&path, seed, range, stop)?;
             bar.inc(1);
             Ok(bytes)
         })
-        .collect::<anyhow::Result<Vec<u64>>>()?
-        .into_iter()
-        .sum();
+        .collect::<anyhow::Result<_>>()?;
     bar.finish_and_clear();
-    Ok(bytes)
+    let whole = written.iter().flatten().count();
+    if whole < shards {
+        return Err(StoppedOnRequest(format!(
+            "stopped on request ({}): {whole} of {shards} shards written whole under {}; the shards in progress were removed",
+            super::stop::requested_by().unwrap_or("a stop request"),
+            out.display()
+        ))
+        .into());
+    }
+    Ok(written.iter().flatten().sum())
 }
 
 /// Writes `scenarios` generated scenes in the AV2 layout under `out/<split>/`: the first
