@@ -236,7 +236,12 @@ const MULTI_NODE: &str = "deploy/slurm/multi-node.sbatch";
 const BATCHES_PER_EPOCH: u64 = 4;
 const SHORT: u64 = 40;
 const MEDIUM: u64 = 200;
-const LONG: u64 = 700;
+/// The time-limit case needs a run that outlasts the signal's arrival (10 to 40 s into a start,
+/// by Slurm's 30 s checks): the steps of a minute of work on this machine, found by a timed run
+/// of `CALIBRATION` steps, and never fewer than `LONG_AT_LEAST`.
+const CALIBRATION: u64 = 200;
+const LONG_AT_LEAST: u64 = 700;
+const LONG_SECONDS: f64 = 60.0;
 
 #[test]
 fn jobs_on_one_node_and_on_two_complete_with_the_weights_of_launch_and_a_lost_node_is_resumed() {
@@ -366,8 +371,16 @@ fn a_time_limit_a_requeue_and_a_preemption_each_cost_only_the_step_in_flight() {
     let env = [("WORKERS", "1"), ("SCENEMOTION_TARGETS_DIR", targets.to_str().unwrap())];
 
     let started = Instant::now();
-    let reference = launched(&work.path().join("launched"), &train, LONG, 2);
-    eprintln!("the undisturbed run ({LONG} steps, launched): {:?}", started.elapsed());
+    launched(&work.path().join("calibration"), &train, CALIBRATION, 2);
+    let per_second = CALIBRATION as f64 / started.elapsed().as_secs_f64();
+    let long = ((LONG_SECONDS * per_second) as u64).div_ceil(BATCHES_PER_EPOCH) * BATCHES_PER_EPOCH;
+    let long = long.max(LONG_AT_LEAST);
+    let started = Instant::now();
+    let reference = launched(&work.path().join("launched"), &train, long, 2);
+    eprintln!(
+        "the undisturbed run ({long} steps, launched; {per_second:.1} steps/s with start-up in the calibration): {:?}",
+        started.elapsed()
+    );
     let (_, reference) = final_weights(&reference, work.path());
 
     // A time limit of a minute, the signal 20 s before it (Slurm sends it up to a minute early,
@@ -378,7 +391,7 @@ fn a_time_limit_a_requeue_and_a_preemption_each_cost_only_the_step_in_flight() {
     let job = cluster.sbatch(
         ONE_NODE,
         &["--ntasks-per-node=2", "--time=1", "--signal=USR1@20"],
-        &run_overrides(&limited, &train, LONG),
+        &run_overrides(&limited, &train, long),
         &env,
     );
     assert_eq!(cluster.wait_until_done(job, Duration::from_secs(400)), "COMPLETED", "{}", cluster.output(job));
@@ -407,7 +420,7 @@ fn a_time_limit_a_requeue_and_a_preemption_each_cost_only_the_step_in_flight() {
     // `scancel --signal=TERM` in its second start.
     let preempted = work.path().join("preempted");
     let started = Instant::now();
-    let job = cluster.sbatch(ONE_NODE, &["--ntasks-per-node=2"], &run_overrides(&preempted, &train, LONG), &env);
+    let job = cluster.sbatch(ONE_NODE, &["--ntasks-per-node=2"], &run_overrides(&preempted, &train, long), &env);
     wait_for_file(&checkpoint(&preempted, 20), Duration::from_secs(120));
 
     // Meanwhile, a running task answers a scrape on its local rank's port, and its targets
