@@ -10,6 +10,7 @@ Exits non-zero when any breakdown differs by more than --tolerance (default 1e-4
 """
 import argparse
 import json
+import pathlib
 import sys
 
 import numpy as np
@@ -19,20 +20,8 @@ from waymo_open_dataset.metrics.ops import py_metrics_ops
 from waymo_open_dataset.metrics.python import config_util_py
 from waymo_open_dataset.protos import motion_metrics_pb2, motion_submission_pb2, scenario_pb2
 
-CONFIG = """
-track_steps_per_second: 10
-prediction_steps_per_second: 2
-track_history_samples: 10
-track_future_samples: 80
-speed_lower_bound: 1.4
-speed_upper_bound: 11.0
-speed_scale_lower: 0.5
-speed_scale_upper: 1.0
-step_configurations { measurement_step: 5 lateral_miss_threshold: 1.0 longitudinal_miss_threshold: 2.0 }
-step_configurations { measurement_step: 9 lateral_miss_threshold: 1.8 longitudinal_miss_threshold: 3.6 }
-step_configurations { measurement_step: 15 lateral_miss_threshold: 3.0 longitudinal_miss_threshold: 6.0 }
-max_predictions: 6
-"""
+# The challenge's config, in the text format (shared with the Python package's fixtures).
+CONFIG = (pathlib.Path(__file__).resolve().parents[1] / "python" / "tests" / "fixtures" / "challenge_config.txt").read_text()
 
 
 def groups(p):

@@ -19,20 +19,8 @@ from waymo_open_dataset.metrics.ops import py_metrics_ops
 from waymo_open_dataset.metrics.python import config_util_py
 from waymo_open_dataset.protos import motion_metrics_pb2
 
-CHALLENGE = """
-track_steps_per_second: 10
-prediction_steps_per_second: 2
-track_history_samples: 10
-track_future_samples: 80
-speed_lower_bound: 1.4
-speed_upper_bound: 11.0
-speed_scale_lower: 0.5
-speed_scale_upper: 1.0
-step_configurations { measurement_step: 5 lateral_miss_threshold: 1.0 longitudinal_miss_threshold: 2.0 }
-step_configurations { measurement_step: 9 lateral_miss_threshold: 1.8 longitudinal_miss_threshold: 3.6 }
-step_configurations { measurement_step: 15 lateral_miss_threshold: 3.0 longitudinal_miss_threshold: 6.0 }
-max_predictions: 6
-"""
+# The challenge's config, in the text format; tools/compare_waymo_metrics.py reads it too.
+CHALLENGE = (pathlib.Path(__file__).parent / "fixtures" / "challenge_config.txt").read_text()
 
 SIZES = {1: (4.5, 2.0), 2: (0.8, 0.8), 3: (1.9, 0.7), 4: (2.0, 1.0), 0: (3.0, 1.5)}
 
@@ -149,7 +137,6 @@ def main(out):
                             config=np.frombuffer(config.SerializeToString(), np.uint8),
                             names=np.array(names))
         print(name, {k: np.round(v, 4).tolist()[:3] for k, v in outputs.items()})
-    (out / "challenge_config.txt").write_text(CHALLENGE.lstrip())
     (out / "challenge_config.bin").write_bytes(config.SerializeToString())
 
 
