@@ -100,6 +100,16 @@ fn generated_av2_scenes_index_and_corrupt_folders_are_named_or_counted() {
     let out = run(&["index", val.to_str().unwrap(), "--out", index.to_str().unwrap(), "--skip-corrupt"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stderr).contains("skipped 2"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // A flipped byte inside a page of a scene we wrote: its digest names the file as damaged.
+    let parquet = folders[3].join(format!("scenario_{}.parquet", folders[3].file_name().unwrap().to_string_lossy()));
+    let mut bytes = std::fs::read(&parquet).unwrap();
+    bytes[200] ^= 0x04;
+    std::fs::write(&parquet, &bytes).unwrap();
+    let out = run(&["inspect", folders[3].to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a damaged scene was read");
+    assert!(stderr.contains(&*parquet.to_string_lossy()) && stderr.contains("do not match the SHA-256"), "{stderr}");
 }
 
 #[test]
@@ -171,7 +181,6 @@ fn av2_trains_in_process_from_a_cache_and_from_workers_alike_and_refuses_mixed_d
     );
 }
 
-/// Whether python3 can import `module`.
 #[test]
 fn av2_submissions_and_metrics_on_the_real_sample() {
     let Some(shared) = shared_data("av2_submissions_and_metrics_on_the_real_sample") else { return };
@@ -246,6 +255,13 @@ fn av2_submissions_and_metrics_on_the_real_sample() {
     // Wrong submissions are refused, naming the scenario (and track).
     let other = file("other.parquet");
     run_ok(&["submit", "--model", "constant-velocity", "--data", generated, "--out", &other]);
+    let mut damaged = std::fs::read(&other).unwrap();
+    damaged[200] ^= 0x04;
+    let damaged_path = file("damaged.parquet");
+    std::fs::write(&damaged_path, &damaged).unwrap();
+    let out = run(&["metrics", "--submission", &damaged_path, "--data", generated]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("do not match the SHA-256"), "a damaged submission: {stderr}");
     let out = run(&["metrics", "--submission", &other, "--data", sample]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(

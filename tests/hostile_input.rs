@@ -113,6 +113,59 @@ fn synth_refuses_counts_past_its_limit_and_a_stopped_run_leaves_no_shard_under_i
 }
 
 #[test]
+fn a_stopped_or_killed_av2_synth_leaves_only_whole_scenes() {
+    let dir = tempfile::tempdir().unwrap();
+    let start = |out: &Path| {
+        Command::new(scenemotion_bin())
+            .args(["synth", "--dataset", "av2", "--out", out.to_str().unwrap(), "--scenarios", "20000"])
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let whole_scenes = |split: &Path| {
+        for name in entries(split) {
+            assert!(!name.starts_with(".partial-"), "left behind: {name}");
+            let files = entries(&split.join(&name));
+            assert_eq!(files, [format!("log_map_archive_{name}.json"), format!("scenario_{name}.parquet")]);
+        }
+        entries(split).len()
+    };
+
+    // Ctrl-C: the scene in progress is given up; the run exits as stopped on request.
+    let interrupted = dir.path().join("interrupted");
+    let child = start(&interrupted);
+    std::thread::sleep(Duration::from_secs(4));
+    // SAFETY: signalling the child this test started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let result = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert_eq!(result.status.code(), Some(75), "{stderr}");
+    let written = whole_scenes(&interrupted.join("training"));
+    assert!(written > 0, "nothing written in 4 s: {stderr}");
+    assert!(
+        stderr.contains(&format!("stopped on request (SIGINT): {written} of 20000 scenes written whole")),
+        "{stderr}"
+    );
+
+    // Killed: at most the hidden folder of the scene in progress is left, and readers skip it.
+    let killed = dir.path().join("killed");
+    let mut child = start(&killed);
+    std::thread::sleep(Duration::from_secs(4));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let split = killed.join("training");
+    let visible: Vec<String> = entries(&split).into_iter().filter(|n| !n.starts_with(".partial-")).collect();
+    assert!(!visible.is_empty());
+    for name in &visible {
+        assert_eq!(entries(&split.join(name)).len(), 2, "{name} is not whole");
+    }
+    let index = dir.path().join("killed.arrow");
+    run_ok(&["index", split.to_str().unwrap(), "--out", index.to_str().unwrap()]);
+    let inspect = run_ok(&["inspect", split.to_str().unwrap()]);
+    assert_eq!(inspect.matches("AV2 scenario").count(), visible.len(), "{inspect}");
+}
+
+#[test]
 fn render_refuses_a_size_it_cannot_draw_before_making_its_folder() {
     let dir = tempfile::tempdir().unwrap();
     let pictures = dir.path().join("pictures");

@@ -17,6 +17,8 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
+use scenemotion_formats::parquet_digest::{Hashing, close_with_digest};
+use scenemotion_formats::whole_file::PartialFile;
 use scenemotion_metrics::av2::{Av2Accumulator, Av2Error, Av2Truth, FUTURE_STEPS, Prediction};
 
 use crate::EvalError;
@@ -194,11 +196,11 @@ struct Columns {
     rows: usize,
 }
 
-/// Writes a submission entry by entry; nothing is at `out` until `finish` renames it there.
+/// Writes a submission entry by entry, with the pages' digest in its footer
+/// (`scenemotion_formats::parquet_digest`); nothing is at `out` until `finish`.
 pub struct Av2SubmissionWriter {
-    out: PathBuf,
     staged: PathBuf,
-    writer: parquet::arrow::ArrowWriter<File>,
+    writer: parquet::arrow::ArrowWriter<Hashing<PartialFile>>,
     columns: Columns,
     schema: Arc<Schema>,
     pub entries: usize,
@@ -206,16 +208,15 @@ pub struct Av2SubmissionWriter {
 
 impl Av2SubmissionWriter {
     pub fn create(out: &Path) -> Result<Self, EvalError> {
-        let staged = out.with_extension("parquet.partial");
-        let file =
-            File::create(&staged).map_err(|e| EvalError::Format(scenemotion_formats::FormatError::io(&staged, e)))?;
+        let staged = scenemotion_formats::whole_file::partial_path(out);
+        let file = PartialFile::create(out)?;
         let schema = schema();
         let props = parquet::file::properties::WriterProperties::builder()
             .set_compression(parquet::basic::Compression::SNAPPY)
             .build();
-        let writer =
-            parquet::arrow::ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(parquet_error(&staged))?;
-        Ok(Av2SubmissionWriter { out: out.to_owned(), staged, writer, columns: Columns::default(), schema, entries: 0 })
+        let writer = parquet::arrow::ArrowWriter::try_new(Hashing::new(file), schema.clone(), Some(props))
+            .map_err(parquet_error(&staged))?;
+        Ok(Av2SubmissionWriter { staged, writer, columns: Columns::default(), schema, entries: 0 })
     }
 
     /// Checks the entry against its scenario and appends it.
@@ -257,9 +258,8 @@ impl Av2SubmissionWriter {
 
     pub fn finish(mut self) -> Result<(), EvalError> {
         self.flush()?;
-        self.writer.close().map_err(parquet_error(&self.staged))?;
-        std::fs::rename(&self.staged, &self.out)
-            .map_err(|e| EvalError::Format(scenemotion_formats::FormatError::io(&self.out, e)))
+        let file = close_with_digest(self.writer).map_err(parquet_error(&self.staged))?;
+        Ok(file.commit()?)
     }
 }
 
@@ -284,10 +284,10 @@ fn floats(array: &dyn Array, path: &Path, row: usize) -> Result<Vec<f64>, EvalEr
 /// Reads a submission into its entries by scenario id, tracks and rows in file order.
 pub fn read_av2_submission(path: &Path) -> Result<HashMap<String, Av2Entry>, EvalError> {
     let file = File::open(path).map_err(|e| EvalError::Format(scenemotion_formats::FormatError::io(path, e)))?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(parquet_error(path))?
-        .build()
-        .map_err(parquet_error(path))?;
+    let builder =
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).map_err(parquet_error(path))?;
+    scenemotion_formats::parquet_digest::verify(path, builder.metadata())?;
+    let reader = builder.build().map_err(parquet_error(path))?;
     let mut entries: HashMap<String, Av2Entry> = HashMap::new();
     let mut row = 0usize;
     for batch in reader {

@@ -175,6 +175,7 @@ struct TrackBuilder {
 fn read_tracks(path: &Path) -> Result<Av2Scenario, FormatError> {
     let file = File::open(path).map_err(|e| FormatError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| av2_error(path, e.to_string()))?;
+    crate::parquet_digest::verify(path, builder.metadata())?;
     let metadata = builder.metadata().clone();
     let created_by = metadata.file_metadata().created_by().map(str::to_owned);
     let codecs = match metadata.row_groups().first() {
@@ -523,8 +524,8 @@ fn read_map(path: &Path) -> Result<Av2Map, FormatError> {
 }
 
 /// The scenario folders of `root`: `root` itself if it holds a scenario's parquet file, else
-/// every folder inside it, sorted (each of which must be a scenario: reading an incomplete one
-/// is an error naming the file that is missing).
+/// every folder inside it but those still being written (`whole_file`), sorted (each of which
+/// must be a scenario: reading an incomplete one is an error naming the file that is missing).
 pub fn scenario_dirs(root: &Path) -> Result<Vec<PathBuf>, FormatError> {
     if is_scenario_dir(root) {
         return Ok(vec![root.to_owned()]);
@@ -532,7 +533,7 @@ pub fn scenario_dirs(root: &Path) -> Result<Vec<PathBuf>, FormatError> {
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| FormatError::io(root, e))?
         .filter_map(|entry| entry.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
+        .filter(|p| p.is_dir() && !crate::whole_file::is_partial(p))
         .collect();
     dirs.sort();
     Ok(dirs)

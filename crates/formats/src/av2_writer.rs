@@ -10,6 +10,7 @@
 //! pedestrian crossings; road lines, stop signs and speed bumps have no AV2 counterpart.
 
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -22,7 +23,9 @@ use serde::Serialize;
 
 use crate::av2::{AV2_CURRENT_INDEX, AV2_STEPS, Av2MapCounts, Av2Scenario};
 use crate::error::FormatError;
+use crate::parquet_digest::{Hashing, close_with_digest};
 use crate::scenario::*;
+use crate::whole_file::PartialDir;
 
 /// WOMD steps of a generated scene that fit the AV2 layout: 0..=70.
 const WOMD_STEPS_USED: usize = AV2_STEPS - (AV2_CURRENT_INDEX - 10);
@@ -243,13 +246,14 @@ fn map_json(features: &[MapFeature]) -> MapJson {
 }
 
 /// Writes `<root>/<id>/scenario_<id>.parquet` and `log_map_archive_<id>.json` (AV2's column
-/// layout: a row per track and step where the track has a state, snappy-compressed) and
-/// returns the folder. The same scenario gives the same bytes.
+/// layout: a row per track and step where the track has a state, snappy-compressed, with the
+/// pages' digest in the footer: `parquet_digest`) and returns the folder. The folder appears
+/// whole or not at all (`whole_file`). The same scenario gives the same bytes.
 pub fn write_scenario_dir(root: &Path, a: &Av2Scenario) -> Result<std::path::PathBuf, FormatError> {
     let s = &a.scenario;
     let id = &s.scenario_id;
-    let dir = root.join(id);
-    std::fs::create_dir_all(&dir).map_err(|e| FormatError::io(&dir, e))?;
+    let scene = PartialDir::create(&root.join(id))?;
+    let dir = scene.dir();
     let parquet_path = dir.join(format!("scenario_{id}.parquet"));
     let (mut observed, mut track_id, mut object_type, mut category) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut timestep, mut px, mut py, mut heading, mut vx, mut vy) =
@@ -298,13 +302,17 @@ pub fn write_scenario_dir(root: &Path, a: &Av2Scenario) -> Result<std::path::Pat
         .map_err(|e| av2_error(&parquet_path, e.to_string()))?;
     let file = std::fs::File::create(&parquet_path).map_err(|e| FormatError::io(&parquet_path, e))?;
     let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
-    let mut writer =
-        ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| av2_error(&parquet_path, e.to_string()))?;
+    let mut writer = ArrowWriter::try_new(Hashing::new(file), schema, Some(props))
+        .map_err(|e| av2_error(&parquet_path, e.to_string()))?;
     writer.write(&batch).map_err(|e| av2_error(&parquet_path, e.to_string()))?;
-    writer.close().map_err(|e| av2_error(&parquet_path, e.to_string()))?;
+    let file = close_with_digest(writer).map_err(|e| av2_error(&parquet_path, e.to_string()))?;
+    file.sync_all().map_err(|e| FormatError::io(&parquet_path, e))?;
 
     let map_path = dir.join(format!("log_map_archive_{id}.json"));
     let json = serde_json::to_vec(&map_json(&s.map_features)).map_err(|e| av2_error(&map_path, e.to_string()))?;
-    std::fs::write(&map_path, json).map_err(|e| FormatError::io(&map_path, e))?;
-    Ok(dir)
+    let mut map = std::fs::File::create(&map_path).map_err(|e| FormatError::io(&map_path, e))?;
+    map.write_all(&json).and_then(|()| map.sync_all()).map_err(|e| FormatError::io(&map_path, e))?;
+    let path = scene.path().to_owned();
+    scene.commit()?;
+    Ok(path)
 }

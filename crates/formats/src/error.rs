@@ -24,6 +24,9 @@ pub enum FormatError {
     Av2 { path: PathBuf, message: String },
     #[error("{}: {message}", path.display())]
     Index { path: PathBuf, message: String },
+    /// A file whose bytes do not match the digest its writer recorded.
+    #[error("{}: {message}", path.display())]
+    Damaged { path: PathBuf, message: String },
     /// A challenge submission file that does not decode.
     #[error("{}: not a valid submission: field at byte {offset}: {error}", path.display())]
     Submission { path: PathBuf, offset: u64, error: DecodeError },
@@ -37,7 +40,7 @@ impl FormatError {
     /// True for errors confined to one record (or one AV2 scenario folder), after which the
     /// rest of a split can still be read.
     pub fn is_record_error(&self) -> bool {
-        matches!(self, FormatError::Record { .. } | FormatError::Av2 { .. })
+        matches!(self, FormatError::Record { .. } | FormatError::Av2 { .. } | FormatError::Damaged { .. })
     }
 }
 

@@ -8,10 +8,12 @@ pub mod av2;
 pub mod av2_writer;
 pub mod error;
 pub mod index;
+pub mod parquet_digest;
 pub mod report;
 pub mod scenario;
 pub mod submission;
 pub mod tfrecord;
+pub mod whole_file;
 pub mod wire;
 pub mod womd;
 

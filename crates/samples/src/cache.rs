@@ -3,9 +3,12 @@
 //! scene's index in the split), `scenario_id` utf8, `status` uint8 (0 built, 1 skipped), then
 //! one fixed-size-list column per batch array, named and typed as `layout::Array`, holding the
 //! scene's rows of that array (for per-view arrays, all views of the scene, view-major).
-//! `manifest.json` lists the shards with their scene counts and the view dimensions.
+//! `manifest.json` lists the shards with their scene counts and the view dimensions. Shards
+//! and the manifest appear whole or not at all (`scenemotion_formats::whole_file`), and the
+//! manifest is written last.
 
 use std::fs::File;
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -16,6 +19,7 @@ use arrow_ipc::CompressionType;
 use arrow_ipc::reader::FileReader;
 use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use arrow_schema::{DataType, Field, Schema};
+use scenemotion_formats::whole_file::PartialFile;
 
 use crate::layout::{Array, BatchRef, DType, Dims, Layout, SceneMut};
 use crate::views::Ranking;
@@ -87,7 +91,7 @@ pub fn write_shard(path: &Path, batch: &BatchRef<'_>) -> Result<()> {
     let options = IpcWriteOptions::default()
         .try_with_compression(Some(CompressionType::ZSTD))
         .map_err(|e| cache_error(path, e))?;
-    let file = File::create(path).map_err(|e| cache_error(path, e))?;
+    let file = BufWriter::with_capacity(1 << 20, PartialFile::create(path)?);
     let mut writer = FileWriter::try_new_with_options(file, &schema, options).map_err(|e| cache_error(path, e))?;
     let layout = Layout::new(dims, batch.scenes);
     let bytes = batch.as_bytes();
@@ -118,7 +122,8 @@ pub fn write_shard(path: &Path, batch: &BatchRef<'_>) -> Result<()> {
         let record = RecordBatch::try_new(schema.clone(), columns).map_err(|e| cache_error(path, e))?;
         writer.write(&record).map_err(|e| cache_error(path, e))?;
     }
-    writer.finish().map_err(|e| cache_error(path, e))?;
+    let file = writer.into_inner().map_err(|e| cache_error(path, e))?;
+    file.into_inner().map_err(|e| cache_error(path, e.into_error()))?.commit()?;
     Ok(())
 }
 
@@ -136,7 +141,9 @@ pub fn write_manifest(dir: &Path, dims: &Dims, ranking: Ranking, shards: &[Shard
         shards: shards.to_vec(),
     };
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| cache_error(&path, e))?;
-    std::fs::write(&path, text).map_err(|e| cache_error(&path, e))
+    let mut file = PartialFile::create(&path)?;
+    file.write_all(text.as_bytes()).map_err(|e| cache_error(&path, e))?;
+    Ok(file.commit()?)
 }
 
 /// A cache folder opened for random access by scene index.

@@ -14,11 +14,13 @@ mod geometry;
 mod sim;
 mod world;
 
+use std::io::BufWriter;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use scenemotion_formats::tfrecord::RecordWriter;
+use scenemotion_formats::whole_file::PartialFile;
 use scenemotion_formats::{
     Dataset, Difficulty, DynamicMapState, FormatError, Lane, LaneNeighbor, LaneType, MapFeature, MapFeatureKind,
     MapPoint, ObjectState, ObjectType, RequiredPrediction, RoadEdge, RoadEdgeType, RoadLine, RoadLineType, Scenario,
@@ -329,37 +331,15 @@ pub fn shard_range(scenarios: u64, shard: usize, shards: usize) -> Range<u64> {
 }
 
 /// Writes the scenarios `indices` of the set seeded with `seed` to one shard; returns bytes
-/// written, or `None` when `stop` was set before the shard was complete. The shard is written as
-/// `.partial-<name>` beside `path`, synced and renamed, so a file under the shard's name is
-/// always whole; a failed or stopped write removes the partial file (one left by a killed
-/// process is overwritten by the next write of that shard).
+/// written, or `None` when `stop` was set before the shard was complete. A file under the
+/// shard's name is always whole (`whole_file`): a failed or stopped write leaves nothing.
 pub fn write_shard(
     path: &Path,
     seed: u64,
     indices: Range<u64>,
     stop: Option<&AtomicBool>,
 ) -> Result<Option<u64>, FormatError> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let partial = path.with_file_name(format!(".partial-{name}"));
-    let written = write_records(&partial, seed, indices, stop).and_then(|bytes| {
-        if bytes.is_some() {
-            std::fs::rename(&partial, path).map_err(|e| FormatError::io(path, e))?;
-        }
-        Ok(bytes)
-    });
-    if !matches!(written, Ok(Some(_))) {
-        let _ = std::fs::remove_file(&partial);
-    }
-    written
-}
-
-fn write_records(
-    path: &Path,
-    seed: u64,
-    indices: Range<u64>,
-    stop: Option<&AtomicBool>,
-) -> Result<Option<u64>, FormatError> {
-    let mut writer = RecordWriter::create(path)?;
+    let mut writer = RecordWriter::new(BufWriter::with_capacity(1 << 20, PartialFile::create(path)?), path);
     let mut bytes = 0;
     for index in indices {
         if stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
@@ -369,11 +349,8 @@ fn write_records(
         bytes += record.len() as u64 + 16;
         writer.write(&record)?;
     }
-    let file = writer.finish()?;
-    file.into_inner()
-        .map_err(|e| FormatError::io(path, e.into_error()))?
-        .sync_all()
-        .map_err(|e| FormatError::io(path, e))?;
+    let file = writer.finish()?.into_inner().map_err(|e| FormatError::io(path, e.into_error()))?;
+    file.commit()?;
     Ok(Some(bytes))
 }
 

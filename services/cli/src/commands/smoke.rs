@@ -55,7 +55,7 @@ fn ensure_av2_set(dir: &Path, split: &str, scenarios: u64, seed: u64) -> anyhow:
             std::fs::remove_dir_all(&folder).with_context(|| format!("removing {}", folder.display()))?;
         }
         tracing::info!(scenarios, "generating the {split} set in {} (AV2 layout)", dir.display());
-        let (_, skipped) = write_av2_set(dir, split, scenarios, seed)?;
+        let (_, skipped) = write_av2_set(dir, split, scenarios, seed, None)?;
         tracing::info!(skipped, "generated scenes without a fully observed track to predict were left out");
     }
     Ok(folder.display().to_string())

@@ -33,6 +33,11 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.dataset == "womd" || args.dataset == "av2",
+        "unknown dataset `{}`: expected womd or av2",
+        args.dataset
+    );
     anyhow::ensure!(args.shards > 0, "--shards must be at least 1");
     anyhow::ensure!(args.scenarios >= args.shards as u64, "--scenarios must be at least --shards");
     anyhow::ensure!(
@@ -42,8 +47,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     check_free_space(&args.out, args.scenarios)?;
     let started = Instant::now();
+    // Ctrl-C or SIGTERM: the shards (or scenes) in progress are given up and removed, the whole
+    // ones kept.
+    stop::install(Signals::Stop);
     if args.dataset == "av2" {
-        let (dir, skipped) = write_av2_set(&args.out, &args.split, args.scenarios, args.seed)?;
+        let (dir, skipped) = write_av2_set(&args.out, &args.split, args.scenarios, args.seed, Some(stop::flag()))?;
         tracing::info!(
             scenarios = args.scenarios,
             skipped,
@@ -53,9 +61,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    anyhow::ensure!(args.dataset == "womd", "unknown dataset `{}`: expected womd or av2", args.dataset);
-    // Ctrl-C or SIGTERM: the shards in progress are given up and removed, the whole ones kept.
-    stop::install(Signals::Stop);
     let bytes = write_set(&args.out, &args.split, args.scenarios, args.shards, args.seed, Some(stop::flag()))?;
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!(

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use rayon::prelude::*;
@@ -48,13 +48,22 @@ pub fn write_set(
 
 /// Writes `scenarios` generated scenes in the AV2 layout under `out/<split>/`: the first
 /// scenes of the seeded set that have a track seen now and at all 60 future steps (the others
-/// are skipped and counted). Returns the split folder and the count of skipped scenes.
-pub fn write_av2_set(out: &Path, split: &str, scenarios: u64, seed: u64) -> anyhow::Result<(PathBuf, u64)> {
+/// are skipped and counted). Returns the split folder and the count of skipped scenes. Each
+/// scene's folder appears whole or not at all; once `stop` is set, no further scene is
+/// written and it fails with `StoppedOnRequest` saying how many were.
+pub fn write_av2_set(
+    out: &Path,
+    split: &str,
+    scenarios: u64,
+    seed: u64,
+    stop: Option<&AtomicBool>,
+) -> anyhow::Result<(PathBuf, u64)> {
     let dir = out.join(split);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let stopped = || stop.is_some_and(|s| s.load(Ordering::Relaxed));
     let bar = progress(scenarios, "synth AV2 scenes");
     let (mut written, mut next, mut skipped) = (0u64, 0u64, 0u64);
-    while written < scenarios {
+    while written < scenarios && !stopped() {
         let chunk: Vec<u64> = (next..next + 64).collect();
         next += 64;
         let converted: Vec<Option<scenemotion_formats::av2::Av2Scenario>> = chunk
@@ -63,6 +72,7 @@ pub fn write_av2_set(out: &Path, split: &str, scenarios: u64, seed: u64) -> anyh
             .collect();
         for a in converted {
             match a {
+                Some(_) if stopped() => break,
                 Some(a) if written < scenarios => {
                     scenemotion_formats::av2_writer::write_scenario_dir(&dir, &a)?;
                     written += 1;
@@ -74,5 +84,13 @@ pub fn write_av2_set(out: &Path, split: &str, scenarios: u64, seed: u64) -> anyh
         }
     }
     bar.finish_and_clear();
+    if written < scenarios {
+        return Err(StoppedOnRequest(format!(
+            "stopped on request ({}): {written} of {scenarios} scenes written whole under {}",
+            super::stop::requested_by().unwrap_or("a stop request"),
+            dir.display()
+        ))
+        .into());
+    }
     Ok((dir, skipped))
 }
