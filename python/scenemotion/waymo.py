@@ -186,32 +186,68 @@ def _config(config) -> dict:
     return out
 
 
-def _check_supported(config: dict) -> None:
-    """Refuses, by name, every field that differs from the challenge's config: the native
-    metrics implement that one."""
-    for name, want in CHALLENGE_CONFIG.items():
-        got = config.get(name)
-        if name == "step_configurations":
-            if len(got) != len(want) or any(
-                g.get("measurement_step", 0) != w["measurement_step"]
-                or not math.isclose(g.get("lateral_miss_threshold", 0.0), w["lateral_miss_threshold"], rel_tol=1e-6)
-                or not math.isclose(g.get("longitudinal_miss_threshold", 0.0), w["longitudinal_miss_threshold"], rel_tol=1e-6)
-                for g, w in zip(got, want)
-            ):
-                raise ValueError(
-                    f"config: step_configurations {got} are not supported: only the challenge's, {want}"
-                )
-        elif not math.isclose(float(got), float(want), rel_tol=1e-6):
-            raise ValueError(f"config: {name} = {got} is not supported: only the challenge's value, {want}")
+#: The fields of MotionMetricsConfig that fix how tracks and predictions are sampled: the
+#: native metrics take 91 track steps at 10 Hz and 16 predicted points at 2 Hz.
+_SAMPLING = ("track_steps_per_second", "prediction_steps_per_second", "track_history_samples", "track_future_samples")
+
+#: The behaviour buckets' classification: Waymo's current one (waymo-open-dataset 1.6.2 and
+#: later), or the one of the releases before March 2024.
+CLASSIFICATIONS = ("2024", "before-2024")
+
+
+def _native_accumulator(config, classification: str):
+    """A native accumulator for `config` (bytes, text format, a message or None) and
+    `classification`, every field checked and a field we cannot honour refused by name."""
+    parsed = _config(config)
+    for name in _SAMPLING:
+        if parsed[name] != CHALLENGE_CONFIG[name]:
+            raise ValueError(
+                f"config: {name} = {parsed[name]} is not supported: the native metrics take the challenge's "
+                f"sampling, {name} = {CHALLENGE_CONFIG[name]} (91 track steps at 10 Hz, 16 predicted points at 2 Hz)"
+            )
+    floats = {}
+    for name in ("speed_lower_bound", "speed_upper_bound", "speed_scale_lower", "speed_scale_upper"):
+        value = float(parsed[name])
+        if not math.isfinite(value):
+            raise ValueError(f"config: {name} = {value} is not finite")
+        floats[name] = value
+    if not floats["speed_lower_bound"] < floats["speed_upper_bound"]:
+        raise ValueError(
+            f"config: speed_lower_bound = {floats['speed_lower_bound']} must be below "
+            f"speed_upper_bound = {floats['speed_upper_bound']}"
+        )
+    steps = []
+    for i, step in enumerate(parsed["step_configurations"]):
+        m = int(step.get("measurement_step", 0))
+        lateral = float(step.get("lateral_miss_threshold", 0.0))
+        longitudinal = float(step.get("longitudinal_miss_threshold", 0.0))
+        if not 0 <= m < _native.PREDICTION_STEPS:
+            raise ValueError(
+                f"config: step_configurations[{i}].measurement_step = {m} is outside the "
+                f"{_native.PREDICTION_STEPS} predicted points (0 to {_native.PREDICTION_STEPS - 1})"
+            )
+        if m in [s[0] for s in steps]:
+            raise ValueError(f"config: step_configurations[{i}].measurement_step = {m} appears twice")
+        for name, value in (("lateral_miss_threshold", lateral), ("longitudinal_miss_threshold", longitudinal)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"config: step_configurations[{i}].{name} = {value} must be finite and not negative")
+        steps.append((m, lateral, longitudinal))
+    if not steps:
+        raise ValueError("config: step_configurations is empty: at least one measurement step is needed")
+    max_predictions = int(parsed["max_predictions"])
+    if max_predictions < 1:
+        raise ValueError(f"config: max_predictions = {max_predictions} must be at least 1")
+    if classification not in CLASSIFICATIONS:
+        raise ValueError(f"classification: {classification!r} where one of {CLASSIFICATIONS} was expected")
+    return _native.Accumulator(floats["speed_lower_bound"], floats["speed_upper_bound"], floats["speed_scale_lower"],
+                               floats["speed_scale_upper"], steps, max_predictions, classification)
 
 
 def metric_names(config=None) -> list:
-    """The breakdown names in the op's order, for `config` (bytes, text format or None for the
-    challenge's): each object type (vehicle, pedestrian, cyclist), then each measurement step,
-    `TYPE_VEHICLE_5`, `TYPE_VEHICLE_9`, ..."""
-    parsed = _config(config)
-    _check_supported(parsed)
-    return list(_native.challenge_breakdown_names())
+    """The breakdown names in the op's order, for `config` (bytes, text format, a message or
+    None for the challenge's): each object type (vehicle, pedestrian, cyclist), then each
+    measurement step of the config, `TYPE_VEHICLE_5`, `TYPE_VEHICLE_9`, ..."""
+    return list(_native_accumulator(config, "2024").names())
 
 
 def _array(name: str, value, kinds: str, dtype, rank: int) -> np.ndarray:
@@ -288,7 +324,7 @@ def _result(breakdowns) -> MotionMetricsResult:
 
 def motion_metrics(prediction_trajectory, prediction_score, ground_truth_trajectory, ground_truth_is_valid,
                    prediction_ground_truth_indices, prediction_ground_truth_indices_mask, object_type,
-                   config=None, object_id=None, scenario_id=None) -> MotionMetricsResult:
+                   config=None, object_id=None, scenario_id=None, *, classification="2024") -> MotionMetricsResult:
     """Waymo's `py_metrics_ops.motion_metrics`, natively.
 
     prediction_trajectory [B, M, K, N, 16, 2] float32: M predictions of K modes for N agents
@@ -300,15 +336,18 @@ def motion_metrics(prediction_trajectory, prediction_score, ground_truth_traject
     prediction_ground_truth_indices_mask [B, M, N] bool: False for padded predictions.
     object_type [B, A] int64: scenario.proto's Track.ObjectType.
     config: a MotionMetricsConfig as serialized bytes, text format, a message, or None for the
-        challenge's (the only one supported: another is refused by the field that differs).
+        challenge's. Its speed bounds and scales, step configurations and max_predictions are
+        honoured; its sampling fields must be the challenge's (refused by name otherwise).
     object_id [B, A], scenario_id [B]: accepted as the op accepts them; not used.
+    classification: how mAP's behaviour buckets are told apart: "2024" (Waymo's current rules,
+        waymo-open-dataset 1.6.2 and later) or "before-2024" (the releases before March 2024).
 
     Returns (min_ade, min_fde, miss_rate, overlap_rate, mean_average_precision,
     soft_mean_average_precision), each [number of breakdowns] in `metric_names(config)` order.
     Raises ValueError for a wrong rank, shape, dtype, a value that is not finite or an index out
     of range, naming the argument.
     """
-    metrics = MotionMetrics(config)
+    metrics = MotionMetrics(config, classification=classification)
     metrics.update(prediction_trajectory, prediction_score, ground_truth_trajectory, ground_truth_is_valid,
                    prediction_ground_truth_indices, prediction_ground_truth_indices_mask, object_type,
                    object_id=object_id, scenario_id=scenario_id)
@@ -326,14 +365,13 @@ class MotionMetrics:
     The result is that of one `motion_metrics` call over everything passed to `update`, however
     the split is cut into calls; memory grows only by what AP needs (5 bytes per mode and
     measurement step of each prediction), not with the ground truth. `merge(other)` adds another
-    accumulator's share (a data-parallel rank's); `reset()` starts over.
+    accumulator's share (a data-parallel rank's, scored by the same config); `reset()` starts
+    over. `config` and `classification` are those of `motion_metrics`.
     """
 
-    def __init__(self, config=None):
-        parsed = _config(config)
-        _check_supported(parsed)
-        self._names = list(_native.challenge_breakdown_names())
-        self._native = _native.Accumulator()
+    def __init__(self, config=None, *, classification="2024"):
+        self._native = _native_accumulator(config, classification)
+        self._names = list(self._native.names())
 
     def update(self, prediction_trajectory, prediction_score, ground_truth_trajectory, ground_truth_is_valid,
                prediction_ground_truth_indices, prediction_ground_truth_indices_mask, object_type,

@@ -14,8 +14,8 @@ use pyo3::types::{PyDict, PyList};
 use scenemotion_formats::womd::ScenarioReader;
 use scenemotion_formats::{FormatError, MapFeatureKind, MapPoint, ObjectState, ObjectType, Scenario, Track};
 use scenemotion_metrics::{
-    Accumulator, GroupPrediction, JointMode, MEASUREMENT_STEPS, PREDICTION_STEPS, REPORTED_TYPES, ScenarioTruth,
-    TrackTruth,
+    Accumulator, Classification, GroupPrediction, JointMode, MetricsConfig, PREDICTION_STEPS, ScenarioTruth,
+    StepConfig, TrackTruth,
 };
 
 /// Track steps of a WOMD scenario (1.1 s of history, the current step, 8 s of future at 10 Hz).
@@ -42,7 +42,6 @@ fn expect_dims(name: &str, got: &[usize], want: &[usize]) -> PyResult<()> {
 /// The metrics of everything passed to `update`, as Waymo's op computes them over one call
 /// with all of it.
 #[pyclass(name = "Accumulator", module = "scenemotion._native")]
-#[derive(Default)]
 struct PyAccumulator {
     inner: Accumulator,
 }
@@ -146,9 +145,57 @@ impl Batch<'_> {
 
 #[pymethods]
 impl PyAccumulator {
+    /// Scores by a config already checked by `scenemotion.waymo`: the speed bounds and scales,
+    /// (measurement step, lateral, longitudinal threshold) per breakdown step, the predictions
+    /// counted, and the behaviour buckets' classification (`2024` or `before-2024`).
     #[new]
-    fn new() -> Self {
-        Self::default()
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        speed_lower_bound: f64,
+        speed_upper_bound: f64,
+        speed_scale_lower: f64,
+        speed_scale_upper: f64,
+        steps: Vec<(usize, f64, f64)>,
+        max_predictions: usize,
+        classification: &str,
+    ) -> PyResult<Self> {
+        let classification = match classification {
+            "2024" => Classification::March2024,
+            "before-2024" => Classification::Before2024,
+            other => {
+                return Err(value_error(format!(
+                    "classification: {other:?} where \"2024\" (the default) or \"before-2024\" was expected"
+                )));
+            }
+        };
+        if let Some(&(m, _, _)) = steps.iter().find(|(m, _, _)| *m >= PREDICTION_STEPS) {
+            return Err(value_error(format!(
+                "config: measurement_step {m} is past the {PREDICTION_STEPS} predicted points"
+            )));
+        }
+        let steps = steps
+            .into_iter()
+            .map(|(measurement_step, lateral_miss_threshold, longitudinal_miss_threshold)| StepConfig {
+                measurement_step,
+                lateral_miss_threshold,
+                longitudinal_miss_threshold,
+            })
+            .collect();
+        let config = MetricsConfig {
+            speed_lower_bound,
+            speed_upper_bound,
+            speed_scale_lower,
+            speed_scale_upper,
+            steps,
+            max_predictions,
+            classification,
+        };
+        Ok(PyAccumulator { inner: Accumulator::with_config(config) })
+    }
+
+    /// The breakdown names in the op's order: each object type, then each measurement step.
+    fn names(&self) -> Vec<String> {
+        self.inner.config().breakdown_names()
     }
 
     /// Adds one call's predictions and ground truth (the arrays of Waymo's op, already checked
@@ -190,13 +237,17 @@ impl PyAccumulator {
         })
     }
 
-    /// Adds everything another accumulator has seen.
-    fn merge(&mut self, other: PyRef<'_, PyAccumulator>) {
+    /// Adds everything another accumulator has seen; both must score by the same config.
+    fn merge(&mut self, other: PyRef<'_, PyAccumulator>) -> PyResult<()> {
+        if self.inner.config() != other.inner.config() {
+            return Err(value_error("other: scores by another config (or classification) than this one"));
+        }
         self.inner.merge(&other.inner);
+        Ok(())
     }
 
     fn reset(&mut self) {
-        self.inner = Accumulator::new();
+        self.inner = Accumulator::with_config(self.inner.config().clone());
     }
 
     /// Groups scored so far.
@@ -208,9 +259,8 @@ impl PyAccumulator {
     /// minADE, minFDE, miss rate, overlap rate, mAP, soft mAP.
     fn breakdowns(&self) -> Vec<(String, [f64; 6])> {
         let report = self.inner.report();
-        REPORTED_TYPES
-            .iter()
-            .flat_map(|(_, name)| MEASUREMENT_STEPS.iter().map(move |(m, _)| format!("TYPE_{name}_{m}")))
+        self.names()
+            .into_iter()
             .map(|name| {
                 let r = &report[&name];
                 let values = [
@@ -388,20 +438,10 @@ fn scenario_dict<'py>(py: Python<'py>, s: &Scenario) -> PyResult<Bound<'py, PyDi
     Ok(d)
 }
 
-/// The breakdown names of the challenge's config, in the op's order.
-#[pyfunction]
-fn challenge_breakdown_names() -> Vec<String> {
-    REPORTED_TYPES
-        .iter()
-        .flat_map(|(_, name)| MEASUREMENT_STEPS.iter().map(move |(m, _)| format!("TYPE_{name}_{m}")))
-        .collect()
-}
-
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyAccumulator>()?;
     m.add_class::<PyScenarioFile>()?;
-    m.add_function(wrap_pyfunction!(challenge_breakdown_names, m)?)?;
     m.add("PREDICTION_STEPS", PREDICTION_STEPS)?;
     m.add("TRACK_STEPS", TRACK_STEPS)?;
     Ok(())

@@ -7,6 +7,12 @@ Needs Waymo's package and TensorFlow, which the tests themselves do not:
     wod-venv/bin/pip install "tensorflow-cpu==2.13.*"
     wod-venv/bin/pip install --no-deps waymo-open-dataset-tf-2-12-0==1.6.7
     wod-venv/bin/python python/tests/make_waymo_op_fixtures.py python/tests/fixtures
+and, for the behaviour buckets of the releases before March 2024, the same cases with the last
+of them, 1.6.1 (built for TensorFlow 2.11, which needs Python 3.10 and NumPy 1):
+    python3.10 -m venv wod-old
+    wod-old/bin/pip install "tensorflow-cpu==2.11.*" numpy==1.23.5
+    wod-old/bin/pip install --no-deps waymo-open-dataset-tf-2-11-0==1.6.1
+    wod-old/bin/python python/tests/make_waymo_op_fixtures.py python/tests/fixtures before-2024
 Deterministic: the same files from the same package versions.
 """
 import pathlib
@@ -21,6 +27,24 @@ from waymo_open_dataset.protos import motion_metrics_pb2
 
 # The challenge's config, in the text format; tools/compare_waymo_metrics.py reads it too.
 CHALLENGE = (pathlib.Path(__file__).parent / "fixtures" / "challenge_config.txt").read_text()
+
+# Another config: other speed bounds and scales, four measurement steps with other thresholds
+# (out of order), and 4 of the 6 modes counted.
+OTHER = """
+track_steps_per_second: 10
+prediction_steps_per_second: 2
+track_history_samples: 10
+track_future_samples: 80
+speed_lower_bound: 2.0
+speed_upper_bound: 15.0
+speed_scale_lower: 0.6
+speed_scale_upper: 1.2
+step_configurations { measurement_step: 3 lateral_miss_threshold: 0.8 longitudinal_miss_threshold: 1.5 }
+step_configurations { measurement_step: 11 lateral_miss_threshold: 2.0 longitudinal_miss_threshold: 4.5 }
+step_configurations { measurement_step: 7 lateral_miss_threshold: 1.2 longitudinal_miss_threshold: 2.5 }
+step_configurations { measurement_step: 15 lateral_miss_threshold: 2.5 longitudinal_miss_threshold: 5.0 }
+max_predictions: 4
+"""
 
 SIZES = {1: (4.5, 2.0), 2: (0.8, 0.8), 3: (1.9, 0.7), 4: (2.0, 1.0), 0: (3.0, 1.5)}
 
@@ -122,23 +146,32 @@ def cases(rng):
     yield "eight_modes", many
 
 
-def main(out):
+def write(out, name, inputs, text, classification):
+    config = motion_metrics_pb2.MotionMetricsConfig()
+    text_format.Parse(text, config)
+    names = config_util_py.get_breakdown_names_from_motion_config(config)
+    values = py_metrics_ops.motion_metrics(config=config.SerializeToString(), **inputs)
+    outputs = {k: np.asarray(v) for k, v in zip(
+        ["min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision"], values)}
+    np.savez_compressed(out / f"{name}.npz", **inputs, **outputs,
+                        config=np.frombuffer(config.SerializeToString(), np.uint8),
+                        names=np.array(names), classification=np.array(classification))
+    print(name, {k: np.round(v, 4).tolist()[:3] for k, v in outputs.items()})
+    return config
+
+
+def main(out, classification="2024"):
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    config = motion_metrics_pb2.MotionMetricsConfig()
-    text_format.Parse(CHALLENGE, config)
-    names = config_util_py.get_breakdown_names_from_motion_config(config)
     rng = np.random.default_rng(20261223)
+    prefix = "" if classification == "2024" else "before_2024_"
     for name, inputs in cases(rng):
-        values = py_metrics_ops.motion_metrics(config=config.SerializeToString(), **inputs)
-        outputs = {k: np.asarray(v) for k, v in zip(
-            ["min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision"], values)}
-        np.savez_compressed(out / f"{name}.npz", **inputs, **outputs,
-                            config=np.frombuffer(config.SerializeToString(), np.uint8),
-                            names=np.array(names))
-        print(name, {k: np.round(v, 4).tolist()[:3] for k, v in outputs.items()})
-    (out / "challenge_config.bin").write_bytes(config.SerializeToString())
+        config = write(out, prefix + name, inputs, CHALLENGE, classification)
+        if name in ("marginal", "joint", "eight_modes"):
+            write(out, f"{prefix}other_config_{name}", inputs, OTHER, classification)
+    if classification == "2024":
+        (out / "challenge_config.bin").write_bytes(config.SerializeToString())
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "python/tests/fixtures")
+    main(sys.argv[1] if len(sys.argv) > 1 else "python/tests/fixtures", *sys.argv[2:3])

@@ -1,5 +1,7 @@
 """scenemotion.waymo against the outputs of Waymo's own op (fixtures made by
-make_waymo_op_fixtures.py with waymo-open-dataset-tf-2-12-0 1.6.7 and TensorFlow 2.13)."""
+make_waymo_op_fixtures.py with waymo-open-dataset-tf-2-12-0 1.6.7 and TensorFlow 2.13, and the
+`before_2024_` ones with waymo-open-dataset-tf-2-11-0 1.6.1 and TensorFlow 2.11: the
+classification before March 2024)."""
 import numpy as np
 import pytest
 
@@ -25,17 +27,38 @@ def load(case):
 
 
 def test_every_case_of_the_fixtures_is_there():
-    assert len(CASES) == 10, CASES
+    # Ten cases with the challenge's config and three with another, for each classification.
+    assert len(CASES) == 26, CASES
+    assert sum(c.startswith("before_2024_") for c in CASES) == 13
+    assert sum("other_config" in c for c in CASES) == 6
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_the_values_of_the_op(case):
     inputs, data = load(case)
-    result = waymo.motion_metrics(**inputs, config=data["config"].tobytes())
+    config = data["config"].tobytes()
+    result = waymo.motion_metrics(**inputs, config=config, classification=str(data["classification"]))
     for i, name in enumerate(OUTPUTS):
         np.testing.assert_allclose(result[i], data[name], rtol=0, atol=1e-6, err_msg=f"{case}: {name}")
     assert result.soft_mean_average_precision.shape == data["mean_average_precision"].shape
-    assert [str(n) for n in data["names"]] == waymo.metric_names()
+    assert [str(n) for n in data["names"]] == waymo.metric_names(config)
+
+
+def test_the_classifications_differ_on_the_fixtures_as_the_two_releases_do():
+    """Where the two releases of the op give another mAP on the same batch, so do ours."""
+    differ = 0
+    for case in (c for c in CASES if not c.startswith("before_2024_")):
+        now, before = load(case)[1], load("before_2024_" + case)[1]
+        if not np.allclose(now["mean_average_precision"], before["mean_average_precision"], atol=1e-6):
+            differ += 1
+            inputs = load(case)[0]
+            config = now["config"].tobytes()
+            ours_now = waymo.motion_metrics(**inputs, config=config).mean_average_precision
+            ours_before = waymo.motion_metrics(**inputs, config=config, classification="before-2024").mean_average_precision
+            assert not np.allclose(ours_now, ours_before, atol=1e-6), case
+        for name in OUTPUTS[:4]:
+            np.testing.assert_array_equal(now[name], before[name], err_msg=f"{case}: only mAP depends on it")
+    assert differ >= 3, "the fixtures exercise the change"
 
 
 def test_the_config_as_bytes_text_or_none_gives_the_same_values():
@@ -55,25 +78,44 @@ def test_the_breakdown_names_in_the_ops_order():
 
 
 @pytest.mark.parametrize(
-    "text, field",
+    "text, message",
     [
-        ("track_steps_per_second: 5", "track_steps_per_second"),
-        ("max_predictions: 8", "max_predictions"),
-        ("speed_lower_bound: 2.0", "speed_lower_bound"),
+        ("track_steps_per_second: 5", "track_steps_per_second = 5 is not supported"),
+        ("track_future_samples: 40", "track_future_samples = 40 is not supported"),
+        ("max_predictions: 0", "max_predictions = 0 must be at least 1"),
+        ("speed_lower_bound: 12.0", "speed_lower_bound = 12.0 must be below speed_upper_bound = 11.0"),
+        ("step_configurations { measurement_step: 16 lateral_miss_threshold: 1 longitudinal_miss_threshold: 2 }",
+         r"step_configurations\[3\].measurement_step = 16 is outside the 16 predicted points"),
+        ("step_configurations { measurement_step: 5 lateral_miss_threshold: 1 longitudinal_miss_threshold: 2 }",
+         r"step_configurations\[3\].measurement_step = 5 appears twice"),
+        ("step_configurations { measurement_step: 3 lateral_miss_threshold: -1 longitudinal_miss_threshold: 2 }",
+         r"step_configurations\[3\].lateral_miss_threshold = -1.0 must be finite and not negative"),
     ],
 )
-def test_a_config_other_than_the_challenges_is_refused_by_name(text, field):
+def test_a_config_the_metrics_cannot_honour_is_refused_by_name(text, message):
     config = (FIXTURES / "challenge_config.txt").read_text()
-    lines = [l for l in config.splitlines() if not l.startswith(field)]
-    with pytest.raises(ValueError, match=field):
+    field = text.split(":")[0].split(" ")[0]
+    lines = [l for l in config.splitlines() if field == "step_configurations" or not l.startswith(field)]
+    with pytest.raises(ValueError, match=message):
         waymo.metric_names("\n".join(lines + [text]))
 
 
-def test_other_step_configurations_are_refused():
+def test_a_config_without_step_configurations_is_refused():
     config = (FIXTURES / "challenge_config.txt").read_text()
-    only_the_first = [l for l in config.splitlines() if "measurement_step: 9" not in l and "measurement_step: 15" not in l]
-    with pytest.raises(ValueError, match="step_configurations"):
-        waymo.MotionMetrics("\n".join(only_the_first))
+    without = [l for l in config.splitlines() if "measurement_step" not in l]
+    with pytest.raises(ValueError, match="step_configurations is empty"):
+        waymo.MotionMetrics("\n".join(without))
+
+
+def test_another_config_names_its_own_breakdowns_and_an_unknown_classification_is_refused():
+    _, data = load("other_config_marginal")
+    names = waymo.metric_names(data["config"].tobytes())
+    assert names[:4] == ["TYPE_VEHICLE_3", "TYPE_VEHICLE_11", "TYPE_VEHICLE_7", "TYPE_VEHICLE_15"]
+    assert len(names) == 12
+    with pytest.raises(ValueError, match="classification: '2023'"):
+        waymo.MotionMetrics(classification="2023")
+    with pytest.raises(ValueError, match="another config"):
+        waymo.MotionMetrics().merge(waymo.MotionMetrics(classification="before-2024"))
 
 
 def test_a_damaged_serialized_config_is_named():

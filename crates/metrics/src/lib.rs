@@ -2,8 +2,9 @@
 //! miss rate, overlap rate, mAP and soft mAP, per object type and measurement step, for
 //! marginal (one agent a group) and joint (the agents predicted together) predictions.
 //!
-//! Invariants: pure functions of the ground truth and the predictions; the first `MAX_MODES`
-//! predictions are used in the order given; empty breakdowns report -1. The ground truth
+//! Invariants: pure functions of the ground truth, the predictions and the [`MetricsConfig`]
+//! (the challenge's by default); the first `max_predictions` predictions are used in the order
+//! given; empty breakdowns report -1. The ground truth
 //! is taken one scenario at a time in its compact form (`truth`), so a split is scored in
 //! memory that does not grow with its scenarios (`Accumulator`); `evaluate` is the same
 //! accumulation over scenarios held in memory.
@@ -26,9 +27,9 @@ pub use crate::truth::{ScenarioTruth, TrackTruth};
 
 /// Predicted points per trajectory (2 Hz, 0.5 s to 8 s).
 pub const PREDICTION_STEPS: usize = 16;
-/// At most this many predictions per group count.
+/// At most this many predictions per group count in the challenge.
 pub const MAX_MODES: usize = 6;
-/// The measurement steps (2 Hz indices) and their horizons in seconds.
+/// The challenge's measurement steps (2 Hz indices) and their horizons in seconds.
 pub const MEASUREMENT_STEPS: [(usize, u32); 3] = [(5, 3), (9, 5), (15, 8)];
 /// Track step of the current time.
 pub const CURRENT_STEP: usize = 10;
@@ -38,23 +39,89 @@ pub fn track_step(p: usize) -> usize {
     (p + 1) * 5 + CURRENT_STEP
 }
 
-fn thresholds(m: usize) -> (f64, f64) {
-    match m {
-        5 => (1.0, 2.0),
-        9 => (1.8, 3.6),
-        _ => (3.0, 6.0),
+/// One measurement step (a 2 Hz prediction index) and its miss thresholds in metres, before the
+/// speed scale.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepConfig {
+    pub measurement_step: usize,
+    pub lateral_miss_threshold: f64,
+    pub longitudinal_miss_threshold: f64,
+}
+
+/// How a ground-truth track is put into an mAP behaviour bucket: Waymo changed the rules in
+/// March 2024 (waymo-open-dataset 1.6.2 and later compute the new ones).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Classification {
+    /// Stationary within 3 m, straight within 2.5 m sideways, the heading change wrapped to
+    /// ±π, right turns by the side alone, U-turns by a backward displacement.
+    #[default]
+    March2024,
+    /// Stationary within 5 m, straight within 5 m sideways, the heading change unwrapped, a
+    /// right turn only with a heading change below -π/6, U-turns 5 m backwards.
+    Before2024,
+}
+
+/// What Waymo's `MotionMetricsConfig` sets that the metrics read, and the classification. The
+/// sampling fields of that config (10 Hz tracks, 2 Hz predictions, 10 history and 80 future
+/// samples) are fixed: `PREDICTION_STEPS` points from `CURRENT_STEP` on.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricsConfig {
+    pub speed_lower_bound: f64,
+    pub speed_upper_bound: f64,
+    pub speed_scale_lower: f64,
+    pub speed_scale_upper: f64,
+    /// The breakdowns' measurement steps, each below `PREDICTION_STEPS`, in report order.
+    pub steps: Vec<StepConfig>,
+    /// At most this many predictions per group count, the first ones given.
+    pub max_predictions: usize,
+    pub classification: Classification,
+}
+
+impl Default for MetricsConfig {
+    /// The challenge's.
+    fn default() -> Self {
+        let step = |measurement_step, lateral_miss_threshold, longitudinal_miss_threshold| StepConfig {
+            measurement_step,
+            lateral_miss_threshold,
+            longitudinal_miss_threshold,
+        };
+        MetricsConfig {
+            speed_lower_bound: 1.4,
+            speed_upper_bound: 11.0,
+            speed_scale_lower: 0.5,
+            speed_scale_upper: 1.0,
+            steps: vec![step(5, 1.0, 2.0), step(9, 1.8, 3.6), step(15, 3.0, 6.0)],
+            max_predictions: MAX_MODES,
+            classification: Classification::March2024,
+        }
     }
 }
 
-/// The speed scale of the miss thresholds, from the ground-truth speed at the current step.
-pub fn speed_scale(speed: f64) -> f64 {
-    if speed < 1.4 {
-        0.5
-    } else if speed > 11.0 {
-        1.0
-    } else {
-        0.5 + 0.5 * (speed - 1.4) / 9.6
+impl MetricsConfig {
+    /// The speed scale of the miss thresholds, from the ground-truth speed at the current step.
+    pub fn speed_scale(&self, speed: f64) -> f64 {
+        if speed < self.speed_lower_bound {
+            self.speed_scale_lower
+        } else if speed > self.speed_upper_bound {
+            self.speed_scale_upper
+        } else {
+            let fraction = (speed - self.speed_lower_bound) / (self.speed_upper_bound - self.speed_lower_bound);
+            self.speed_scale_lower + (self.speed_scale_upper - self.speed_scale_lower) * fraction
+        }
     }
+
+    /// The breakdown names in the op's order: each reported type, then each measurement step.
+    pub fn breakdown_names(&self) -> Vec<String> {
+        REPORTED_TYPES
+            .iter()
+            .flat_map(|(_, name)| self.steps.iter().map(move |s| format!("TYPE_{name}_{}", s.measurement_step)))
+            .collect()
+    }
+}
+
+/// The challenge's speed scale (see [`MetricsConfig::speed_scale`]).
+pub fn speed_scale(speed: f64) -> f64 {
+    MetricsConfig::default().speed_scale(speed)
 }
 
 /// One of a group's predictions: a trajectory per agent (in the group's agent order) and
@@ -152,23 +219,32 @@ fn wrap_angle(a: f64) -> f64 {
 }
 
 /// The trajectory type of a track's ground truth, from the current step to its last valid
-/// state after it; none when either is missing.
+/// state after it, by the current classification; none when either is missing.
 pub fn trajectory_type(track: &Track) -> Option<TrajectoryType> {
-    TrackTruth::of(track).trajectory_type()
+    TrackTruth::of(track).trajectory_type(Classification::March2024)
 }
 
 impl TrackTruth {
     /// See [`trajectory_type`].
-    pub fn trajectory_type(&self) -> Option<TrajectoryType> {
+    pub fn trajectory_type(&self, classification: Classification) -> Option<TrajectoryType> {
         let start = Some(&self.current).filter(|s| s.valid)?;
         let end = self.last_future.as_ref()?;
         let ((sx, sy), (ex, ey)) = (f32_position(start), f32_position(end));
         let (dx_world, dy_world) = (ex - sx, ey - sy);
         let h = f64::from(start.heading);
         let (dx, dy) = (dx_world * h.cos() + dy_world * h.sin(), -dx_world * h.sin() + dy_world * h.cos());
-        let heading_change = wrap_angle(f64::from(end.heading) - h);
         let speed = |s: &ObjectState| f64::from(s.velocity_x).hypot(f64::from(s.velocity_y));
         let max_speed = speed(start).max(speed(end));
+        if classification == Classification::Before2024 {
+            return Some(before_2024(
+                dx,
+                dy,
+                dx_world.hypot(dy_world),
+                f64::from(end.heading - start.heading),
+                max_speed,
+            ));
+        }
+        let heading_change = wrap_angle(f64::from(end.heading) - h);
         Some(if max_speed < 2.0 && dx.hypot(dy) < 3.0 {
             TrajectoryType::Stationary
         } else if heading_change.abs() < PI / 6.0 {
@@ -186,6 +262,30 @@ impl TrackTruth {
         } else {
             TrajectoryType::LeftTurn
         })
+    }
+}
+
+/// The classification of the releases before March 2024, from the displacement in the start
+/// frame, its length, the unwrapped heading change (in f32, as the official code takes it) and
+/// the larger of the two speeds.
+fn before_2024(dx: f64, dy: f64, displacement: f64, heading_change: f64, max_speed: f64) -> TrajectoryType {
+    let straight_heading = PI / 6.0;
+    if max_speed < 2.0 && displacement < 5.0 {
+        TrajectoryType::Stationary
+    } else if heading_change.abs() < straight_heading {
+        if dy.abs() < 5.0 {
+            TrajectoryType::Straight
+        } else if dy < 0.0 {
+            TrajectoryType::StraightRight
+        } else {
+            TrajectoryType::StraightLeft
+        }
+    } else if heading_change < -straight_heading && dy < 0.0 {
+        if dx < -5.0 { TrajectoryType::RightUTurn } else { TrajectoryType::RightTurn }
+    } else if dx < -5.0 {
+        TrajectoryType::LeftUTurn
+    } else {
+        TrajectoryType::LeftTurn
     }
 }
 
@@ -232,14 +332,20 @@ fn displacement(track: &TrackTruth, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) 
 
 /// Whether one trajectory of one track is within the miss thresholds at `m` (None when the
 /// ground truth is invalid there).
-fn within(track: &TrackTruth, t: &[[f32; 2]; PREDICTION_STEPS], m: usize) -> Option<bool> {
+fn within(
+    config: &MetricsConfig,
+    track: &TrackTruth,
+    t: &[[f32; 2]; PREDICTION_STEPS],
+    step: &StepConfig,
+) -> Option<bool> {
+    let m = step.measurement_step;
     let s = &track.steps[m];
     if !s.valid {
         return None;
     }
     let now = &track.current;
-    let scale = speed_scale(f64::from(now.velocity_x).hypot(f64::from(now.velocity_y)));
-    let (lat_threshold, lon_threshold) = thresholds(m);
+    let scale = config.speed_scale(f64::from(now.velocity_x).hypot(f64::from(now.velocity_y)));
+    let (lat_threshold, lon_threshold) = (step.lateral_miss_threshold, step.longitudinal_miss_threshold);
     let (x, y) = point(t, m);
     let (gx, gy) = f32_position(s);
     let (ex, ey) = (x - gx, y - gy);
@@ -301,8 +407,14 @@ fn overlaps(scenario: &ScenarioTruth, group: &GroupPrediction, mode: &JointMode,
     false
 }
 
-fn group_step(scenario: &ScenarioTruth, group: &GroupPrediction, m: usize) -> GroupStep {
-    let modes = &group.modes[..group.modes.len().min(MAX_MODES)];
+fn group_step(
+    config: &MetricsConfig,
+    scenario: &ScenarioTruth,
+    group: &GroupPrediction,
+    step: &StepConfig,
+) -> GroupStep {
+    let m = step.measurement_step;
+    let modes = &group.modes[..group.modes.len().min(config.max_predictions)];
     let tracks: Vec<&TrackTruth> = group.tracks.iter().map(|&i| &scenario.tracks[i]).collect();
     let mut out = GroupStep::default();
     let mut matches = Vec::with_capacity(modes.len());
@@ -320,7 +432,7 @@ fn group_step(scenario: &ScenarioTruth, group: &GroupPrediction, m: usize) -> Gr
             out.min_fde = Some(out.min_fde.map_or(fde, |a: f64| a.min(fde)));
         }
         let matched: Option<Vec<bool>> =
-            tracks.iter().zip(&mode.trajectories).map(|(track, t)| within(track, t, m)).collect();
+            tracks.iter().zip(&mode.trajectories).map(|(track, t)| within(config, track, t, step)).collect();
         matches.push(matched.map(|v| v.iter().all(|&w| w)));
     }
     out.miss = if matches.contains(&Some(true)) {
@@ -474,8 +586,8 @@ impl Cell {
     }
 }
 
-/// Breakdowns named like `TYPE_VEHICLE_5`, the per-type averages over the three horizons
-/// (`TYPE_VEHICLE`) and the average over all nine cells (`ALL`).
+/// Breakdowns named like `TYPE_VEHICLE_5`, the per-type averages over the measurement steps
+/// (`TYPE_VEHICLE`: the challenge's three horizons) and the average over all cells (`ALL`).
 pub type Report = BTreeMap<String, Metrics>;
 
 pub const REPORTED_TYPES: [(ObjectType, &str); 3] =
@@ -488,21 +600,34 @@ pub struct GroupResult {
     pub tracks: Vec<usize>,
     /// The type the group is reported under (the highest-priority type of its tracks).
     pub object_type: ObjectType,
-    /// One entry per `MEASUREMENT_STEPS` entry.
-    pub steps: [GroupStep; 3],
+    /// One entry per measurement step of the config.
+    pub steps: Vec<GroupStep>,
 }
 
 /// The metrics of a split, fed one scenario at a time: the memory it keeps is a running mean
-/// per breakdown and 5 bytes per mAP candidate (at most 6 per group and measurement step).
+/// per breakdown and 5 bytes per mAP candidate (at most `max_predictions` per group and
+/// measurement step).
 #[derive(Default)]
 pub struct Accumulator {
+    config: MetricsConfig,
     cells: BTreeMap<(u8, usize), Cell>,
     groups: u64,
 }
 
 impl Accumulator {
+    /// Scores by the challenge's config.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Scores by `config`; its measurement steps must be below `PREDICTION_STEPS` and
+    /// `max_predictions` at least 1 (the bindings check a user's config first).
+    pub fn with_config(config: MetricsConfig) -> Self {
+        Accumulator { config, ..Self::default() }
+    }
+
+    pub fn config(&self) -> &MetricsConfig {
+        &self.config
     }
 
     /// Groups scored so far.
@@ -518,11 +643,13 @@ impl Accumulator {
             let tracks: Vec<&TrackTruth> = group.tracks.iter().map(|&i| &truth.tracks[i]).collect();
             let object_type = tracks.iter().map(|t| t.object_type).max_by_key(|&t| type_priority(t));
             let object_type = object_type.unwrap_or(ObjectType::Unset);
-            let types: Option<Vec<TrajectoryType>> = tracks.iter().map(|t| t.trajectory_type()).collect();
+            let classification = self.config.classification;
+            let types: Option<Vec<TrajectoryType>> = tracks.iter().map(|t| t.trajectory_type(classification)).collect();
             let bucket = types.and_then(|t| t.into_iter().max()).map(TrajectoryType::bucket);
-            let steps = MEASUREMENT_STEPS.map(|(m, _)| group_step(truth, group, m));
-            for ((m, _), step) in MEASUREMENT_STEPS.iter().zip(&steps) {
-                self.cells.entry((type_priority(object_type), *m)).or_default().add(step, bucket);
+            let steps: Vec<GroupStep> =
+                self.config.steps.iter().map(|step| group_step(&self.config, truth, group, step)).collect();
+            for (config, step) in self.config.steps.iter().zip(&steps) {
+                self.cells.entry((type_priority(object_type), config.measurement_step)).or_default().add(step, bucket);
             }
             self.groups += 1;
             results.push(GroupResult { tracks: group.tracks.clone(), object_type, steps });
@@ -531,7 +658,8 @@ impl Accumulator {
     }
 
     /// Adds everything `other` has seen (another rank's share of a split, say): the report is
-    /// that of both shares added to one accumulator, up to the order of the running sums.
+    /// that of both shares added to one accumulator, up to the order of the running sums. Both
+    /// must score by the same config.
     pub fn merge(&mut self, other: &Accumulator) {
         for (key, cell) in &other.cells {
             self.cells.entry(*key).or_default().merge(cell);
@@ -545,7 +673,7 @@ impl Accumulator {
         let mut all = Vec::new();
         for (object_type, name) in REPORTED_TYPES {
             let mut per_type = Vec::new();
-            for (m, _) in MEASUREMENT_STEPS {
+            for m in self.config.steps.iter().map(|s| s.measurement_step) {
                 let metrics = self.cells.get(&(type_priority(object_type), m)).map_or(Metrics::EMPTY, Cell::metrics);
                 report.insert(format!("TYPE_{name}_{m}"), metrics);
                 per_type.push(metrics);

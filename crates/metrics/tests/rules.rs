@@ -2,8 +2,8 @@
 
 use scenemotion_formats::{ObjectState, ObjectType, Scenario, Track};
 use scenemotion_metrics::{
-    Accumulator, GroupPrediction, JointMode, PREDICTION_STEPS, ScenarioTruth, TrajectoryType, evaluate, speed_scale,
-    track_step, trajectory_type,
+    Accumulator, Classification, GroupPrediction, JointMode, MetricsConfig, PREDICTION_STEPS, ScenarioTruth,
+    StepConfig, TrackTruth, TrajectoryType, evaluate, speed_scale, track_step, trajectory_type,
 };
 
 /// A track driving along +x at `speed` m/s from `(x0, y0)`, valid at every step.
@@ -230,6 +230,68 @@ fn trajectory_types_including_u_turns() {
         st.valid = false;
     }
     assert_eq!(trajectory_type(&stopped), None);
+}
+
+#[test]
+fn the_classification_before_2024_differs_where_waymo_changed_it() {
+    let classify = |last: ObjectState| {
+        let mut track = straight(1, ObjectType::Vehicle, 0.0, 0.0, 0.0);
+        let end = track.states.len() - 1;
+        track.states[end] = ObjectState { valid: true, ..last };
+        let truth = TrackTruth::of(&track);
+        (truth.trajectory_type(Classification::March2024), truth.trajectory_type(Classification::Before2024))
+    };
+    let at = |center_x: f64, center_y: f64, heading: f32, velocity_x: f32| ObjectState {
+        center_x,
+        center_y,
+        heading,
+        velocity_x,
+        length: 4.5,
+        width: 2.0,
+        ..Default::default()
+    };
+    use TrajectoryType::*;
+    // Slow, 4 m away: stationary within 5 m before, not within 3 m now.
+    assert_eq!(classify(at(4.0, 0.0, 0.0, 1.0)), (Some(Straight), Some(Stationary)));
+    // 4 m sideways at 30 m: straight within 5 m before, straight-left now.
+    assert_eq!(classify(at(30.0, 4.0, 0.0, 8.0)), (Some(StraightLeft), Some(Straight)));
+    // Ending on the right facing left (a heading change of +1.4): a right turn by the side
+    // now, a left turn before (which needed a change below -π/6 for a right turn).
+    assert_eq!(classify(at(20.0, -15.0, 1.4, 5.0)), (Some(RightTurn), Some(LeftTurn)));
+    // A left turn ending 3 m behind the start: a U-turn now (any backward displacement), a turn
+    // before (5 m backwards needed).
+    assert_eq!(classify(at(-3.0, 12.0, 2.0, 5.0)), (Some(LeftUTurn), Some(LeftTurn)));
+    // A heading change past π: wrapped now (a small change, straight), not before (a turn).
+    assert_eq!(classify(at(30.0, 0.5, 6.2, 8.0)), (Some(Straight), Some(LeftTurn)));
+}
+
+#[test]
+fn a_config_sets_the_measurement_steps_thresholds_speed_scale_and_predictions_counted() {
+    let s = scenario(vec![straight(1, ObjectType::Vehicle, 0.0, 0.0, 20.0)]);
+    let t = &s.tracks[0];
+    let config = MetricsConfig {
+        steps: vec![StepConfig { measurement_step: 3, lateral_miss_threshold: 0.5, longitudinal_miss_threshold: 1.0 }],
+        speed_upper_bound: 30.0,
+        speed_scale_upper: 2.0,
+        max_predictions: 1,
+        ..MetricsConfig::default()
+    };
+    // At 20 m/s between the bounds 1.4 and 30: a scale of 0.5 + 1.5 * 18.6 / 28.6.
+    let scale = 0.5 + 1.5 * (20.0 - 1.4) / 28.6;
+    assert!((config.speed_scale(20.0) - scale).abs() < 1e-12);
+    assert_eq!(config.breakdown_names()[..2], ["TYPE_VEHICLE_3", "TYPE_PEDESTRIAN_3"]);
+    let rate = |modes: Vec<(f32, Vec<[[f32; 2]; PREDICTION_STEPS]>)>| {
+        let mut acc = Accumulator::with_config(config.clone());
+        acc.add(&ScenarioTruth::of(&s), &[group(vec![0], modes)]);
+        let report = acc.report();
+        assert!(!report.contains_key("TYPE_VEHICLE_5"), "only the config's steps are reported");
+        report["TYPE_VEHICLE_3"].miss_rate
+    };
+    let off = |dy: f32| truth_shifted(t, 0.0, dy);
+    assert_eq!(rate(vec![(1.0, vec![off(0.5 * scale as f32 - 0.01)])]), 0.0);
+    assert_eq!(rate(vec![(1.0, vec![off(0.5 * scale as f32 + 0.01)])]), 1.0);
+    // Only the first prediction counts: a hit in second place does not.
+    assert_eq!(rate(vec![(0.9, vec![off(5.0)]), (0.1, vec![off(0.0)])]), 1.0);
 }
 
 #[test]
