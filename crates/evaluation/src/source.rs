@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use rayon::prelude::*;
 use scenemotion_formats::index::IndexRow;
+use scenemotion_formats::inputs::Source;
 use scenemotion_formats::tfrecord::{RecordSpan, read_record_at, scan_records};
 use scenemotion_formats::{Dataset, FormatError, ObjectState, RecordErrorKind, Scenario, decode_scenario};
 use scenemotion_metrics::ScenarioTruth;
@@ -56,6 +57,36 @@ impl ScenarioFiles {
             })
             .collect();
         Ok(ScenarioFiles { files, entries, dataset })
+    }
+
+    /// The scenarios of what a user names as a split's data: a dataset index (`.arrow`), or
+    /// WOMD shards or AV2 scenario folders (files, folders, globs); one dataset, at least one
+    /// scenario.
+    pub fn from_inputs(inputs: &[String]) -> Result<Self, EvalError> {
+        let files = if let [single] = inputs
+            && single.ends_with(".arrow")
+        {
+            ScenarioFiles::from_index(&scenemotion_formats::index::read_index(std::path::Path::new(single))?)?
+        } else {
+            let (mut shards, mut folders) = (Vec::new(), Vec::new());
+            for source in scenemotion_formats::inputs::sources(inputs)? {
+                match source {
+                    Source::Shard(p) => shards.push(p),
+                    Source::Av2Scenario(p) => folders.push(p),
+                }
+            }
+            match (shards.is_empty(), folders.is_empty()) {
+                (false, false) => {
+                    return Err(EvalError::Input(format!("{inputs:?} mixes WOMD shards and AV2 scenario folders")));
+                }
+                (true, false) => ScenarioFiles::from_av2_folders(&folders),
+                _ => ScenarioFiles::from_shards(&shards)?,
+            }
+        };
+        if files.is_empty() {
+            return Err(EvalError::Input(format!("no scenarios in {inputs:?}")));
+        }
+        Ok(files)
     }
 
     /// Every record of the shards, in order; only the record headers are read here.

@@ -24,6 +24,11 @@ pub enum FormatError {
     Av2 { path: PathBuf, message: String },
     #[error("{}: {message}", path.display())]
     Index { path: PathBuf, message: String },
+    /// A file, folder or glob given as data that does not resolve to any.
+    #[error("{input}: {message}")]
+    Input { input: String, message: String },
+    #[error("no scenarios in {inputs}: there is nothing to read")]
+    NoScenarios { inputs: String },
     /// A file whose bytes do not match the digest its writer recorded.
     #[error("{}: {message}", path.display())]
     Damaged { path: PathBuf, message: String },

@@ -8,6 +8,7 @@ pub mod av2;
 pub mod av2_writer;
 pub mod error;
 pub mod index;
+pub mod inputs;
 pub mod parquet_digest;
 pub mod report;
 pub mod scenario;

@@ -20,6 +20,16 @@ pub fn events_dir(run_out: &str) -> PathBuf {
     Path::new(run_out).join("events")
 }
 
+/// Where a run's TensorBoard history is and the command that opens it.
+pub fn history_line(run_out: &str) -> String {
+    let dir = events_dir(run_out);
+    format!(
+        "history (TensorBoard event files): {}; open it with `tensorboard --logdir {}`",
+        dir.display(),
+        dir.display()
+    )
+}
+
 fn nll_tag(stage: Winner, prefix: &str) -> String {
     match stage {
         Winner::Joint => format!("{prefix}/nll_joint"),

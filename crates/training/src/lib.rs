@@ -1,7 +1,8 @@
 //! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
 //! clipping and averaging (`grads`), validation (`validate`), the run's TensorBoard history
-//! (`history`), what a step did (`report`) and the training loop (`trainer`), which saves and
-//! resumes its state through the checkpoint format of `scenemotion-checkpoint`.
+//! (`history`), what a step did (`report`), the training loop (`trainer`), which saves and
+//! resumes its state through the checkpoint format of `scenemotion-checkpoint`, and a rank's
+//! whole run from its config and environment (`run`).
 //!
 //! Invariants: a run is a pure function of its config and its data: batches come in plan
 //! order, dropout is seeded per step from (seed, step), so a run stopped and resumed from a
@@ -12,6 +13,7 @@ pub mod distributed;
 pub mod grads;
 pub mod history;
 pub mod report;
+pub mod run;
 pub mod trainer;
 pub mod validate;
 
@@ -54,4 +56,13 @@ pub enum TrainError {
     Official(scenemotion_evaluation::EvalError),
     #[error(transparent)]
     History(#[from] scenemotion_telemetry::events::EventsError),
+    /// A run that cannot start as asked, and why.
+    #[error("{0}")]
+    Refused(String),
+    #[error("{0}")]
+    Device(String),
+    #[error(transparent)]
+    Format(#[from] scenemotion_formats::FormatError),
+    #[error(transparent)]
+    Telemetry(#[from] scenemotion_telemetry::TelemetryError),
 }

@@ -5,6 +5,7 @@
 //!
 //! Invariant: this is the only crate that knows iceoryx2.
 
+pub mod inputs;
 pub mod plan;
 pub mod shm;
 pub mod source;

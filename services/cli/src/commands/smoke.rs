@@ -8,7 +8,9 @@ use anyhow::Context;
 use scenemotion_checkpoint as checkpoint;
 
 use crate::shared::generated::{write_av2_set, write_set};
-use crate::shared::training::{FromCheckpoint, mean, train};
+use scenemotion_training::run::FromCheckpoint;
+
+use crate::shared::training::{mean, train};
 
 /// The smoke run's config, built into the binary so that the command needs no files.
 const SMOKE_CONFIG: &str = include_str!("../../../../configs/smoke.toml");

@@ -7,7 +7,9 @@ use scenemotion_checkpoint as checkpoint;
 use scenemotion_training::trainer::RunEnd;
 
 use crate::shared::stop::{self, STOPPED_EXIT_CODE, Signals, StoppedOnRequest};
-use crate::shared::training::{FromCheckpoint, history_line, mean, train};
+use scenemotion_training::run::FromCheckpoint;
+
+use crate::shared::training::{history_line, mean, train};
 
 #[derive(clap::Args)]
 pub struct Args {

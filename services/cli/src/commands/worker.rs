@@ -58,8 +58,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let config = TrainConfig::parse(&text, &args.overrides)?;
             let rv = Rendezvous::from_env()?;
             let (rank, world_size) = rv.map_or((args.plan.rank, args.plan.world_size), |r| (r.rank, r.world_size));
-            let source = crate::shared::training::open_train(&config)?;
-            let plan = crate::shared::training::plan(&config, source.len(), rank, world_size)?;
+            let (bar, progress) = crate::shared::inputs::indexing_bar();
+            let source = scenemotion_training::run::open_train(&config, &progress)?;
+            bar.finish_and_clear();
+            let plan = scenemotion_training::run::plan(&config, source.len(), rank, world_size)?;
             let from = match args.from.as_str() {
                 "auto" => checkpoint::resume_position(&Path::new(&config.run.out).join("checkpoints"))?,
                 p => p.parse().map_err(anyhow::Error::msg)?,

@@ -19,7 +19,6 @@ use scenemotion_model::network::predict::ScenePrediction;
 use scenemotion_model::precision::Precision;
 
 use super::device::load_checkpoint;
-use super::inputs::{Source, sources};
 use super::memory::peak_rss;
 use super::numbers;
 use super::progress;
@@ -38,25 +37,7 @@ pub struct GroundTruth {
 impl GroundTruth {
     /// Where the scenarios are; a shard's records are located by their headers only.
     pub fn files(&self) -> anyhow::Result<ScenarioFiles> {
-        let files = if let [single] = self.data.as_slice()
-            && single.ends_with(".arrow")
-        {
-            ScenarioFiles::from_index(&scenemotion_formats::index::read_index(Path::new(single))?)?
-        } else {
-            let (mut shards, mut folders) = (Vec::new(), Vec::new());
-            for source in sources(&self.data)? {
-                match source {
-                    Source::Shard(p) => shards.push(p),
-                    Source::Av2Scenario(p) => folders.push(p),
-                }
-            }
-            match (shards.is_empty(), folders.is_empty()) {
-                (false, false) => anyhow::bail!("{:?} mixes WOMD shards and AV2 scenario folders", self.data),
-                (true, false) => ScenarioFiles::from_av2_folders(&folders),
-                _ => ScenarioFiles::from_shards(&shards)?,
-            }
-        };
-        anyhow::ensure!(!files.is_empty(), "no scenarios in {:?}", self.data);
+        let files = ScenarioFiles::from_inputs(&self.data)?;
         let found = match files.dataset() {
             Dataset::Womd => "womd",
             Dataset::Av2 => "av2",
