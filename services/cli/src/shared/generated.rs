@@ -10,6 +10,12 @@ use rayon::prelude::*;
 use super::progress;
 use super::stop::StoppedOnRequest;
 
+/// The error of a set stopped on request, saying what was written whole.
+fn stopped_on_request(written: String) -> anyhow::Error {
+    let by = super::stop::requested_by().unwrap_or("a stop request");
+    StoppedOnRequest(format!("stopped on request ({by}): {written}")).into()
+}
+
 /// Writes `scenarios` generated scenarios of `split` into `shards` shards under `out`, in
 /// parallel; returns the bytes written. Once `stop` is set, the shards in progress are given up
 /// and removed, and it fails with `StoppedOnRequest` saying how many were written whole.
@@ -36,12 +42,10 @@ pub fn write_set(
     bar.finish_and_clear();
     let whole = written.iter().flatten().count();
     if whole < shards {
-        return Err(StoppedOnRequest(format!(
-            "stopped on request ({}): {whole} of {shards} shards written whole under {}; the shards in progress were removed",
-            super::stop::requested_by().unwrap_or("a stop request"),
+        return Err(stopped_on_request(format!(
+            "{whole} of {shards} shards written whole under {}; the shards in progress were removed",
             out.display()
-        ))
-        .into());
+        )));
     }
     Ok(written.iter().flatten().sum())
 }
@@ -85,12 +89,10 @@ pub fn write_av2_set(
     }
     bar.finish_and_clear();
     if written < scenarios {
-        return Err(StoppedOnRequest(format!(
-            "stopped on request ({}): {written} of {scenarios} scenes written whole under {}",
-            super::stop::requested_by().unwrap_or("a stop request"),
+        return Err(stopped_on_request(format!(
+            "{written} of {scenarios} scenes written whole under {}",
             dir.display()
-        ))
-        .into());
+        )));
     }
     Ok((dir, skipped))
 }
