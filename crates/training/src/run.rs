@@ -228,10 +228,14 @@ pub fn plan(config: &TrainConfig, scenes: usize, rank: usize, world_size: usize)
     Ok(plan)
 }
 
-/// The run's config: the request's, or, when it resumes a checkpoint, the checkpoint's with the
-/// overrides applied (and for an exact resume, refused where they change what it computes).
-fn resolve(request: &RunRequest<'_>, found: &Option<Checkpoint>) -> Result<TrainConfig, TrainError> {
-    let mut config = TrainConfig::parse(request.config_text, request.overrides)?;
+/// The run's config: the request's (`config`), or, when it resumes a checkpoint, the
+/// checkpoint's with the overrides applied (and for an exact resume, refused where they change
+/// what it computes).
+fn resolve(
+    request: &RunRequest<'_>,
+    mut config: TrainConfig,
+    found: &Option<Checkpoint>,
+) -> Result<TrainConfig, TrainError> {
     let fork = request.from_checkpoint == FromCheckpoint::Fork;
     if fork && !matches!(found, Some(c) if c.state.weights_from.is_none() && request.resume != "auto") {
         return Err(refused(
@@ -311,8 +315,9 @@ fn validation_set(
 /// are read from the working folder. `stop` asks the run to end after the step in flight, with a
 /// checkpoint of it.
 pub fn train(request: &RunRequest<'_>, hooks: &mut dyn RunHooks, stop: &AtomicBool) -> Result<Outcome, TrainError> {
-    let found = find_checkpoint(&TrainConfig::parse(request.config_text, request.overrides)?, request.resume)?;
-    let config = resolve(request, &found)?;
+    let requested = TrainConfig::parse(request.config_text, request.overrides)?;
+    let found = find_checkpoint(&requested, request.resume)?;
+    let config = resolve(request, requested, &found)?;
     let fork = request.from_checkpoint == FromCheckpoint::Fork;
     let rv = Rendezvous::from_env()?.unwrap_or_else(Rendezvous::single);
     let device = hooks
