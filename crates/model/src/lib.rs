@@ -8,12 +8,14 @@
 //! - `kernels`: what the kernels of several operations share.
 //!
 //! Beside them: the model's dimensions (`config`), weights on disk (`weights`), the parameter
-//! summary (`summary`), mixed precision (`precision`) and, with wgpu, the route a GPU device's
+//! summary (`summary`), how a model computes (`compute`: its precision, from `precision`, its
+//! attention tiles and the CPU kernels' product count, a value each model carries) and, with wgpu, the route a GPU device's
 //! kernels take (`gpu`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
 
+pub mod compute;
 pub mod config;
 #[cfg(feature = "wgpu")]
 pub mod gpu;
@@ -25,11 +27,9 @@ pub mod reference;
 pub mod summary;
 pub mod weights;
 
+pub use compute::{Compute, ProductCount};
 pub use config::ModelConfig;
-pub use kernels::cpu_gemm::{
-    count_product_flops as count_cpu_product_flops, product_rate as cpu_product_rate,
-    vector_kernels as cpu_vector_kernels,
-};
+pub use kernels::cpu_gemm::{product_rate as cpu_product_rate, vector_kernels as cpu_vector_kernels};
 pub use network::input::{Inputs, TokenSet};
 pub use network::scene_motion::{Output, SceneMotion};
 

@@ -1,5 +1,5 @@
-//! Mixed precision as autocast does it, for the whole process (one trainer or evaluator a
-//! process): in `F16Mixed`, every matrix product's operands (the dense layers' inputs and
+//! Mixed precision as autocast does it, for a model's forward passes (its [`crate::Compute`]):
+//! in `F16Mixed`, every matrix product's operands (the dense layers' inputs and
 //! weights) and attention's q, k and v are cast to f16 where they are used; products accumulate
 //! in f32 inside the kernels and come back as f16, and are cast to f32 at once, so biases,
 //! residual sums, layer normalisation, softmax statistics and the loss stay f32, as do the
@@ -8,8 +8,6 @@
 //!
 //! Only the GPU backend runs f16 (the CPU backend computes in f32; callers refuse the mode
 //! there).
-
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use burn::prelude::*;
 use burn::tensor::DType;
@@ -50,20 +48,9 @@ impl std::str::FromStr for Precision {
     }
 }
 
-static F16_MIXED: AtomicBool = AtomicBool::new(false);
-
-/// The precision every forward pass of this process uses from now on.
-pub fn set_precision(precision: Precision) {
-    F16_MIXED.store(precision == Precision::F16Mixed, Ordering::Relaxed);
-}
-
-pub fn precision() -> Precision {
-    if F16_MIXED.load(Ordering::Relaxed) { Precision::F16Mixed } else { Precision::F32 }
-}
-
 /// `t` as a matrix-product operand: f16 in the mixed mode, unchanged otherwise.
-pub(crate) fn operand<const D: usize>(t: Tensor<D>) -> Tensor<D> {
-    match precision() {
+pub(crate) fn operand<const D: usize>(precision: Precision, t: Tensor<D>) -> Tensor<D> {
+    match precision {
         Precision::F16Mixed => t.cast(DType::F16),
         Precision::F32 => t,
     }

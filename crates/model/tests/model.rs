@@ -7,7 +7,7 @@ use scenemotion_model::network::input::Targets;
 use scenemotion_model::network::layers::{Attention, Context, CrossLayer};
 use scenemotion_model::network::loss::{Winner, loss, winners};
 use scenemotion_model::summary::Summary;
-use scenemotion_model::{ModelConfig, Output, SceneMotion};
+use scenemotion_model::{Compute, ModelConfig, Output, SceneMotion};
 
 fn device() -> Device {
     Device::flex()
@@ -41,7 +41,7 @@ fn a_query_whose_keys_are_all_masked_outputs_zero() {
         TensorData::new(vec![false, false, false, false, false, true, true, false, false, false], [2, 5]),
         &device(),
     );
-    let out = values(attention.forward(q, kv, Some(&valid)));
+    let out = values(attention.forward(q, kv, Some(&valid), &Compute::default()));
     let per_batch = 3 * c.hidden;
     assert!(out[..per_batch].iter().all(|&v| v == 0.0), "all keys masked: zeros");
     assert!(out[per_batch..].iter().any(|&v| v != 0.0));
@@ -59,8 +59,8 @@ fn padded_keys_do_not_change_the_output_of_valid_queries() {
     let padded = Tensor::cat(vec![kv.clone(), garbage], 1);
     let valid = Tensor::<2, Bool>::from_data(TensorData::new(vec![true, true, true, false, false], [1, 5]), &d);
     let all = Tensor::<2, Bool>::from_data(TensorData::new(vec![true; 3], [1, 3]), &d);
-    let a = values(attention.forward(q.clone(), padded, Some(&valid)));
-    let b = values(attention.forward(q, kv, Some(&all)));
+    let a = values(attention.forward(q.clone(), padded, Some(&valid), &Compute::default()));
+    let b = values(attention.forward(q, kv, Some(&all), &Compute::default()));
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() < 1e-5, "{x} != {y}");
     }
@@ -78,11 +78,12 @@ fn a_layer_reading_a_shared_context_equals_layer_norm_then_projection() {
     let ctx = Tensor::<3>::random([2, 7, c.hidden], Distribution::Normal(3.0, 2.0), &d);
     let valid = Tensor::<3>::random([2, 7, 1], Distribution::Uniform(0.0, 1.0), &d).lower_elem(0.7).reshape([2, 7]);
 
-    let got = values(layer.forward(s.clone(), &Context::new(ctx.clone(), Some(valid.clone()))));
+    let got = values(layer.forward(s.clone(), &Context::new(ctx.clone(), Some(valid.clone())), &Compute::default()));
     // The layer as MODEL.md writes it (dropout is inactive without autodiff).
-    let attended = layer.attention.forward(layer.norm1.forward(s.clone()), layer.norm_kv.forward(ctx), Some(&valid));
+    let (query, keys) = (layer.norm1.forward(s.clone()), layer.norm_kv.forward(ctx));
+    let attended = layer.attention.forward(query, keys, Some(&valid), &Compute::default());
     let s = s + attended;
-    let want = values(s.clone() + layer.feed_forward.forward(layer.norm2.forward(s)));
+    let want = values(s.clone() + layer.feed_forward.forward(layer.norm2.forward(s), &Compute::default()));
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     for (g, w) in got.iter().zip(&want) {
         assert!((g - w).abs() <= 1e-5 * scale, "{g} != {w}");
@@ -101,7 +102,7 @@ fn a_token_mlps_first_layer_adds_the_embedding_rows_of_its_indices() {
     let class = Tensor::<2, Int>::from_ints([[0, 3, 10, 11, 5], [11, 1, 2, 7, 9]], &d);
     let position = Tensor::<2, Int>::from_ints([[0, 1, 2, 3, 4], [4, 3, 2, 1, 0]], &d);
 
-    let got = values(mlp.forward(x.clone(), class.clone(), position.clone()));
+    let got = values(mlp.forward(x.clone(), class.clone(), position.clone(), &Compute::default()));
     // MODEL.md's form: a linear layer of the continuous features plus one embedding row per index.
     let known = class.clone().lower_elem(classes as i64).float().reshape([n, t, 1]);
     let class_rows = mlp.class.forward(class.clamp_max(classes as i64 - 1)) * known;

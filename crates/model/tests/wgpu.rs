@@ -5,8 +5,10 @@
 
 use burn::prelude::*;
 use burn::tensor::DType;
+use scenemotion_model::ops::attention::GpuTiles;
+use scenemotion_model::precision::Precision;
 use scenemotion_model::weights::{load_record, save_record};
-use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
+use scenemotion_model::{Compute, Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::BatchRef;
 
 mod scenes;
@@ -100,7 +102,6 @@ const F16_TOLERANCE: f32 = 2e-3;
 
 fn attention_in(dtype: DType, repeats: usize, heads: usize, masked: bool, tiles: &str) {
     use burn::tensor::Distribution;
-    use scenemotion_model::ops::attention::{GpuTiles, set_gpu_tiles};
 
     let cpu = Device::flex().autodiff();
     let Some(scenario) = real_scenario("attention_kernels_on_wgpu_match_the_cpu (the real scenario)") else { return };
@@ -131,11 +132,10 @@ fn attention_in(dtype: DType, repeats: usize, heads: usize, masked: bool, tiles:
         _ => (q, k, v, weights),
     };
     let hidden = masked.then_some(hidden);
-    let on_cpu = attention_and_gradients(&cpu, [&q, &k, &v], &weights, hidden.as_ref(), DType::F32);
+    let on_cpu = attention_and_gradients(&cpu, [&q, &k, &v], &weights, hidden.as_ref(), DType::F32, Compute::default());
     let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice).autodiff();
-    set_gpu_tiles(tiles.parse().unwrap());
-    let on_gpu = attention_and_gradients(&gpu, [&q, &k, &v], &weights, hidden.as_ref(), dtype);
-    set_gpu_tiles(GpuTiles::DEFAULT);
+    let compute = Compute::new(Precision::F32, tiles.parse().unwrap());
+    let on_gpu = attention_and_gradients(&gpu, [&q, &k, &v], &weights, hidden.as_ref(), dtype, compute);
     eprintln!(
         "{views} views and one without keys, {heads} heads, {lk} keys, masked {masked}, tiles {tiles}, {dtype:?}"
     );
@@ -156,13 +156,14 @@ fn values_f32(t: Tensor<4>) -> Vec<f32> {
 }
 
 /// Output and the gradients of q, k and v of `sum(attention * weights)` on `device`, with every
-/// input in `dtype` (the values returned as f32).
+/// input in `dtype` (the values returned as f32), computing as `compute` says.
 fn attention_and_gradients(
     device: &Device,
     [q, k, v]: [&Tensor<4>; 3],
     weights: &Tensor<4>,
     hidden: Option<&Tensor<4, Bool>>,
     dtype: DType,
+    compute: Compute,
 ) -> [Vec<f32>; 4] {
     use burn::backend::Dispatch;
     use scenemotion_model::ops::attention::AttentionBackend;
@@ -176,8 +177,9 @@ fn attention_and_gradients(
             kd,
             vd,
             Tensor::<4, Bool>::from_data(hidden.to_data(), device).into_dispatch(),
+            compute,
         ),
-        None => <Dispatch as AttentionBackend>::unmasked_attention(qd, kd, vd),
+        None => <Dispatch as AttentionBackend>::unmasked_attention(qd, kd, vd, compute),
     });
     assert_eq!(out.dtype(), dtype, "the output's type");
     let grads = (out.clone() * on(weights)).sum().backward();
@@ -330,7 +332,7 @@ fn dense_gradients_on_wgpu_match_the_cpu() {
                 Tensor::<2>::from_data(w.to_data(), device).require_grad(),
                 Tensor::<1>::from_data(b.to_data(), device).require_grad(),
             );
-            let out = with_weights(x.clone(), w.clone(), b.clone(), relu);
+            let out = with_weights(x.clone(), w.clone(), b.clone(), relu, &Compute::default());
             let grads = (out.clone() * Tensor::from_data(weights.to_data(), device)).sum().backward();
             let values = |data: TensorData| data.try_to_vec::<f32>().unwrap();
             [
@@ -469,7 +471,6 @@ fn assert_within(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>], toler
 fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
     let _generator = take_the_generator();
     use scenemotion_model::network::loss::{Winner, loss};
-    use scenemotion_model::precision::{Precision, set_precision};
 
     let Some(scenario) = real_scenario("f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario") else {
         return;
@@ -486,7 +487,7 @@ fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
     gpu.seed(6);
     let model = SceneMotion::new(&config, &gpu);
     let forward = |precision: Precision| {
-        set_precision(precision);
+        let model = model.clone().with_compute(Compute::new(precision, GpuTiles::DEFAULT));
         let x = Inputs::from_batch(&batch, &gpu).unwrap();
         let out = model.forward(&x, &config);
         let total = loss(&out, &x.targets, Winner::Joint).total.into_scalar::<f32>();
@@ -504,7 +505,7 @@ fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
     let model = SceneMotion::new(&tiny, &gpu);
     // The loss times a scale, so that small gradients survive f16, and the gradients unscaled.
     let gradients = |precision: Precision, scale: f32| {
-        set_precision(precision);
+        let model = model.clone().with_compute(Compute::new(precision, GpuTiles::DEFAULT));
         let x = Inputs::from_batch(&batch, &gpu).unwrap();
         let total = loss(&model.forward(&x, &tiny), &x.targets, Winner::Joint).total.mul_scalar(scale);
         let grads = burn::optim::GradientsParams::from_grads(total.backward(), &model);
@@ -522,7 +523,6 @@ fn f16_mixed_forward_and_gradients_track_f32_on_the_real_scenario() {
         }
         scale /= 2.0;
     };
-    set_precision(Precision::F32);
     let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
     let (all, all_mixed) = (exact.concat(), mixed.concat());
     let difference: Vec<f32> = all.iter().zip(&all_mixed).map(|(a, b)| a - b).collect();

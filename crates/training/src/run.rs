@@ -324,7 +324,6 @@ pub fn train(request: &RunRequest<'_>, hooks: &mut dyn RunHooks, stop: &AtomicBo
         .device(&config.backend.name, config.backend.device_index.unwrap_or(rv.local_rank))
         .map_err(TrainError::Device)?;
     tracing::info!(rank = rv.rank, "device {device:?} on runtime {}", hooks.runtime(&device));
-    scenemotion_model::ops::attention::set_gpu_tiles(config.backend.attention_tiles);
     let registry = scenemotion_telemetry::registry(&[("job", config.run.job.clone()), ("rank", rv.rank.to_string())])?;
     let metrics = TrainerMetrics::register(&registry, &config.backend.name, env!("CARGO_PKG_VERSION"))?;
     let metrics_addr = match config.metrics.addr.as_str() {

@@ -8,9 +8,10 @@ use std::time::{Duration, Instant};
 
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
+use scenemotion_model::Compute;
 use scenemotion_model::network::loss::{LossCounts, Winner, loss_normalised};
 use scenemotion_model::ops::adamw::FusedAdamW;
-use scenemotion_model::precision::{Precision, set_precision};
+use scenemotion_model::precision::Precision;
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
@@ -189,6 +190,7 @@ impl Trainer {
         metrics: Option<TrainerMetrics>,
     ) -> Self {
         let checkpoints = Path::new(&config.run.out).join("checkpoints");
+        let model = model.with_compute(Compute::new(config.backend.precision, config.backend.attention_tiles));
         Trainer {
             config,
             device,
@@ -266,7 +268,6 @@ impl Trainer {
     /// summed, so the update is that of one batch holding them all.
     pub fn step(&mut self, batches: &[scenemotion_samples::BatchRef<'_>]) -> Result<StepReport, TrainError> {
         let started = Instant::now();
-        set_precision(self.config.backend.precision);
         let first = batches.first().ok_or_else(|| TrainError::Config("a step needs a batch".into()))?;
         let position = Position { epoch: first.epoch, batch: first.batch_index };
         let stage = stage_of(&self.config, position.epoch);
@@ -707,7 +708,6 @@ impl Trainer {
     /// Validates the current weights with the loss of the current stage.
     pub fn validate(&mut self, set: &mut ValidationSet) -> Result<ValidationReport, TrainError> {
         let started = Instant::now();
-        set_precision(self.config.backend.precision);
         let model = self.model.valid();
         let device = self.device.clone().inner();
         let stage = stage_of(&self.config, self.state.epoch.min(self.config.epochs() - 1));

@@ -1,24 +1,10 @@
 //! Matrix products on the CPU through gemm, for the CPU kernels of attention and dense layers,
 //! and what benches measure of them: their operations, and the rate the machine gives them.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
-/// Whether `product` counts its operations: only while `count_product_flops` runs, so other
-/// work pays for one load of a flag nobody writes.
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static COUNTED_FLOPS: AtomicU64 = AtomicU64::new(0);
-
-/// Runs `work` and returns its result with the floating-point operations (2mnk each) of the
-/// matrix products that the CPU kernels ran meanwhile, on any thread of the process.
-pub fn count_product_flops<T>(work: impl FnOnce() -> T) -> (T, u64) {
-    COUNTED_FLOPS.store(0, Ordering::Relaxed);
-    COUNTING.store(true, Ordering::Relaxed);
-    let out = work();
-    COUNTING.store(false, Ordering::Relaxed);
-    (out, COUNTED_FLOPS.swap(0, Ordering::Relaxed))
-}
+use crate::compute::ProductCount;
 
 /// The rate (FLOP/s) of the kernels' matrix products with every thread of rayon's pool
 /// multiplying at once: [256, 256] x [256, 256], the common shape of the dense layers' blocks,
@@ -41,7 +27,7 @@ pub fn product_rate() -> f64 {
             let square = (operand.as_ptr(), SIDE as isize, 1);
             for _ in 0..PRODUCTS_PER_ROUND {
                 // SAFETY: every operand is a whole SIDE x SIDE row-major matrix.
-                unsafe { product([SIDE; 3], (dst.as_mut_ptr(), SIDE as isize, false), square, square) };
+                unsafe { product([SIDE; 3], (dst.as_mut_ptr(), SIDE as isize, false), square, square, None) };
             }
         });
         best = best.min(started.elapsed().as_secs_f64());
@@ -75,7 +61,7 @@ pub type Operand = (*const f32, isize, isize);
 
 /// `dst = [accumulate] dst + lhs rhs` for [m, k] x [k, n] matrices given by pointer, row stride
 /// and column stride (dst's column stride is 1), on the calling thread: the kernels spread
-/// their work over threads themselves.
+/// their work over threads themselves. Its operations are added to `count` when one is given.
 ///
 /// # Safety
 /// Every pointer must address its whole matrix with the strides given.
@@ -84,6 +70,7 @@ pub unsafe fn product(
     (dst, dst_row, accumulate): (*mut f32, isize, bool),
     (lhs, lhs_row, lhs_col): Operand,
     (rhs, rhs_row, rhs_col): Operand,
+    count: Option<&ProductCount>,
 ) {
     // SAFETY: forwarded to the caller.
     unsafe {
@@ -109,7 +96,7 @@ pub unsafe fn product(
             gemm::Parallelism::None,
         );
     }
-    if COUNTING.load(Ordering::Relaxed) {
-        COUNTED_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    if let Some(count) = count {
+        count.add_product([m, n, k]);
     }
 }

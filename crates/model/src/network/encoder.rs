@@ -9,8 +9,8 @@ use burn::prelude::*;
 use scenemotion_samples::layout::{AGENT_FEATURES, GEO_FEATURES};
 
 use super::input::Inputs;
-use crate::ModelConfig;
 use crate::ops::dense::{dense, with_weights};
+use crate::{Compute, ModelConfig};
 
 /// Agent types: vehicle, pedestrian, cyclist.
 pub const AGENT_TYPES: usize = 3;
@@ -61,21 +61,27 @@ impl TokenMlp {
     /// Invalid tokens never get here (the inputs leave them out, see [`crate::TokenSet`]), and
     /// the padding rows are not zeroed: they are masked keys, so they reach no output and get
     /// a gradient of exactly 0.
-    pub fn forward(&self, x: Tensor<3>, class: Tensor<2, Int>, position: Tensor<2, Int>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        class: Tensor<2, Int>,
+        position: Tensor<2, Int>,
+        compute: &Compute,
+    ) -> Tensor<3> {
         let [positions, _] = self.position.weight.dims();
-        self.encode(x, class, one_hot(position, positions))
+        self.encode(x, class, one_hot(position, positions), compute)
     }
 
     /// `forward` with the positions already as one-hot rows [N, T, positions].
-    fn encode(&self, x: Tensor<3>, class: Tensor<2, Int>, position_rows: Tensor<3>) -> Tensor<3> {
+    fn encode(&self, x: Tensor<3>, class: Tensor<2, Int>, position_rows: Tensor<3>, compute: &Compute) -> Tensor<3> {
         let features = Tensor::cat(vec![x, one_hot(class, self.classes), position_rows], 2);
         let weight = Tensor::cat(vec![self.input.weight.val(), self.class.weight.val(), self.position.weight.val()], 0);
         let bias = match &self.input.bias {
             Some(bias) => bias.val(),
             None => Tensor::zeros([weight.dims()[1]], &weight.device()),
         };
-        let h = with_weights(features, weight, bias, true);
-        dense(&self.hidden2, dense(&self.hidden1, h, true), true)
+        let h = with_weights(features, weight, bias, true, compute);
+        dense(&self.hidden2, dense(&self.hidden1, h, true, compute), true, compute)
     }
 }
 
@@ -119,7 +125,7 @@ impl LocalEncoder {
 
     /// The view's tokens [N, T, H] (focal | others | lights | map, each set without its invalid
     /// tokens, see [`crate::TokenSet`]) and their validity [N, T].
-    pub fn forward(&self, x: &Inputs) -> (Tensor<3>, Tensor<2, Bool>) {
+    pub fn forward(&self, x: &Inputs, compute: &Compute) -> (Tensor<3>, Tensor<2, Bool>) {
         let sets = [
             (&self.focal, &self.focal_position, &x.focal),
             (&self.other, &self.other_position, &x.other),
@@ -136,9 +142,9 @@ impl LocalEncoder {
             .map(|(mlp, table, set)| {
                 let [positions, hidden] = table.dims();
                 let position_rows = one_hot(set.position.clone(), positions);
-                let encoded = mlp.encode(set.features.clone(), set.class.clone(), position_rows.clone());
+                let encoded = mlp.encode(set.features.clone(), set.class.clone(), position_rows.clone(), compute);
                 let no_bias = Tensor::zeros([hidden], &encoded.device());
-                encoded + with_weights(position_rows, table.val(), no_bias, false)
+                encoded + with_weights(position_rows, table.val(), no_bias, false, compute)
             })
             .collect();
         let valid = sets.iter().map(|(_, _, set)| set.valid.clone()).collect();

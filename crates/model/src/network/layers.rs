@@ -11,8 +11,7 @@ use crate::ops::dense::{dense, with_weights};
 use crate::ops::dropout::dropout;
 use crate::ops::norm::normalise;
 use crate::precision::{operand, result};
-
-use crate::ModelConfig;
+use crate::{Compute, ModelConfig};
 
 /// Multi-head attention with separate Q, K and V projections. Keys can be masked; a query
 /// whose keys are all masked outputs 0.
@@ -39,13 +38,27 @@ impl Attention {
     }
 
     /// `q`: [B, Lq, H], `kv`: [B, Lk, H], `key_valid`: [B, Lk] (true where a key may be seen).
-    pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_valid: Option<&Tensor<2, Bool>>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        q: Tensor<3>,
+        kv: Tensor<3>,
+        key_valid: Option<&Tensor<2, Bool>>,
+        compute: &Compute,
+    ) -> Tensor<3> {
         let mask = key_valid.map(|valid| KeyMask::new(valid.clone()));
-        self.attend(q, dense(&self.key, kv.clone(), false), dense(&self.value, kv, false), mask.as_ref())
+        let (k, v) = (dense(&self.key, kv.clone(), false, compute), dense(&self.value, kv, false, compute));
+        self.attend(q, k, v, mask.as_ref(), compute)
     }
 
     /// The same with keys and values already projected ([B, Lk, H] each).
-    pub fn attend(&self, q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, mask: Option<&KeyMask>) -> Tensor<3> {
+    pub fn attend(
+        &self,
+        q: Tensor<3>,
+        k: Tensor<3>,
+        v: Tensor<3>,
+        mask: Option<&KeyMask>,
+        compute: &Compute,
+    ) -> Tensor<3> {
         let [b, lq, hidden] = q.dims();
         let [_, lk, _] = k.dims();
         let d = hidden / self.heads;
@@ -57,17 +70,19 @@ impl Attention {
             Some(bias) => bias.val().mul_scalar(scale),
             None => Tensor::zeros([hidden], &q.device()),
         };
-        let q = split(with_weights(q, self.query.weight.val().mul_scalar(scale), bias, false), lq);
-        let (q, k, v) = (operand(q), operand(split(k, lk)), operand(split(v, lk)));
+        let q = split(with_weights(q, self.query.weight.val().mul_scalar(scale), bias, false, compute), lq);
+        let precision = compute.precision;
+        let (q, k, v) = (operand(precision, q), operand(precision, split(k, lk)), operand(precision, split(v, lk)));
         let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
         let context = Tensor::<4>::from_dispatch(match mask {
             Some(mask) => {
-                <Dispatch as AttentionBackend>::masked_attention(q, k, v, mask.hidden.clone().into_dispatch())
+                let hidden = mask.hidden.clone().into_dispatch();
+                <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden, compute.clone())
             }
-            None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
+            None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v, compute.clone()),
         });
         let context = result(context).swap_dims(1, 2).reshape([b, lq, hidden]);
-        let out = dense(&self.output, context, false);
+        let out = dense(&self.output, context, false, compute);
         match mask {
             // Zero the output of a query whose keys are all masked.
             Some(mask) => out * mask.seen.clone(),
@@ -106,8 +121,8 @@ impl FeedForward {
         }
     }
 
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        dense(&self.fc2, dense(&self.fc1, x, true), false)
+    pub fn forward(&self, x: Tensor<3>, compute: &Compute) -> Tensor<3> {
+        dense(&self.fc2, dense(&self.fc1, x, true, compute), false, compute)
     }
 }
 
@@ -148,7 +163,7 @@ impl Context {
     }
 
     /// `norm.forward(tokens)` then `linear`, as one projection of the normalised tokens.
-    fn project(&self, norm: &LayerNorm, linear: &Linear) -> Tensor<3> {
+    fn project(&self, norm: &LayerNorm, linear: &Linear, compute: &Compute) -> Tensor<3> {
         let weight = linear.weight.val();
         let [inputs, outputs] = weight.dims();
         let gamma = norm.gamma.val();
@@ -160,7 +175,7 @@ impl Context {
             bias = bias + linear_bias.val();
         }
         let folded = weight * gamma.reshape([inputs, 1]);
-        with_weights(self.normalised.clone(), folded, bias, false)
+        with_weights(self.normalised.clone(), folded, bias, false, compute)
     }
 }
 
@@ -187,12 +202,13 @@ impl CrossLayer {
         }
     }
 
-    pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
-        let keys = ctx.project(&self.norm_kv, &self.attention.key);
-        let values = ctx.project(&self.norm_kv, &self.attention.value);
-        let attended = self.attention.attend(normalised(&self.norm1, s.clone()), keys, values, ctx.mask.as_ref());
+    pub fn forward(&self, s: Tensor<3>, ctx: &Context, compute: &Compute) -> Tensor<3> {
+        let keys = ctx.project(&self.norm_kv, &self.attention.key, compute);
+        let values = ctx.project(&self.norm_kv, &self.attention.value, compute);
+        let query = normalised(&self.norm1, s.clone());
+        let attended = self.attention.attend(query, keys, values, ctx.mask.as_ref(), compute);
         let s = s + dropout(&self.dropout, attended);
-        let fed = self.feed_forward.forward(normalised(&self.norm2, s.clone()));
+        let fed = self.feed_forward.forward(normalised(&self.norm2, s.clone()), compute);
         s + dropout(&self.dropout, fed)
     }
 }
@@ -216,9 +232,9 @@ impl DecoderLayer {
         }
     }
 
-    pub fn forward(&self, s: Tensor<3>, ctx: &Context) -> Tensor<3> {
+    pub fn forward(&self, s: Tensor<3>, ctx: &Context, compute: &Compute) -> Tensor<3> {
         let normed = normalised(&self.norm_self, s.clone());
-        let s = s + dropout(&self.dropout, self.self_attention.forward(normed.clone(), normed, None));
-        self.cross.forward(s, ctx)
+        let s = s + dropout(&self.dropout, self.self_attention.forward(normed.clone(), normed, None, compute));
+        self.cross.forward(s, ctx, compute)
     }
 }

@@ -8,8 +8,8 @@ use burn::prelude::*;
 use super::encoder::LocalEncoder;
 use super::input::Inputs;
 use super::layers::{Context, CrossLayer, DecoderLayer};
-use crate::ModelConfig;
 use crate::ops::dense::dense;
+use crate::{Compute, ModelConfig};
 
 /// An MLP head: hidden -> head_hidden -> head_hidden -> out, ReLU between layers.
 #[derive(Module, Debug)]
@@ -28,8 +28,9 @@ impl Head {
         }
     }
 
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        dense(&self.fc3, dense(&self.fc2, dense(&self.fc1, x, true), true), false)
+    fn forward(&self, x: Tensor<3>, compute: &Compute) -> Tensor<3> {
+        let hidden = dense(&self.fc2, dense(&self.fc1, x, true, compute), true, compute);
+        dense(&self.fc3, hidden, false, compute)
     }
 }
 
@@ -45,6 +46,9 @@ pub struct SceneMotion {
     pub motion: Vec<DecoderLayer>,
     pub pred: Head,
     pub conf: Head,
+    /// How its forward passes compute (not a parameter: records and optimizers pass it by).
+    #[module(skip)]
+    compute: Compute,
 }
 
 /// Raw outputs for N views: means and Cholesky terms [N, modes, future, 5] (mu_x, mu_y,
@@ -95,30 +99,41 @@ impl SceneMotion {
             motion: (0..c.motion_layers).map(|_| DecoderLayer::new(c, device)).collect(),
             pred: Head::new(c, c.future * 5, device),
             conf: Head::new(c, 1, device),
+            compute: Compute::default(),
         };
         model.map(&mut Materialise::default())
     }
 
+    /// The model computing as `compute` says from now on (f32 and default tiles when new).
+    pub fn with_compute(self, compute: Compute) -> Self {
+        SceneMotion { compute, ..self }
+    }
+
+    pub fn compute(&self) -> &Compute {
+        &self.compute
+    }
+
     pub fn forward(&self, x: &Inputs, c: &ModelConfig) -> Output {
+        let compute = &self.compute;
         let n = x.views;
         let scenes = x.scenes;
         let a = n / scenes;
         let hidden = c.hidden;
         let view_valid = x.view_valid.clone().float();
 
-        let (tokens, valid) = self.encoder.forward(x);
+        let (tokens, valid) = self.encoder.forward(x, compute);
 
         // Reduction decoder: RED tokens (zero for invalid views) read the view's tokens.
         let mut red = self.red_tokens.val().reshape([1, c.red_tokens, hidden]).repeat_dim(0, n)
             * view_valid.clone().reshape([n, 1, 1]);
         let view_context = Context::new(tokens, Some(valid));
         for layer in &self.reduction {
-            red = layer.forward(red, &view_context);
+            red = layer.forward(red, &view_context, compute);
         }
 
         // Two global reference tokens give each view its pose in the scene.
-        let pos = dense(&self.ref_pos, x.ref_pos.clone(), false).reshape([n, 1, hidden]);
-        let rot = dense(&self.ref_rot, x.ref_rot.clone(), false).reshape([n, 1, hidden]);
+        let pos = dense(&self.ref_pos, x.ref_pos.clone(), false, compute).reshape([n, 1, hidden]);
+        let rot = dense(&self.ref_rot, x.ref_rot.clone(), false, compute).reshape([n, 1, hidden]);
         let per_view = c.red_tokens + 2;
         let view_tokens = Tensor::cat(vec![red, pos, rot], 1);
 
@@ -127,7 +142,7 @@ impl SceneMotion {
         let mut scene = scene_input.clone();
         let scene_context = Context::new(scene_input, None);
         for layer in &self.context {
-            scene = layer.forward(scene, &scene_context);
+            scene = layer.forward(scene, &scene_context, compute);
         }
         let context = scene.reshape([n, per_view, hidden]);
 
@@ -136,16 +151,16 @@ impl SceneMotion {
             self.anchors.val().reshape([1, c.modes, hidden]).repeat_dim(0, n) * view_valid.clone().reshape([n, 1, 1]);
         let motion_context = Context::new(context, None);
         for layer in &self.motion {
-            modes = layer.forward(modes, &motion_context);
+            modes = layer.forward(modes, &motion_context, compute);
         }
 
-        let raw = self.pred.forward(modes.clone()).reshape([n, c.modes, c.future, 5]);
+        let raw = self.pred.forward(modes.clone(), compute).reshape([n, c.modes, c.future, 5]);
         let mu = raw.clone().narrow(3, 0, 2);
         let sigma = raw.clone().narrow(3, 2, 2).clamp(-1.609, 5.0).exp();
         let corr = raw.narrow(3, 4, 1).clamp(-5.0, 5.0);
         let mask4 = view_valid.clone().reshape([n, 1, 1, 1]);
         let trajectories = Tensor::cat(vec![mu, sigma, corr], 3) * mask4;
-        let logits = self.conf.forward(modes).reshape([n, c.modes]) * view_valid.reshape([n, 1]);
+        let logits = self.conf.forward(modes, compute).reshape([n, c.modes]) * view_valid.reshape([n, 1]);
         Output { trajectories, logits }
     }
 }

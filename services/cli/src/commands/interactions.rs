@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use scenemotion_evaluation::{Forecaster, Options};
 use scenemotion_metrics::interactions::{SceneInteractions, analyse_scene, table};
+use scenemotion_model::Compute;
 
 use crate::shared::device::load_checkpoint;
 use crate::shared::evaluation::{GroundTruth, agent_forecasts, report_timing, run_with_progress};
@@ -29,7 +30,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend)?));
+    let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend, Compute::default())?));
     let options = Options { batch_scenes: args.batch_scenes, keep_scenarios: false };
     let mut scenes: Vec<SceneInteractions> = Vec::new();
     let timing = run_with_progress(args.data.files()?, &forecaster, options, "clustering", &mut |s| {

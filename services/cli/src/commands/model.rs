@@ -70,7 +70,7 @@ pub fn run(command: Model) -> anyhow::Result<()> {
     match command {
         Model::Verify { dir } => verify(&dir),
         Model::Export { checkpoint, out, names } => {
-            let loaded = load_checkpoint(&checkpoint, "cpu")?;
+            let loaded = load_checkpoint(&checkpoint, "cpu", scenemotion_model::Compute::default())?;
             match names {
                 Names::Scenemotion => weights::export_safetensors(&loaded.model, &out)?,
                 Names::Reference => {

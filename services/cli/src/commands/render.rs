@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use scenemotion_evaluation::{EvalError, Forecaster, Options};
+use scenemotion_model::Compute;
 
 use crate::shared::device::load_checkpoint;
 use crate::shared::evaluation::{GroundTruth, agent_forecasts, run_with_progress};
@@ -33,7 +34,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.scenes > 0 {
         files.truncate(args.scenes);
     }
-    let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend)?));
+    let forecaster = Forecaster::Model(Box::new(load_checkpoint(&args.checkpoint, &args.backend, Compute::default())?));
     let options = Options { batch_scenes: 8, keep_scenarios: true };
     let mut drawn = 0;
     run_with_progress(files, &forecaster, options, "drawing", &mut |s| {

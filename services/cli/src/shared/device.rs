@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use burn::prelude::Device;
 use scenemotion_evaluation::Model;
-use scenemotion_model::ModelConfig;
-use scenemotion_model::precision::{Precision, set_precision};
+use scenemotion_model::ops::attention::GpuTiles;
+use scenemotion_model::precision::Precision;
+use scenemotion_model::{Compute, ModelConfig};
 
 /// The device a backend name stands for.
 pub fn device_for(backend: &str, index: usize) -> anyhow::Result<Device> {
@@ -47,21 +48,23 @@ pub fn runtime_name(device: &Device) -> &'static str {
     "flex"
 }
 
-/// Sets this process's precision; f16-mixed needs the GPU backend.
-pub fn use_precision(backend: &str, precision: Precision) -> anyhow::Result<()> {
+/// How a model on `backend` computes; f16-mixed needs the GPU backend.
+pub fn compute_for(backend: &str, precision: Precision, attention_tiles: GpuTiles) -> anyhow::Result<Compute> {
     if precision == Precision::F16Mixed && backend != "wgpu" {
         anyhow::bail!(
             "precision f16-mixed needs the wgpu backend (`--backend wgpu`): the `{backend}` backend computes in f32 only"
         );
     }
-    set_precision(precision);
-    Ok(())
+    Ok(Compute::new(precision, attention_tiles))
 }
 
-/// The model of a checkpoint on a backend's device.
-pub fn load_checkpoint(checkpoint: &Path, backend: &str) -> anyhow::Result<Model> {
+/// The model of a checkpoint on a backend's device, computing as `compute` says.
+pub fn load_checkpoint(checkpoint: &Path, backend: &str, compute: Compute) -> anyhow::Result<Model> {
     let device = device_for(backend, 0)?;
-    Model::load(checkpoint, device).with_context(|| format!("loading checkpoint {}", checkpoint.display()))
+    let mut model =
+        Model::load(checkpoint, device).with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
+    model.model = model.model.with_compute(compute);
+    Ok(model)
 }
 
 /// A model configuration from a TOML file, or the paper's without one.

@@ -15,7 +15,9 @@ use scenemotion_formats::submission::Submission;
 use scenemotion_metrics::Report;
 use scenemotion_metrics::av2::{Av2Accumulator, Av2Report};
 use scenemotion_metrics::interactions::AgentForecast;
+use scenemotion_model::Compute;
 use scenemotion_model::network::predict::ScenePrediction;
+use scenemotion_model::ops::attention::GpuTiles;
 use scenemotion_model::precision::Precision;
 
 use super::device::load_checkpoint;
@@ -164,9 +166,11 @@ pub struct ModelChoice {
 
 impl ModelChoice {
     pub fn forecaster(&self) -> anyhow::Result<Forecaster> {
-        crate::shared::device::use_precision(&self.backend, self.precision)?;
+        let compute = crate::shared::device::compute_for(&self.backend, self.precision, GpuTiles::DEFAULT)?;
         match (&self.checkpoint, self.model.as_deref()) {
-            (Some(checkpoint), _) => Ok(Forecaster::Model(Box::new(load_checkpoint(checkpoint, &self.backend)?))),
+            (Some(checkpoint), _) => {
+                Ok(Forecaster::Model(Box::new(load_checkpoint(checkpoint, &self.backend, compute)?)))
+            }
             (None, Some("constant-velocity")) => Ok(Forecaster::ConstantVelocity),
             (None, Some(other)) => {
                 anyhow::bail!("unknown model `{other}`: give --checkpoint DIR or --model constant-velocity")
@@ -302,7 +306,7 @@ pub fn av2_metrics(checkpoint: Option<&Path>, data: &GroundTruth) -> anyhow::Res
 
 fn forecaster_of(checkpoint: Option<&Path>) -> anyhow::Result<Forecaster> {
     Ok(match checkpoint {
-        Some(c) => Forecaster::Model(Box::new(load_checkpoint(c, "cpu")?)),
+        Some(c) => Forecaster::Model(Box::new(load_checkpoint(c, "cpu", Compute::default())?)),
         None => Forecaster::ConstantVelocity,
     })
 }

@@ -9,6 +9,7 @@ use burn::tensor::{DType, Shape, TensorData};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
+use crate::compute::ProductCount;
 use crate::kernels::cpu_gemm::product;
 
 /// Scores of a block of queries, in floats (2 MB, a core's L2 cache on the machines measured).
@@ -67,10 +68,18 @@ struct Problem<'a> {
     key_bias: Option<Vec<f32>>,
     /// Queries per block.
     block: usize,
+    /// Where the products' operations go.
+    count: Option<&'a ProductCount>,
 }
 
 impl<'a> Problem<'a> {
-    fn new(q: &'a FlexTensor, k: &'a FlexTensor, v: &'a FlexTensor, hidden_keys: Option<&[u8]>) -> Option<Self> {
+    fn new(
+        q: &'a FlexTensor,
+        k: &'a FlexTensor,
+        v: &'a FlexTensor,
+        hidden_keys: Option<&[u8]>,
+        count: Option<&'a ProductCount>,
+    ) -> Option<Self> {
         let [batch, heads, lq, d] = dims(q)?;
         let [_, _, lk, _] = dims(k)?;
         let [_, _, _, dv] = dims(v)?;
@@ -86,7 +95,7 @@ impl<'a> Problem<'a> {
         };
         let block = (BLOCK_SCORES / lk / 16 * 16).max(64).min(lq).max(1);
         let (q, k, v) = (Strided::of(q)?, Strided::of(k)?, Strided::of(v)?);
-        Some(Problem { q, k, v, batch, heads, lq, lk, d, dv, key_bias, block })
+        Some(Problem { q, k, v, batch, heads, lq, lk, d, dv, key_bias, block, count })
     }
 
     /// exp(q k^T - max) of queries `first..first + rows` of pair (b, h) into `scores`
@@ -101,6 +110,7 @@ impl<'a> Problem<'a> {
                 (scores.as_mut_ptr(), self.lk as isize, false),
                 (self.q.start(b, h, first), self.q.row as isize, 1),
                 (self.k.start(b, h, 0), 1, self.k.row as isize),
+                self.count,
             );
         }
         let bias = self.key_bias.as_ref().map(|bias| &bias[b * self.lk..(b + 1) * self.lk]);
@@ -178,9 +188,16 @@ unsafe fn heads_view(mut values: Vec<f32>, shape @ [batch, rows, heads, width]: 
 }
 
 /// `softmax(q k^T) v` for f32 tensors whose last dimension is contiguous; `hidden_keys` is
-/// [B, Lk], 1 where a key is masked. None where the tensors are not of that form.
-pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Option<&[u8]>) -> Option<FlexTensor> {
-    let p = Problem::new(q, k, v, hidden_keys)?;
+/// [B, Lk], 1 where a key is masked. None where the tensors are not of that form. The
+/// products' operations go to `count`.
+pub fn attention(
+    q: &FlexTensor,
+    k: &FlexTensor,
+    v: &FlexTensor,
+    hidden_keys: Option<&[u8]>,
+    count: Option<&ProductCount>,
+) -> Option<FlexTensor> {
+    let p = Problem::new(q, k, v, hidden_keys, count)?;
     let (lq, lk, dv) = (p.lq, p.lk, p.dv);
     let shape = [p.batch, lq, p.heads, dv];
     let mut out = unwritten(shape);
@@ -200,6 +217,7 @@ pub fn attention(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, hidden_keys: Op
                         (rows_out.at(b, h, first), rows_out.stride() as isize, false),
                         (scores.as_ptr(), lk as isize, 1),
                         (p.v.start(b, h, 0), p.v.row as isize, 1),
+                        count,
                     );
                     rows_out.divide_rows(b, h, first, sums);
                 }
@@ -220,8 +238,9 @@ pub fn attention_gradients(
     out: &FlexTensor,
     grad_out: &FlexTensor,
     hidden_keys: Option<&[u8]>,
+    count: Option<&ProductCount>,
 ) -> Option<[FlexTensor; 3]> {
-    let p = Problem::new(q, k, v, hidden_keys)?;
+    let p = Problem::new(q, k, v, hidden_keys, count)?;
     let (lq, lk, d, dv) = (p.lq, p.lk, p.d, p.dv);
     let (o, g) = (Strided::of(out)?, Strided::of(grad_out)?);
     if dims(out)? != [p.batch, p.heads, lq, dv] || dims(grad_out)? != [p.batch, p.heads, lq, dv] {
@@ -255,6 +274,7 @@ pub fn attention_gradients(
                         (rows_v.at(b, h, 0), rows_v.stride() as isize, first > 0),
                         (weights.as_ptr(), 1, lk as isize),
                         (grad_out_rows.0, grad_out_rows.1, 1),
+                        count,
                     );
                     // dP = dO v^T
                     product(
@@ -262,6 +282,7 @@ pub fn attention_gradients(
                         (grad_scores.as_mut_ptr(), lk as isize, false),
                         (grad_out_rows.0, grad_out_rows.1, 1),
                         (p.v.start(b, h, 0), 1, p.v.row as isize),
+                        count,
                     );
                 }
                 for (i, (grad_row, weight_row)) in
@@ -281,6 +302,7 @@ pub fn attention_gradients(
                         (rows_q.at(b, h, first), rows_q.stride() as isize, false),
                         (grad_scores.as_ptr(), lk as isize, 1),
                         (p.k.start(b, h, 0), p.k.row as isize, 1),
+                        count,
                     );
                     // dK += dS^T q (the first block writes dK)
                     product(
@@ -288,6 +310,7 @@ pub fn attention_gradients(
                         (rows_k.at(b, h, 0), rows_k.stride() as isize, first > 0),
                         (grad_scores.as_ptr(), 1, lk as isize),
                         (p.q.start(b, h, first), p.q.row as isize, 1),
+                        count,
                     );
                 }
             }

@@ -28,7 +28,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::{CubeDim, prelude::*};
 
-use super::tiles::{self, GpuTiles};
+use super::tiles::GpuTiles;
 use crate::kernels::gpu_tensors::{address_type, empty_f32};
 use burn::tensor::{DType, FloatDType};
 use burn_cubecl::ops::numeric::empty_device_dtype;
@@ -421,14 +421,20 @@ struct Problem {
 }
 
 impl Problem {
-    fn new(q: FloatTensor<Cube>, k: FloatTensor<Cube>, v: FloatTensor<Cube>, valid: Option<CubeTensor>) -> Self {
+    fn new(
+        q: FloatTensor<Cube>,
+        k: FloatTensor<Cube>,
+        v: FloatTensor<Cube>,
+        valid: Option<CubeTensor>,
+        tiles: GpuTiles,
+    ) -> Self {
         let (q, k, v) = (into_contiguous(q), into_contiguous(k), into_contiguous(v));
         let head_dim = q.meta.shape()[3];
         let val_dim = v.meta.shape()[3];
         let masked = valid.is_some();
         let valid = valid.unwrap_or_else(|| empty_f32(&q, [1]));
         let dtype = q.dtype;
-        let tiles = device_tiles(&q, tiles::gpu_tiles(), (head_dim + val_dim) * dtype.size());
+        let tiles = device_tiles(&q, tiles, (head_dim + val_dim) * dtype.size());
         Problem { q, k, v, valid, masked, head_dim, val_dim, tiles, dtype }
     }
 
@@ -480,8 +486,9 @@ pub fn attention(
     k: FloatTensor<Cube>,
     v: FloatTensor<Cube>,
     valid: Option<CubeTensor>,
+    tiles: GpuTiles,
 ) -> FloatTensor<Cube> {
-    let p = Problem::new(q, k, v, valid);
+    let p = Problem::new(q, k, v, valid, tiles);
     let [b, h, lq, _] = p.q.meta.shape().dims();
     let out = p.empty([b, h, lq, p.val_dim]);
     if out.meta.shape().num_elements() == 0 {
@@ -520,8 +527,9 @@ pub fn gradients(
     out: FloatTensor<Cube>,
     grad_out: FloatTensor<Cube>,
     valid: Option<CubeTensor>,
+    tiles: GpuTiles,
 ) -> [FloatTensor<Cube>; 3] {
-    let p = Problem::new(q, k, v, valid);
+    let p = Problem::new(q, k, v, valid, tiles);
     let [b, h, lq, _] = p.q.meta.shape().dims();
     let lk = p.k.meta.shape()[2];
     let (hd, vd) = (p.head_dim, p.val_dim);

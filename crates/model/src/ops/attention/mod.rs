@@ -16,16 +16,19 @@ use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn_flex::FlexTensor;
 
+use crate::compute::Compute;
+
 mod cpu;
 #[cfg(feature = "wgpu")]
 mod gpu;
 mod tiles;
 
-pub use tiles::{GpuTiles, GpuTilesError, gpu_tiles, set_gpu_tiles};
+pub use tiles::{GpuTiles, GpuTilesError};
 
 /// `softmax(q k^T) v` per batch and head: `q` [B, h, Lq, d] (already scaled), `k` [B, h, Lk, d],
 /// `v` [B, h, Lk, dv]; `hidden` (broadcast to [B, h, Lq, Lk]) is true where a key is masked. A
-/// query whose keys are all masked outputs 0 and passes no gradient back.
+/// query whose keys are all masked outputs 0 and passes no gradient back. `compute` gives the
+/// GPU kernels' tiles and the CPU kernels' product count.
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
 pub trait AttentionBackend: Backend {
     fn masked_attention(
@@ -33,12 +36,18 @@ pub trait AttentionBackend: Backend {
         k: FloatTensor<Self>,
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
+        _compute: Compute,
     ) -> FloatTensor<Self> {
         composed_attention::<Self>(q, k, v, hidden)
     }
 
     /// The same with every key visible.
-    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn unmasked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        _compute: Compute,
+    ) -> FloatTensor<Self> {
         composed_unmasked::<Self>(q, k, v)
     }
 }
@@ -88,16 +97,23 @@ impl AttentionBackend for Flex {
         k: FloatTensor<Self>,
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
+        compute: Compute,
     ) -> FloatTensor<Self> {
         let keys = hidden_keys(&hidden);
-        match keys.as_deref().and_then(|keys| cpu::attention(&q, &k, &v, Some(keys))) {
+        let count = compute.product_count.as_ref();
+        match keys.as_deref().and_then(|keys| cpu::attention(&q, &k, &v, Some(keys), count)) {
             Some(out) => out,
             None => <Self as ModuleOps<Self>>::attention(q, k, v, Some(hidden), None, UNSCALED),
         }
     }
 
-    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        match cpu::attention(&q, &k, &v, None) {
+    fn unmasked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        compute: Compute,
+    ) -> FloatTensor<Self> {
+        match cpu::attention(&q, &k, &v, None, compute.product_count.as_ref()) {
             Some(out) => out,
             None => <Self as ModuleOps<Self>>::attention(q, k, v, None, None, UNSCALED),
         }
@@ -128,23 +144,29 @@ impl AttentionBackend for burn::backend::Cube {
         k: FloatTensor<Self>,
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
+        compute: Compute,
     ) -> FloatTensor<Self> {
         match gpu::takes(&q, &k, &v).then(|| gpu::key_validity(hidden.clone())).flatten() {
-            Some(valid) => gpu::attention(q, k, v, Some(valid)),
+            Some(valid) => gpu::attention(q, k, v, Some(valid), compute.attention_tiles),
             None => composed_attention::<Self>(q, k, v, hidden),
         }
     }
 
-    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn unmasked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        compute: Compute,
+    ) -> FloatTensor<Self> {
         match gpu::takes(&q, &k, &v) {
-            true => gpu::attention(q, k, v, None),
+            true => gpu::attention(q, k, v, None, compute.attention_tiles),
             false => composed_unmasked::<Self>(q, k, v),
         }
     }
 }
 
 /// The gradients of q, k and v of an attention given its inputs, output and the output's
-/// gradient; by default out of tensor operations.
+/// gradient, computing as the forward pass did; by default out of tensor operations.
 pub trait AttentionGradients: Backend {
     fn attention_gradients(
         q: FloatTensor<Self>,
@@ -153,6 +175,7 @@ pub trait AttentionGradients: Backend {
         out: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         hidden: Option<BoolTensor<Self>>,
+        _compute: &Compute,
     ) -> [FloatTensor<Self>; 3] {
         composed_gradients::<Self>(q, k, v, out, grad_out, hidden)
     }
@@ -190,12 +213,14 @@ impl AttentionGradients for Flex {
         out: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         hidden: Option<BoolTensor<Self>>,
+        compute: &Compute,
     ) -> [FloatTensor<Self>; 3] {
         let keys = match &hidden {
             Some(hidden) => hidden_keys(hidden).map(Some),
             None => Some(None),
         };
-        let fused = keys.and_then(|keys| cpu::attention_gradients(&q, &k, &v, &out, &grad_out, keys.as_deref()));
+        let count = compute.product_count.as_ref();
+        let fused = keys.and_then(|keys| cpu::attention_gradients(&q, &k, &v, &out, &grad_out, keys.as_deref(), count));
         match fused {
             Some(grads) => grads,
             None => composed_gradients::<Self>(q, k, v, out, grad_out, hidden),
@@ -212,14 +237,16 @@ impl AttentionGradients for burn::backend::Cube {
         out: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         hidden: Option<BoolTensor<Self>>,
+        compute: &Compute,
     ) -> [FloatTensor<Self>; 3] {
         if !gpu::takes(&q, &k, &v) {
             return composed_gradients::<Self>(q, k, v, out, grad_out, hidden);
         }
+        let tiles = compute.attention_tiles;
         match hidden {
-            None => gpu::gradients(q, k, v, out, grad_out, None),
+            None => gpu::gradients(q, k, v, out, grad_out, None, tiles),
             Some(hidden) => match gpu::key_validity(hidden.clone()) {
-                Some(valid) => gpu::gradients(q, k, v, out, grad_out, Some(valid)),
+                Some(valid) => gpu::gradients(q, k, v, out, grad_out, Some(valid), tiles),
                 None => composed_gradients::<Self>(q, k, v, out, grad_out, Some(hidden)),
             },
         }
@@ -230,13 +257,13 @@ impl AttentionGradients for burn::backend::Cube {
 struct AttentionGradient;
 
 impl<B: Backend + AttentionGradients> Backward<B, 3> for AttentionGradient {
-    /// q, k, v, the output and the mask.
-    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, Option<BoolTensor<B>>);
+    /// q, k, v, the output, the mask and how the forward pass computed.
+    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, Option<BoolTensor<B>>, Compute);
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let (q, k, v, out, hidden) = ops.state;
+        let (q, k, v, out, hidden, compute) = ops.state;
         let grad_out = grads.consume::<B>(&ops.node);
-        let gradients = B::attention_gradients(q, k, v, out, grad_out, hidden);
+        let gradients = B::attention_gradients(q, k, v, out, grad_out, hidden, &compute);
         for (node, grad) in ops.parents.into_iter().zip(gradients) {
             if let Some(node) = node {
                 grads.register::<B>(node.id, grad);
@@ -251,12 +278,18 @@ impl<B: Backend + AttentionBackend + AttentionGradients, C: CheckpointStrategy> 
         k: FloatTensor<Self>,
         v: FloatTensor<Self>,
         hidden: BoolTensor<Self>,
+        compute: Compute,
     ) -> FloatTensor<Self> {
-        tracked_attention::<B, C>(q, k, v, Some(hidden))
+        tracked_attention::<B, C>(q, k, v, Some(hidden), compute)
     }
 
-    fn unmasked_attention(q: FloatTensor<Self>, k: FloatTensor<Self>, v: FloatTensor<Self>) -> FloatTensor<Self> {
-        tracked_attention::<B, C>(q, k, v, None)
+    fn unmasked_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        compute: Compute,
+    ) -> FloatTensor<Self> {
+        tracked_attention::<B, C>(q, k, v, None, compute)
     }
 }
 
@@ -265,19 +298,20 @@ fn tracked_attention<B: Backend + AttentionBackend + AttentionGradients, C: Chec
     k: FloatTensor<Autodiff<B, C>>,
     v: FloatTensor<Autodiff<B, C>>,
     hidden: Option<BoolTensor<B>>,
+    compute: Compute,
 ) -> FloatTensor<Autodiff<B, C>> {
-    let forward = |q, k, v, hidden: Option<BoolTensor<B>>| match hidden {
-        Some(hidden) => B::masked_attention(q, k, v, hidden),
-        None => B::unmasked_attention(q, k, v),
+    let forward = |q, k, v, hidden: Option<BoolTensor<B>>, compute| match hidden {
+        Some(hidden) => B::masked_attention(q, k, v, hidden, compute),
+        None => B::unmasked_attention(q, k, v, compute),
     };
     match AttentionGradient.prepare::<C>([q.node(), k.node(), v.node()]).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
             let (q, k, v) = (q.into_primitive(), k.into_primitive(), v.into_primitive());
-            let out = forward(q.clone(), k.clone(), v.clone(), hidden.clone());
-            prep.finish((q, k, v, out.clone(), hidden), out)
+            let out = forward(q.clone(), k.clone(), v.clone(), hidden.clone(), compute.clone());
+            prep.finish((q, k, v, out.clone(), hidden, compute), out)
         }
         OpsKind::UnTracked(prep) => {
-            prep.finish(forward(q.into_primitive(), k.into_primitive(), v.into_primitive(), hidden))
+            prep.finish(forward(q.into_primitive(), k.into_primitive(), v.into_primitive(), hidden, compute))
         }
     }
 }

@@ -6,6 +6,7 @@ use burn::backend::Dispatch;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::activation::softmax;
+use scenemotion_model::Compute;
 use scenemotion_model::ops::attention::AttentionBackend;
 
 #[path = "../../../tests/common/mod.rs"]
@@ -29,8 +30,10 @@ fn reference(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, 
 fn fused(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, hidden: Option<Tensor<4, Bool>>) -> Tensor<4> {
     let (q, k, v) = (q.into_dispatch(), k.into_dispatch(), v.into_dispatch());
     Tensor::from_dispatch(match hidden {
-        Some(hidden) => <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden.into_dispatch()),
-        None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v),
+        Some(hidden) => {
+            <Dispatch as AttentionBackend>::masked_attention(q, k, v, hidden.into_dispatch(), Compute::default())
+        }
+        None => <Dispatch as AttentionBackend>::unmasked_attention(q, k, v, Compute::default()),
     })
 }
 

@@ -1,7 +1,5 @@
-//! The blocks the GPU attention kernels work in, and the process's choice of them: a file of its
-//! own because the kernels (`gpu.rs`) and the operation (`mod.rs`) both read them.
-
-use std::sync::atomic::{AtomicU64, Ordering};
+//! The blocks the GPU attention kernels work in: a file of its own because the kernels
+//! (`gpu.rs`) and the operation (`mod.rs`) both read them.
 
 /// The blocks of the GPU kernels (FlashAttention-2's structure): a workgroup of `rows` threads
 /// takes that many queries (forward, dQ) or keys (dK, dV), one each, and stages `cols` keys (or
@@ -62,17 +60,4 @@ impl From<GpuTiles> for String {
     fn from(tiles: GpuTiles) -> String {
         tiles.to_string()
     }
-}
-
-/// The tiles every GPU attention kernel of this process uses from now on (rows in the high
-/// half, columns in the low).
-static GPU_TILES: AtomicU64 = AtomicU64::new(((GpuTiles::DEFAULT.rows as u64) << 32) | GpuTiles::DEFAULT.cols as u64);
-
-pub fn set_gpu_tiles(tiles: GpuTiles) {
-    GPU_TILES.store(((tiles.rows as u64) << 32) | tiles.cols as u64, Ordering::Relaxed);
-}
-
-pub fn gpu_tiles() -> GpuTiles {
-    let packed = GPU_TILES.load(Ordering::Relaxed);
-    GpuTiles { rows: (packed >> 32) as u32, cols: packed as u32 }
 }

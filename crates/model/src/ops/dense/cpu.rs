@@ -10,6 +10,7 @@ use burn::tensor::{DType, Shape};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
+use crate::compute::ProductCount;
 use crate::kernels::cpu_gemm::product;
 use crate::kernels::cpu_tensors::{Rows, filled_in_blocks, sum_in_order, tensor, vector};
 
@@ -79,8 +80,14 @@ fn column_sums(values: &[f32], width: usize) -> Vec<f32> {
 }
 
 /// `x W + b`, then ReLU if `relu`: x [..., in] (stored contiguously), W [in, out], b [out].
-/// None where the tensors are not of that form.
-pub fn dense(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, relu: bool) -> Option<FlexTensor> {
+/// None where the tensors are not of that form. The products' operations go to `count`.
+pub fn dense(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    relu: bool,
+    count: Option<&ProductCount>,
+) -> Option<FlexTensor> {
     let (x_rows, w, b) = (Rows::of(x)?, Matrix::of(weight)?, vector(bias)?);
     let (rows, inputs, outputs) = (x_rows.rows, w.rows, w.cols);
     if x_rows.cols != inputs || b.len() != outputs {
@@ -97,6 +104,7 @@ pub fn dense(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, relu: bool)
                 (chunk.as_mut_ptr().cast::<f32>(), outputs as isize, false),
                 (x_rows.block(first, n), inputs as isize, 1),
                 w.operand(false),
+                count,
             );
         }
         // SAFETY: gemm wrote the whole chunk.
@@ -125,6 +133,7 @@ pub fn dense_gradients(
     relu_out: Option<&FlexTensor>,
     grad_out: &FlexTensor,
     want_x: bool,
+    count: Option<&ProductCount>,
 ) -> Option<(Option<FlexTensor>, FlexTensor, FlexTensor)> {
     let (x_rows, w, given) = (Rows::of(x)?, Matrix::of(weight)?, Rows::of(grad_out)?);
     let (rows, inputs, outputs) = (x_rows.rows, w.rows, w.cols);
@@ -168,6 +177,7 @@ pub fn dense_gradients(
                     (weight.as_mut_ptr(), outputs as isize, false),
                     (x_rows.block(first, n), 1, inputs as isize),
                     (grad.block(first, n), outputs as isize, 1),
+                    count,
                 );
             }
             (weight, column_sums(&grad.values[first * outputs..(first + n) * outputs], outputs))
@@ -187,6 +197,7 @@ pub fn dense_gradients(
                     (chunk.as_mut_ptr().cast::<f32>(), inputs as isize, false),
                     (grad.block(first, n), outputs as isize, 1),
                     w.operand(true),
+                    count,
                 );
             }
         });

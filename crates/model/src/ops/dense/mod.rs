@@ -12,14 +12,16 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation;
 
+use crate::compute::Compute;
 use crate::kernels::cpu_tensors::contiguous;
-use crate::precision::{Precision, operand, precision, result};
+use crate::precision::{Precision, operand, result};
 
 mod cpu;
 #[cfg(feature = "wgpu")]
 mod gpu;
 
-/// `x W + b`, then ReLU when `relu`: x [..., in], W [in, out], b [out].
+/// `x W + b`, then ReLU when `relu`: x [..., in], W [in, out], b [out]. `compute` gives the
+/// CPU kernel's product count.
 #[backend_extension(Flex, Autodiff, Cube: cfg(feature = "wgpu"))]
 pub trait DenseBackend: Backend {
     fn dense(
@@ -27,6 +29,7 @@ pub trait DenseBackend: Backend {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         relu: bool,
+        _compute: Compute,
     ) -> FloatTensor<Self> {
         composed_dense::<Self>(x, weight, bias, relu)
     }
@@ -49,9 +52,10 @@ impl DenseBackend for Flex {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         relu: bool,
+        compute: Compute,
     ) -> FloatTensor<Self> {
         let x = contiguous(x);
-        match cpu::dense(&x, &weight, &bias, relu) {
+        match cpu::dense(&x, &weight, &bias, relu, compute.product_count.as_ref()) {
             Some(out) => out,
             None => composed_dense::<Self>(x, weight, bias, relu),
         }
@@ -65,6 +69,7 @@ impl DenseBackend for burn::backend::Cube {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         relu: bool,
+        _compute: Compute,
     ) -> FloatTensor<Self> {
         if gpu::supports(&x, &weight, &bias) {
             let product = <Self as burn::backend::ops::ModuleOps<Self>>::linear(x, weight, None);
@@ -76,7 +81,8 @@ impl DenseBackend for burn::backend::Cube {
 }
 
 /// The gradients of x (when `want_x`), W and b of a dense layer given x, W, the output when a
-/// ReLU followed, and the output's gradient; by default out of burn's linear backward passes.
+/// ReLU followed, and the output's gradient, computing as the forward pass did; by default out
+/// of burn's linear backward passes.
 pub trait DenseGradients: Backend {
     fn dense_gradients(
         x: FloatTensor<Self>,
@@ -84,6 +90,7 @@ pub trait DenseGradients: Backend {
         relu_out: Option<FloatTensor<Self>>,
         grad_out: FloatTensor<Self>,
         want_x: bool,
+        _compute: &Compute,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
         composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x)
     }
@@ -112,9 +119,11 @@ impl DenseGradients for Flex {
         relu_out: Option<FloatTensor<Self>>,
         grad_out: FloatTensor<Self>,
         want_x: bool,
+        compute: &Compute,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
         let grad_out = contiguous(grad_out);
-        match cpu::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x) {
+        let count = compute.product_count.as_ref();
+        match cpu::dense_gradients(&x, &weight, relu_out.as_ref(), &grad_out, want_x, count) {
             Some(grads) => grads,
             None => composed_gradients::<Self>(x, weight, relu_out, grad_out, want_x),
         }
@@ -128,14 +137,15 @@ impl DenseGradients for burn::backend::Cube {}
 struct DenseGradient;
 
 impl<B: Backend + DenseGradients> Backward<B, 3> for DenseGradient {
-    /// x, W and the output when a ReLU followed.
-    type State = (FloatTensor<B>, FloatTensor<B>, Option<FloatTensor<B>>);
+    /// x, W, the output when a ReLU followed, and how the forward pass computed.
+    type State = (FloatTensor<B>, FloatTensor<B>, Option<FloatTensor<B>>, Compute);
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let (x, weight, relu_out) = ops.state;
+        let (x, weight, relu_out, compute) = ops.state;
         let grad_out = grads.consume::<B>(&ops.node);
         let [x_node, weight_node, bias_node] = ops.parents;
-        let (grad_x, grad_weight, grad_bias) = B::dense_gradients(x, weight, relu_out, grad_out, x_node.is_some());
+        let (grad_x, grad_weight, grad_bias) =
+            B::dense_gradients(x, weight, relu_out, grad_out, x_node.is_some(), &compute);
         if let (Some(node), Some(grad)) = (x_node, grad_x) {
             grads.register::<B>(node.id, grad);
         }
@@ -154,37 +164,48 @@ impl<B: Backend + DenseBackend + DenseGradients, C: CheckpointStrategy> DenseBac
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         relu: bool,
+        compute: Compute,
     ) -> FloatTensor<Self> {
         match DenseGradient.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let (x, weight) = (x.into_primitive(), weight.into_primitive());
-                let out = B::dense(x.clone(), weight.clone(), bias.into_primitive(), relu);
-                prep.finish((x, weight, relu.then(|| out.clone())), out)
+                let out = B::dense(x.clone(), weight.clone(), bias.into_primitive(), relu, compute.clone());
+                prep.finish((x, weight, relu.then(|| out.clone()), compute), out)
             }
             OpsKind::UnTracked(prep) => {
-                prep.finish(B::dense(x.into_primitive(), weight.into_primitive(), bias.into_primitive(), relu))
+                prep.finish(B::dense(x.into_primitive(), weight.into_primitive(), bias.into_primitive(), relu, compute))
             }
         }
     }
 }
 
 /// `linear.forward(x)`, then ReLU when `relu`, as one operation.
-pub fn dense<const D: usize>(linear: &Linear, x: Tensor<D>, relu: bool) -> Tensor<D> {
+pub fn dense<const D: usize>(linear: &Linear, x: Tensor<D>, relu: bool, compute: &Compute) -> Tensor<D> {
     match &linear.bias {
-        Some(bias) => with_weights(x, linear.weight.val(), bias.val(), relu),
+        Some(bias) => with_weights(x, linear.weight.val(), bias.val(), relu, compute),
         None => {
-            let out = result(burn::tensor::module::linear(operand(x), operand(linear.weight.val()), None));
+            let precision = compute.precision;
+            let out =
+                burn::tensor::module::linear(operand(precision, x), operand(precision, linear.weight.val()), None);
+            let out = result(out);
             if relu { activation::relu(out) } else { out }
         }
     }
 }
 
 /// `x W + b`, then ReLU when `relu`, as one operation: W [in, out], b [out].
-pub fn with_weights<const D: usize>(x: Tensor<D>, weight: Tensor<2>, bias: Tensor<1>, relu: bool) -> Tensor<D> {
-    if precision() == Precision::F16Mixed {
+pub fn with_weights<const D: usize>(
+    x: Tensor<D>,
+    weight: Tensor<2>,
+    bias: Tensor<1>,
+    relu: bool,
+    compute: &Compute,
+) -> Tensor<D> {
+    if compute.precision == Precision::F16Mixed {
         // The product in f16 operands, its bias and ReLU in f32 (burn's operations: the fused
         // ones take f32).
-        let product = result(burn::tensor::module::linear(operand(x), operand(weight), None));
+        let (x, weight) = (operand(Precision::F16Mixed, x), operand(Precision::F16Mixed, weight));
+        let product = result(burn::tensor::module::linear(x, weight, None));
         let out = product + bias.unsqueeze::<D>();
         return if relu { activation::relu(out) } else { out };
     }
@@ -193,5 +214,6 @@ pub fn with_weights<const D: usize>(x: Tensor<D>, weight: Tensor<2>, bias: Tenso
         weight.into_dispatch(),
         bias.into_dispatch(),
         relu,
+        compute.clone(),
     ))
 }

@@ -5,6 +5,7 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
+use scenemotion_model::Compute;
 use scenemotion_model::ops::dense::with_weights;
 
 #[path = "../../../tests/common/mod.rs"]
@@ -44,7 +45,7 @@ fn case(
         let (w_leaf, b) = (w.clone().require_grad(), b.clone().require_grad());
         let w = if transposed_w { w_leaf.clone().transpose() } else { w_leaf.clone() };
         let out = if fused {
-            with_weights(x.clone(), w, b.clone(), with_relu)
+            with_weights(x.clone(), w, b.clone(), with_relu, &Compute::default())
         } else {
             let out = burn::tensor::module::linear(x.clone(), w, Some(b.clone()));
             if with_relu { relu(out) } else { out }
@@ -102,7 +103,7 @@ fn dense_keeps_a_nan_a_nan() {
     let device = Device::flex();
     let x = Tensor::<2>::from_floats([[f32::NAN, 1.0], [-2.0, 1.0]], &device);
     let w = Tensor::<2>::from_floats([[1.0], [1.0]], &device);
-    let out = values(with_weights(x, w, Tensor::<1>::zeros([1], &device), true));
+    let out = values(with_weights(x, w, Tensor::<1>::zeros([1], &device), true, &Compute::default()));
     assert!(out[0].is_nan(), "a NaN input stays NaN through the ReLU, got {}", out[0]);
     assert_eq!(out[1], 0.0);
 }

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use scenemotion_model::ops::attention::GpuTiles;
 use scenemotion_model::precision::Precision;
 use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
@@ -47,17 +48,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         crate::shared::check_writable(path)?;
     }
-    crate::shared::device::use_precision(&args.backend, args.precision)?;
+    let compute = crate::shared::device::compute_for(&args.backend, args.precision, GpuTiles::DEFAULT)?;
     let (model, config, device) = match &args.checkpoint {
         Some(c) => {
-            let m = crate::shared::device::load_checkpoint(c, &args.backend)?;
+            let m = crate::shared::device::load_checkpoint(c, &args.backend, compute)?;
             (m.model, m.config, m.device)
         }
         None => {
             let config = load_config(args.config.as_ref())?;
             let device = crate::shared::device::device_for(&args.backend, 0)?;
             device.seed(0);
-            (SceneMotion::new(&config, &device), config, device)
+            (SceneMotion::new(&config, &device).with_compute(compute), config, device)
         }
     };
     config.reads(&Dims::WOMD)?;

@@ -11,9 +11,9 @@ use burn::optim::GradientsParams;
 use scenemotion_formats::Scenario;
 use scenemotion_model::network::loss::{Winner, loss};
 use scenemotion_model::ops::adamw::FusedAdamW;
-use scenemotion_model::ops::attention::{GpuTiles, set_gpu_tiles};
+use scenemotion_model::ops::attention::GpuTiles;
 use scenemotion_model::precision::Precision;
-use scenemotion_model::{Inputs, SceneMotion};
+use scenemotion_model::{Compute, Inputs, ProductCount, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
 
 use super::placement;
@@ -101,7 +101,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// products, the same in every iteration.
 struct Runs {
     iterations: usize,
-    product_flops: u64,
+    warm_up_products: ProductCount,
     times_ms: Vec<f64>,
     ticks: Option<placement::CpuTicks>,
     round_trip_ns: Vec<Option<f64>>,
@@ -112,7 +112,7 @@ impl Runs {
     fn new(iterations: usize) -> Self {
         Runs {
             iterations,
-            product_flops: 0,
+            warm_up_products: ProductCount::default(),
             times_ms: Vec::new(),
             ticks: None,
             round_trip_ns: Vec::new(),
@@ -120,19 +120,17 @@ impl Runs {
         }
     }
 
-    /// Iteration `i`'s work; the warm-up's with its matrix products counted.
-    fn iteration<T>(&mut self, i: usize, work: impl FnOnce() -> T) -> T {
-        if i > 0 {
-            return work();
+    /// How iteration `i` computes: as `compute`, with the warm-up's matrix products counted.
+    fn compute(&self, i: usize, compute: &Compute) -> Compute {
+        match i {
+            0 => compute.clone().counting_into(self.warm_up_products.clone()),
+            _ => compute.clone(),
         }
-        let (out, flops) = scenemotion_model::count_cpu_product_flops(work);
-        self.product_flops = flops;
-        out
     }
 
     /// The CPU kernels' matrix products in an iteration (none on a GPU).
     fn flops(&self) -> Option<u64> {
-        (self.product_flops > 0).then_some(self.product_flops)
+        Some(self.warm_up_products.flops()).filter(|&flops| flops > 0)
     }
 
     /// What an iteration would take if its products ran at `rate` (FLOP/s) and nothing else ran.
@@ -243,10 +241,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             rayon::current_num_threads()
         );
     }
-    set_gpu_tiles(args.attention_tiles);
-    crate::shared::device::use_precision(&args.backend, args.precision)?;
+    let compute = crate::shared::device::compute_for(&args.backend, args.precision, args.attention_tiles)?;
     device.seed(0);
-    let model = SceneMotion::new(&config, &device);
+    let mut model = SceneMotion::new(&config, &device);
     let mut forward_figures = Vec::new();
     for &focal in &args.focal {
         let bytes = batch(std::slice::from_ref(&s), focal)?;
@@ -254,8 +251,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut runs = Runs::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
+            model = model.with_compute(runs.compute(i, &compute));
             let started = Instant::now();
-            runs.iteration(i, || model.forward(&x, &config).trajectories.into_data());
+            model.forward(&x, &config).trajectories.into_data();
             runs.after(i, started.elapsed().as_secs_f64() * 1e3);
         }
         let mean = runs.times_ms.iter().sum::<f64>() / runs.times_ms.len() as f64;
@@ -295,8 +293,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut runs = Runs::new(args.iterations);
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
+            model = model.with_compute(runs.compute(i, &compute));
             let started = Instant::now();
-            let (stepped, optimizer_ms) = runs.iteration(i, || {
+            let (stepped, optimizer_ms) = {
                 let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
                 // Waiting for the forward pass here costs a GPU a little overlap, and tells the
                 // reservation with every activation alive.
@@ -310,7 +309,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 let stepped = optimizer.step(2e-4, model, grads);
                 parts.total.into_data();
                 (stepped, stepping.elapsed().as_secs_f64() * 1e3)
-            });
+            };
             model = stepped;
             sample(&mut peaks);
             if i > 0 {
