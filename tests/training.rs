@@ -66,6 +66,10 @@ const TRAINER_METRICS: &[&str] = &[
     "scenemotion_validation_min_ade_meters",
     "scenemotion_validation_min_fde_meters",
     "scenemotion_process_resident_memory_bytes",
+    "scenemotion_train_device_readbacks_total",
+    "scenemotion_train_device_to_host_bytes_total",
+    "scenemotion_train_device_uploads_total",
+    "scenemotion_train_host_to_device_bytes_total",
     "scenemotion_build_info",
 ];
 

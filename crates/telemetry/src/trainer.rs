@@ -36,6 +36,10 @@ pub struct TrainerMetrics {
     pub allreduce_seconds: Histogram,
     pub allreduce_wait_ratio: Gauge,
     pub allreduce_bytes: IntCounter,
+    pub readbacks: IntCounter,
+    pub bytes_to_host: IntCounter,
+    pub uploads: IntCounter,
+    pub bytes_to_device: IntCounter,
     pub build_info: IntGauge,
 }
 
@@ -141,6 +145,26 @@ impl TrainerMetrics {
                 registry,
                 "allreduce_sent_bytes_total",
                 "Bytes this rank sent to its ring neighbour",
+            )?,
+            readbacks: counter(
+                registry,
+                "train_device_readbacks_total",
+                "Tensors the training steps read back from the device (the input batches aside)",
+            )?,
+            bytes_to_host: counter(
+                registry,
+                "train_device_to_host_bytes_total",
+                "Bytes of the tensors the training steps read back",
+            )?,
+            uploads: counter(
+                registry,
+                "train_device_uploads_total",
+                "Tensors the training steps uploaded to the device (the input batches aside)",
+            )?,
+            bytes_to_device: counter(
+                registry,
+                "train_host_to_device_bytes_total",
+                "Bytes of the tensors the training steps uploaded",
             )?,
             build_info,
         })

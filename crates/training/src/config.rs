@@ -178,6 +178,26 @@ pub struct BackendConfig {
     /// The scale doubles after this many steps in a row without an overflow; an overflow halves
     /// it and skips the step.
     pub loss_scale_growth_steps: u64,
+    /// Where a step's gradients are unscaled, measured and clipped: `auto` (on the device for a
+    /// one-rank run on wgpu, on the host otherwise), `device` or `host`.
+    pub gradients: GradientPath,
+}
+
+/// Where the step works on its gradients.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GradientPath {
+    /// `device` for a one-rank run on wgpu, `host` otherwise.
+    #[default]
+    Auto,
+    /// Kept on the device: tensor operations sum, unscale, measure (an f32 norm) and clip them,
+    /// and the step reads back only its loss and norm, together. One rank only for now: a job
+    /// of several ranks takes the host path.
+    Device,
+    /// Copied to the host once per parameter: a flat buffer summed with the peers', measured in
+    /// f64 and clipped there, then uploaded again per parameter. The CPU backend's path, exact
+    /// to the bit from run to run.
+    Host,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -283,6 +303,7 @@ impl Default for BackendConfig {
             precision: Default::default(),
             loss_scale_start: 65_536.0,
             loss_scale_growth_steps: 2_000,
+            gradients: GradientPath::Auto,
         }
     }
 }

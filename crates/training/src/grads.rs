@@ -7,6 +7,8 @@ use burn::optim::GradientsParams;
 use burn::prelude::*;
 use scenemotion_collective::{Collective, CollectiveError, Pending};
 
+use crate::transfers::Transfers;
+
 /// One parameter's place in the buffer.
 #[derive(Clone, Debug)]
 struct Slot {
@@ -26,6 +28,7 @@ pub struct FlatGradients {
 
 struct Collect<'a, 'c> {
     grads: &'a GradientsParams,
+    transfers: &'a mut Transfers,
     slots: Vec<Slot>,
     device: Option<Device>,
     /// The bucket being filled, and how many elements the buckets before it hold.
@@ -51,7 +54,7 @@ impl ModuleVisitor for Collect<'_, '_> {
         match grad {
             Some(grad) => {
                 self.device.get_or_insert_with(|| grad.device());
-                let data = grad.into_data();
+                let data = self.transfers.read(grad);
                 match data.as_slice::<f32>() {
                     Ok(values) => self.bucket.extend_from_slice(values),
                     Err(_) => self.bucket.extend(data.iter::<f32>()),
@@ -72,15 +75,21 @@ impl ModuleVisitor for Collect<'_, '_> {
 }
 
 impl<'a, 'c> Collect<'a, 'c> {
-    fn new(grads: &'a GradientsParams, capacity: usize, reduce: Option<Reduce<'c>>) -> Self {
-        Collect { grads, slots: Vec::new(), device: None, bucket: Vec::with_capacity(capacity), before: 0, reduce }
+    fn new(
+        grads: &'a GradientsParams,
+        transfers: &'a mut Transfers,
+        capacity: usize,
+        reduce: Option<Reduce<'c>>,
+    ) -> Self {
+        let bucket = Vec::with_capacity(capacity);
+        Collect { grads, transfers, slots: Vec::new(), device: None, bucket, before: 0, reduce }
     }
 }
 
 impl FlatGradients {
     /// Copies the gradients of `module`'s parameters out of `grads`.
-    pub fn collect<M: Module>(module: &M, grads: &GradientsParams) -> Self {
-        let mut visitor = Collect::new(grads, module.num_params(), None);
+    pub fn collect<M: Module>(module: &M, grads: &GradientsParams, transfers: &mut Transfers) -> Self {
+        let mut visitor = Collect::new(grads, transfers, module.num_params(), None);
         module.visit(&mut visitor);
         FlatGradients { values: visitor.bucket, slots: visitor.slots, device: visitor.device }
     }
@@ -93,10 +102,11 @@ impl FlatGradients {
         grads: &GradientsParams,
         collective: &Collective,
         bucket_elements: usize,
+        transfers: &mut Transfers,
     ) -> Result<(Self, std::time::Duration), CollectiveError> {
         let bucket_elements = bucket_elements.max(1);
         let reduce = Reduce { collective, bucket_elements, pending: Vec::new() };
-        let mut visitor = Collect::new(grads, bucket_elements.min(module.num_params()), Some(reduce));
+        let mut visitor = Collect::new(grads, transfers, bucket_elements.min(module.num_params()), Some(reduce));
         module.visit(&mut visitor);
         let Collect { slots, device, bucket, reduce, .. } = visitor;
         let mut pending = reduce.expect("set above").pending;
@@ -168,7 +178,7 @@ impl FlatGradients {
     }
 
     /// The gradients for the optimizer, on the device they came from.
-    pub fn into_params(self) -> GradientsParams {
+    pub fn into_params(self, transfers: &mut Transfers) -> GradientsParams {
         let mut grads = GradientsParams::new();
         let Some(device) = self.device else { return grads };
         for slot in self.slots.iter().filter(|s| s.present) {
@@ -176,10 +186,10 @@ impl FlatGradients {
             let values = self.values[slot.offset..slot.offset + len].to_vec();
             let data = TensorData::new(values, slot.shape.clone());
             match slot.shape.len() {
-                1 => grads.register::<1>(slot.id, Tensor::from_data(data, &device)),
-                2 => grads.register::<2>(slot.id, Tensor::from_data(data, &device)),
-                3 => grads.register::<3>(slot.id, Tensor::from_data(data, &device)),
-                4 => grads.register::<4>(slot.id, Tensor::from_data(data, &device)),
+                1 => grads.register::<1>(slot.id, transfers.upload(data, &device)),
+                2 => grads.register::<2>(slot.id, transfers.upload(data, &device)),
+                3 => grads.register::<3>(slot.id, transfers.upload(data, &device)),
+                4 => grads.register::<4>(slot.id, transfers.upload(data, &device)),
                 rank => unreachable!("the model has no parameter of rank {rank}"),
             }
         }

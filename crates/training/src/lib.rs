@@ -1,5 +1,6 @@
-//! Training SceneMotion: the run configuration (`config`), gradients as a flat buffer for
-//! clipping and averaging (`grads`), validation (`validate`), the run's TensorBoard history
+//! Training SceneMotion: the run configuration (`config`), gradients as a flat host buffer for
+//! clipping and averaging (`grads`) or kept on the device (`device_grads`), the step's count of
+//! its host-device crossings (`transfers`), validation (`validate`), the run's TensorBoard history
 //! (`history`), what a step did (`report`), the training loop (`trainer`), which saves and
 //! resumes its state through the checkpoint format of `scenemotion-checkpoint`, and a rank's
 //! whole run from its config and environment (`run`).
@@ -9,12 +10,14 @@
 //! checkpoint continues bit for bit. Only complete checkpoints are ever loaded.
 
 pub mod config;
+pub mod device_grads;
 pub mod distributed;
 pub mod grads;
 pub mod history;
 pub mod report;
 pub mod run;
 pub mod trainer;
+pub mod transfers;
 pub mod validate;
 
 pub use config::TrainConfig;

@@ -6,6 +6,8 @@ use std::time::Duration;
 use scenemotion_model::network::loss::Winner;
 use scenemotion_transport::Position;
 
+use crate::transfers::Transfers;
+
 /// What one step did.
 #[derive(Clone, Debug)]
 pub struct StepReport {
@@ -33,5 +35,7 @@ pub struct StepReport {
     /// gradients all at once, so no bucket can start before it ends.)
     pub collective_wait: Duration,
     pub bytes_sent: u64,
+    /// Its tensors read back and uploaded, besides the input batch.
+    pub transfers: Transfers,
     pub duration: Duration,
 }

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use scenemotion_model::Compute;
-use scenemotion_model::network::loss::{LossCounts, Winner, loss_normalised};
+use scenemotion_model::network::loss::{LossCounts, LossParts, Winner, loss_normalised};
 use scenemotion_model::ops::adamw::FusedAdamW;
 use scenemotion_model::precision::Precision;
 use scenemotion_model::weights::{load_record, save_record};
@@ -17,11 +17,14 @@ use scenemotion_model::{Inputs, SceneMotion};
 use scenemotion_telemetry::trainer::{TrainerMetrics, resident_memory_bytes};
 use scenemotion_transport::{BatchSource, Position};
 
+use crate::config::GradientPath;
+use crate::device_grads::DeviceGradients;
 use crate::distributed::{DataParallel, flatten_params, load_params, params_hash};
 use crate::grads::FlatGradients;
 use crate::history::{self, History};
 use crate::report::StepReport;
-use crate::validate::{ValidationReport, ValidationSet, ValidationSums, scalar};
+use crate::transfers::Transfers;
+use crate::validate::{ValidationReport, ValidationSet, ValidationSums};
 use crate::{TrainConfig, TrainError};
 use scenemotion_checkpoint::loss_scale::LossScaler;
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
@@ -50,6 +53,11 @@ struct Update {
     skipped: bool,
     /// The loss scale at which f16-mixed's scaled gradients overflowed.
     overflow: Option<f32>,
+}
+
+impl Update {
+    /// No update: the loss was not finite.
+    const NOT_FINITE: Update = Update { gradient_norm: f64::NAN, skipped: true, overflow: None };
 }
 
 /// A step's time in collectives, and of that, the time blocked on them.
@@ -275,17 +283,23 @@ impl Trainer {
         let inputs: Vec<Inputs> =
             batches.iter().map(|b| Inputs::from_batch(b, &self.device)).collect::<Result<_, _>>()?;
         let mut time = CollectiveTime::default();
+        let mut transfers = Transfers::default();
         let bytes_before = self.bytes_sent();
 
         let counts = self.loss_counts(&inputs, &mut time)?;
-        let (local, gradients) = self.backward(&inputs, stage, counts);
-        let losses = self.job_losses(local, &mut time)?;
-        let update = match gradients.filter(|_| losses.total.is_finite()) {
-            Some(gradients) => {
-                let summed = self.sum_over_ranks(gradients, &mut time)?;
-                self.apply(summed, learning_rate)
-            }
-            None => Update { gradient_norm: f64::NAN, skipped: true, overflow: None },
+        let (losses, update) = if self.gradients_on_device() {
+            self.step_on_device(&inputs, stage, counts, learning_rate, &mut transfers)
+        } else {
+            let (local, gradients) = self.backward(&inputs, stage, counts, &mut transfers);
+            let losses = self.job_losses(local, &mut time)?;
+            let update = match gradients.filter(|_| losses.total.is_finite()) {
+                Some(gradients) => {
+                    let summed = self.sum_over_ranks(gradients, &mut time, &mut transfers)?;
+                    self.apply(summed, learning_rate, &mut transfers)
+                }
+                None => Update::NOT_FINITE,
+            };
+            (losses, update)
         };
         let scenes = self.count_step(batches, position, losses.total, &update);
 
@@ -306,8 +320,90 @@ impl Trainer {
             communication: time.communication,
             collective_wait: time.wait,
             bytes_sent: self.bytes_sent() - bytes_before,
+            transfers,
             duration: started.elapsed(),
         })
+    }
+
+    /// Whether this step keeps its gradients on the device (`backend.gradients`).
+    fn gradients_on_device(&self) -> bool {
+        match self.config.backend.gradients {
+            GradientPath::Host => false,
+            GradientPath::Device => self.dp.is_none(),
+            GradientPath::Auto => self.dp.is_none() && self.config.backend.name == "wgpu",
+        }
+    }
+
+    /// Micro-batch `k`'s forward pass and loss, with its own dropout seed (k = 0 is the step's).
+    fn forward(&self, k: usize, x: &Inputs, stage: Winner, counts: Option<LossCounts>) -> LossParts {
+        let seed = self.state.seed ^ ((self.rank() as u64) << 48) ^ ((k as u64) << 40);
+        self.device.seed(step_seed(seed, self.state.step));
+        loss_normalised(&self.model.forward(x, &self.config.model), &x.targets, stage, counts)
+    }
+
+    /// The gradients of `total`; in f16-mixed those of the scaled loss, so that small ones
+    /// survive f16.
+    fn gradients(&self, total: Tensor<1>) -> GradientsParams {
+        let objective = match &self.state.loss_scaler {
+            Some(scaler) => total.mul_scalar(scaler.scale),
+            None => total,
+        };
+        GradientsParams::from_grads(objective.backward(), &self.model)
+    }
+
+    /// The whole step of one rank with its gradients on the device: every micro-batch's passes,
+    /// then unscaling, the norm and clipping queued as device work, then one read back of the
+    /// loss, its parts and the norm together, then the optimizer step unless one is not finite.
+    /// A micro-batch after one whose loss is not finite still runs (nothing is read before).
+    fn step_on_device(
+        &mut self,
+        inputs: &[Inputs],
+        stage: Winner,
+        counts: Option<LossCounts>,
+        learning_rate: f64,
+        transfers: &mut Transfers,
+    ) -> (Losses, Update) {
+        let mut sums: Option<[Tensor<1>; 3]> = None;
+        let mut gradients: Option<DeviceGradients> = None;
+        for (k, x) in inputs.iter().enumerate() {
+            let parts = self.forward(k, x, stage, counts);
+            let values = [parts.total.clone().inner(), parts.nll.inner(), parts.ce.inner()];
+            sums = Some(match sums {
+                Some(sums) => {
+                    let [a, b, c] = sums;
+                    let [x, y, z] = values;
+                    [a + x, b + y, c + z]
+                }
+                None => values,
+            });
+            let grads = self.gradients(parts.total);
+            match &mut gradients {
+                Some(sum) => sum.add(&self.model, grads),
+                None => gradients = Some(DeviceGradients::new(grads)),
+            }
+        }
+        let (Some([total, nll, ce]), Some(mut gradients)) = (sums, gradients) else {
+            return (Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN }, Update::NOT_FINITE);
+        };
+        if let Some(scaler) = &self.state.loss_scaler {
+            gradients.unscale(&self.model, scaler.scale);
+        }
+        let norm = gradients.norm(&self.model).unwrap_or_else(|| total.zeros_like());
+        gradients.clip(&self.model, norm.clone(), self.config.optim.clip_norm);
+        let read = transfers.read(Tensor::cat(vec![total, nll, ce, norm], 0));
+        let [total, nll, cross_entropy, gradient_norm] = [0, 1, 2, 3].map(|i| {
+            f64::from(read.as_slice::<f32>().ok().and_then(|values| values.get(i).copied()).unwrap_or(f32::NAN))
+        });
+        let losses = Losses { total, nll, cross_entropy };
+        if !total.is_finite() {
+            return (losses, Update::NOT_FINITE);
+        }
+        let update = self.finish_update(gradient_norm);
+        if !update.skipped {
+            let model = self.model.clone();
+            self.model = self.optimizer.step(learning_rate, model, gradients.into_params());
+        }
+        (losses, update)
     }
 
     fn bytes_sent(&self) -> u64 {
@@ -338,37 +434,29 @@ impl Trainer {
         inputs: &[Inputs],
         stage: Winner,
         counts: Option<LossCounts>,
+        transfers: &mut Transfers,
     ) -> (Losses, Option<LocalGradients>) {
         let mut losses = Losses { total: 0.0, nll: 0.0, cross_entropy: 0.0 };
         let mut gradients = None;
         for (k, x) in inputs.iter().enumerate() {
-            // Dropout of micro-batch k (k = 0 is a step's own seed).
-            let seed = self.state.seed ^ ((self.rank() as u64) << 48) ^ ((k as u64) << 40);
-            self.device.seed(step_seed(seed, self.state.step));
-            let out = self.model.forward(x, &self.config.model);
-            let parts = loss_normalised(&out, &x.targets, stage, counts);
-            let total = scalar(parts.total.clone());
+            let parts = self.forward(k, x, stage, counts);
+            let total = transfers.read_scalar(parts.total.clone());
             losses = Losses {
                 total: losses.total + total,
-                nll: losses.nll + scalar(parts.nll),
-                cross_entropy: losses.cross_entropy + scalar(parts.ce),
+                nll: losses.nll + transfers.read_scalar(parts.nll),
+                cross_entropy: losses.cross_entropy + transfers.read_scalar(parts.ce),
             };
             if !total.is_finite() {
                 return (losses, None);
             }
-            // f16-mixed: the scaled loss's gradients, so that small ones survive f16.
-            let objective = match &self.state.loss_scaler {
-                Some(scaler) => parts.total.mul_scalar(scaler.scale),
-                None => parts.total,
-            };
-            let grads = GradientsParams::from_grads(objective.backward(), &self.model);
+            let grads = self.gradients(parts.total);
             gradients = Some(match (gradients, inputs.len()) {
                 (_, 1) => LocalGradients::Single(grads),
                 (Some(LocalGradients::Summed(mut sum)), _) => {
-                    sum.add(&FlatGradients::collect(&self.model, &grads));
+                    sum.add(&FlatGradients::collect(&self.model, &grads, transfers));
                     LocalGradients::Summed(sum)
                 }
-                _ => LocalGradients::Summed(FlatGradients::collect(&self.model, &grads)),
+                _ => LocalGradients::Summed(FlatGradients::collect(&self.model, &grads, transfers)),
             });
         }
         (losses, gradients)
@@ -398,17 +486,18 @@ impl Trainer {
         &self,
         gradients: LocalGradients,
         time: &mut CollectiveTime,
+        transfers: &mut Transfers,
     ) -> Result<FlatGradients, TrainError> {
         let Some(dp) = &self.dp else {
             return Ok(match gradients {
-                LocalGradients::Single(grads) => FlatGradients::collect(&self.model, &grads),
+                LocalGradients::Single(grads) => FlatGradients::collect(&self.model, &grads, transfers),
                 LocalGradients::Summed(sum) => sum,
             });
         };
         let started = Instant::now();
         let (summed, waited) = match gradients {
             LocalGradients::Single(grads) => {
-                FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements)?
+                FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements, transfers)?
             }
             LocalGradients::Summed(sum) => sum.summed_over(&dp.collective, dp.bucket_elements)?,
         };
@@ -419,21 +508,27 @@ impl Trainer {
 
     /// Unscales (f16-mixed) and clips the gradients, updates the loss scale, and takes the
     /// optimizer step unless the gradients are not finite.
-    fn apply(&mut self, mut gradients: FlatGradients, learning_rate: f64) -> Update {
+    fn apply(&mut self, mut gradients: FlatGradients, learning_rate: f64, transfers: &mut Transfers) -> Update {
         if let Some(scaler) = &self.state.loss_scaler {
             gradients.unscale(scaler.scale);
         }
-        let gradient_norm = gradients.clip(self.config.optim.clip_norm);
+        let update = self.finish_update(gradients.clip(self.config.optim.clip_norm));
+        if !update.skipped {
+            let model = self.model.clone();
+            self.model = self.optimizer.step(learning_rate, model, gradients.into_params(transfers));
+        }
+        update
+    }
+
+    /// The update of a step whose gradients have norm `gradient_norm` (before clipping):
+    /// skipped when it is not finite, and the loss scale updated. Every rank holds the same
+    /// summed gradients, so every rank decides alike.
+    fn finish_update(&mut self, gradient_norm: f64) -> Update {
         let skipped = !gradient_norm.is_finite();
         let mut overflow = None;
         if let Some(scaler) = &mut self.state.loss_scaler {
-            // Every rank holds the same summed gradients, so every rank decides alike.
             overflow = skipped.then_some(scaler.scale);
             scaler.update(!skipped, self.config.backend.loss_scale_growth_steps);
-        }
-        if !skipped {
-            let model = self.model.clone();
-            self.model = self.optimizer.step(learning_rate, model, gradients.into_params());
         }
         Update { gradient_norm, skipped, overflow }
     }
@@ -678,6 +773,10 @@ impl Trainer {
             m.allreduce_wait_ratio.set(self.collective_wait_share);
             m.allreduce_bytes.inc_by(r.bytes_sent);
         }
+        m.readbacks.inc_by(r.transfers.readbacks);
+        m.bytes_to_host.inc_by(r.transfers.bytes_to_host);
+        m.uploads.inc_by(r.transfers.uploads);
+        m.bytes_to_device.inc_by(r.transfers.bytes_to_device);
         m.scenes_per_second.set(self.scenes_per_second);
         m.learning_rate.set(r.learning_rate);
         m.epoch.set(r.position.epoch as i64);

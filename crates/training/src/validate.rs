@@ -223,6 +223,6 @@ impl ValidationSet {
     }
 }
 
-pub(crate) fn scalar(t: Tensor<1>) -> f64 {
+fn scalar(t: Tensor<1>) -> f64 {
     f64::from(t.into_data().iter::<f32>().next().unwrap_or(f32::NAN))
 }

@@ -9,7 +9,7 @@ use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
 use scenemotion_transport::{BatchSource, InProcess, Position, ReceivedBatch, TransportError};
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, losses, plan, scenes, source, weights};
+use common::{ONE_TRAINER_AT_A_TIME, config, losses, parameter_tensors, plan, scenes, source, weights};
 
 #[test]
 fn a_run_stopped_and_resumed_continues_bit_for_bit() {
@@ -161,4 +161,103 @@ fn accumulated_micro_batches_make_the_update_of_one_larger_batch() {
     let (_, halves) = run(&["data.batch_scenes=2"]);
     let apart = whole.iter().zip(&halves).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     assert!(apart / scale > 1e-3, "batches of 2 should train differently: {:.2e}", apart / scale);
+}
+
+/// The device gradient path against the host path on the CPU backend, with two micro-batches a
+/// step: the host path reads back every parameter's gradient (and three loss values per
+/// micro-batch) and uploads each again; the device path reads back four values, together, and
+/// uploads nothing. Both train alike: the same first loss to f32's rounding of a sum, then
+/// within an f32 norm's rounding (the host sums the squares and the losses in f64).
+#[test]
+fn the_device_gradient_path_reads_back_four_values_a_step_and_trains_as_the_host_path() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(8);
+    let device = burn::prelude::Device::flex();
+    let run = |path: &str| {
+        let dir = tempfile::tempdir().unwrap();
+        let gradients = format!("backend.gradients={path:?}");
+        // A clip low enough to scale every step's gradients.
+        let c = config(dir.path(), &[&gradients, "data.accumulate=2", "optim.clip_norm=0.05"]);
+        let mut trainer = Trainer::new(c.clone(), &device, None);
+        let mut reports = Vec::new();
+        trainer
+            .run(&mut source(&c, data, Position::default()), None, &AtomicBool::new(false), &mut |r: &StepReport| {
+                reports.push(r.clone())
+            })
+            .unwrap();
+        (reports, values(&trainer), parameter_tensors(&trainer))
+    };
+    let (host, host_weights, tensors) = run("host");
+    let (device_run, device_weights, _) = run("device");
+    assert_eq!(host.len(), 6);
+    for r in &host {
+        assert_eq!(r.transfers.readbacks, 2 * 3 + 2 * tensors, "step {}: loss parts and gradients", r.step);
+        assert_eq!(r.transfers.uploads, tensors, "step {}: each gradient once", r.step);
+    }
+    let (host_first, device_first) = (host[0].transfers, device_run[0].transfers);
+    eprintln!(
+        "a step's transfers, host path: {} read back ({} B), {} uploaded ({} B); device path: {} read back ({} B), {} uploaded",
+        host_first.readbacks,
+        host_first.bytes_to_host,
+        host_first.uploads,
+        host_first.bytes_to_device,
+        device_first.readbacks,
+        device_first.bytes_to_host,
+        device_first.uploads
+    );
+    for (h, d) in host.iter().zip(&device_run) {
+        assert_eq!(
+            d.transfers,
+            scenemotion_training::transfers::Transfers {
+                readbacks: 1,
+                bytes_to_host: 16,
+                uploads: 0,
+                bytes_to_device: 0
+            },
+            "step {}",
+            d.step
+        );
+        assert!(!d.skipped && h.gradient_norm > 0.05, "step {}: clipped", d.step);
+        let relative = |a: f64, b: f64| (a - b).abs() / a.abs();
+        assert!(
+            relative(h.gradient_norm, d.gradient_norm) < 1e-4,
+            "step {}: norms {} and {}",
+            h.step,
+            h.gradient_norm,
+            d.gradient_norm
+        );
+        assert!(relative(h.loss, d.loss) < 1e-4, "step {}: losses {} and {}", h.step, h.loss, d.loss);
+    }
+    // The same forward passes; their two losses added in f32 on the device, in f64 on the host.
+    let first = (host[0].loss - device_run[0].loss).abs() / host[0].loss;
+    assert!(first < 1e-6, "the first step's losses differ by {first:.2e}");
+    let scale = host_weights.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = scenemotion_testkit::largest_difference("device-path weights", &device_weights, &host_weights);
+    eprintln!("after 6 steps the paths' weights differ by {:.2e} of their scale", worst / scale);
+    assert!(worst / scale < 1e-4, "the paths' weights differ by {:.2e} of their scale", worst / scale);
+}
+
+/// A poisoned batch on the device path: the step is skipped and counted as on the host path,
+/// and the weights stay finite.
+#[test]
+fn the_device_gradient_path_skips_a_non_finite_step() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(6);
+    let device = burn::prelude::Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let config = config(dir.path(), &["backend.gradients=\"device\""]);
+    let mut poisoned = Poisoned {
+        inner: source(&config, data, Position::default()),
+        poison: vec![1],
+        taken: 0,
+        buffer: AlignedBytes::zeroed(plan(&config, data.len()).max_batch_bytes()),
+    };
+    let mut trainer = Trainer::new(config.clone(), &device, None);
+    let mut reports = Vec::new();
+    trainer.run(&mut poisoned, None, &AtomicBool::new(false), &mut |r: &StepReport| reports.push(r.clone())).unwrap();
+    assert_eq!(reports.len(), 9);
+    assert!(reports[1].skipped && !reports[1].loss.is_finite());
+    assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())));
+    assert_eq!(trainer.state.skipped_steps, 1);
+    assert!(values(&trainer).iter().all(|v| v.is_finite()));
 }

@@ -84,3 +84,16 @@ pub fn losses(trainer: &mut Trainer, source: &mut dyn BatchSource) -> Vec<(u64, 
         .unwrap();
     seen
 }
+
+/// The parameter tensors of the trainer's model (each gets a gradient every step).
+pub fn parameter_tensors(trainer: &Trainer) -> u64 {
+    struct Count(u64);
+    impl ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, _: &Param<Tensor<D>>) {
+            self.0 += 1;
+        }
+    }
+    let mut count = Count(0);
+    trainer.model().visit(&mut count);
+    count.0
+}

@@ -1,0 +1,93 @@
+//! The training step on the GPU backend (Mesa's software Vulkan where there is no GPU): what
+//! crosses between host and device in a step, with one rank and with two.
+#![cfg(feature = "wgpu")]
+
+use std::sync::atomic::AtomicBool;
+
+use burn::prelude::Device;
+use scenemotion_collective::{Collective, Options, Rendezvous};
+use scenemotion_samples::{Dims, MemoryScenes, Ranking};
+use scenemotion_training::distributed::DataParallel;
+use scenemotion_training::transfers::Transfers;
+use scenemotion_training::{StepReport, TrainConfig, Trainer};
+use scenemotion_transport::{InProcess, Position};
+
+mod common;
+use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_plan, scenes, source};
+
+fn gpu() -> Device {
+    Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+}
+
+fn gpu_config(out: &std::path::Path) -> TrainConfig {
+    config(out, &["backend.name=\"wgpu\"", "data.batch_scenes=1", "schedule.max_steps=2"])
+}
+
+/// One rank keeps its gradients on the device (`backend.gradients = "auto"`): a step reads
+/// back its loss, the loss's parts and the gradient norm, in one tensor, and uploads nothing.
+#[test]
+fn a_one_rank_step_on_the_gpu_reads_back_four_values_and_uploads_nothing() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(2);
+    let dir = tempfile::tempdir().unwrap();
+    let c = gpu_config(dir.path());
+    let mut trainer = Trainer::new(c.clone(), &gpu(), None);
+    let mut reports = Vec::new();
+    trainer
+        .run(&mut source(&c, data, Position::default()), None, &AtomicBool::new(false), &mut |r: &StepReport| {
+            reports.push(r.clone())
+        })
+        .unwrap();
+    assert_eq!(reports.len(), 2);
+    for r in &reports {
+        eprintln!("step {}: loss {:.4}, gradient norm {:.4}, {:?}", r.step, r.loss, r.gradient_norm, r.transfers);
+        assert!(!r.skipped && r.loss.is_finite() && r.gradient_norm.is_finite());
+        assert_eq!(r.transfers, Transfers { readbacks: 1, bytes_to_host: 16, uploads: 0, bytes_to_device: 0 });
+    }
+}
+
+/// Two ranks take the host path: every parameter's gradient read back into the flat buffers
+/// that the all-reduce sums, and uploaded again one by one (the buckets are not packed on the
+/// device yet).
+#[test]
+fn a_two_rank_step_on_the_gpu_reads_back_and_uploads_every_gradient() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(4);
+    let port = scenemotion_collective::free_fixed_port().unwrap();
+    let ranks: Vec<_> = (0..2)
+        .map(|rank| {
+            std::thread::spawn(move || {
+                let dir = tempfile::tempdir().unwrap();
+                let c = gpu_config(dir.path());
+                let rv = Rendezvous {
+                    rank,
+                    world_size: 2,
+                    local_rank: rank,
+                    master_addr: "127.0.0.1".into(),
+                    master_port: port,
+                    origin: "torchrun",
+                };
+                let options = Options { bind_host: "127.0.0.1".into(), ..Options::new("transfers") };
+                let collective = Collective::connect(&rv, options).unwrap();
+                let dp = DataParallel { collective, bucket_elements: 1 << 16, hash_every_steps: 0 };
+                let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
+                let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
+                let mut source =
+                    InProcess::new(rank_plan(&c, data.len(), rank, 2), Box::new(scenes), Position::default());
+                let mut seen = Vec::new();
+                trainer
+                    .run(&mut source, None, &AtomicBool::new(false), &mut |r: &StepReport| seen.push(r.clone()))
+                    .unwrap();
+                (seen, parameter_tensors(&trainer))
+            })
+        })
+        .collect();
+    for rank in ranks {
+        let (reports, tensors) = rank.join().unwrap();
+        assert_eq!(reports.len(), 2);
+        for r in &reports {
+            eprintln!("step {}: {:?}", r.step, r.transfers);
+            assert_eq!((r.transfers.readbacks, r.transfers.uploads), (3 + tensors, tensors));
+        }
+    }
+}
