@@ -8,14 +8,13 @@ use std::sync::atomic::AtomicBool;
 
 use burn::prelude::Device;
 use scenemotion_checkpoint as checkpoint;
-use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::{Dims, MemoryScenes, Ranking};
-use scenemotion_training::distributed::{DataParallel, params_hash};
+use scenemotion_training::distributed::params_hash;
 use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::{InProcess, Position};
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, rank_plan, scenes, source, weights};
+use common::{ONE_TRAINER_AT_A_TIME, config, rank_plan, scenes, source, two_rank_job, weights};
 
 fn gpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
@@ -92,17 +91,7 @@ fn an_overflow_skips_the_step_alike_on_two_ranks_and_halves_the_scale() {
             std::thread::spawn(move || {
                 let dir = tempfile::tempdir().unwrap();
                 let c = gpu_config(dir.path(), "f16-mixed", 4, &[OVERFLOWING_SCALE, "model.dropout=0.0"]);
-                let rv = Rendezvous {
-                    rank,
-                    world_size: 2,
-                    local_rank: rank,
-                    master_addr: "127.0.0.1".into(),
-                    master_port: port,
-                    origin: "torchrun",
-                };
-                let options = Options { bind_host: "127.0.0.1".into(), ..Options::new("mixed") };
-                let collective = Collective::connect(&rv, options).unwrap();
-                let dp = DataParallel { collective, bucket_elements: 1 << 16, hash_every_steps: 1 };
+                let dp = two_rank_job(rank, port, "mixed", 1);
                 let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
                 let before = params_hash(trainer.model());
                 let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };

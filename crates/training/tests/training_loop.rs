@@ -5,6 +5,7 @@ use std::sync::atomic::AtomicBool;
 
 use scenemotion_checkpoint as checkpoint;
 use scenemotion_samples::{AlignedBytes, Array, Dims, Layout};
+use scenemotion_training::config::GradientPath;
 use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
 use scenemotion_transport::{BatchSource, InProcess, Position, ReceivedBatch, TransportError};
 
@@ -84,16 +85,22 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
         buffer: AlignedBytes::zeroed(plan(&config, data.len()).max_batch_bytes()),
     };
 
-    // One bad batch: skipped, counted, the run goes on and the weights stay finite.
-    let mut trainer = Trainer::new(config.clone(), &device, None);
-    let mut reports = Vec::new();
-    trainer
-        .run(&mut poisoned(vec![1]), None, &AtomicBool::new(false), &mut |r: &StepReport| reports.push(r.clone()))
-        .unwrap();
-    assert_eq!(reports.len(), 9);
-    assert!(reports[1].skipped && !reports[1].loss.is_finite());
-    assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())));
-    assert_eq!(trainer.state.skipped_steps, 1);
+    // One bad batch: skipped, counted, the run goes on and the weights stay finite, with the
+    // gradients on the host or on the device.
+    for path in [GradientPath::Host, GradientPath::Device] {
+        let mut on_path = config.clone();
+        on_path.backend.gradients = path;
+        let mut trainer = Trainer::new(on_path, &device, None);
+        let mut reports = Vec::new();
+        trainer
+            .run(&mut poisoned(vec![1]), None, &AtomicBool::new(false), &mut |r: &StepReport| reports.push(r.clone()))
+            .unwrap();
+        assert_eq!(reports.len(), 9, "{path:?}");
+        assert!(reports[1].skipped && !reports[1].loss.is_finite(), "{path:?}");
+        assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())), "{path:?}");
+        assert_eq!(trainer.state.skipped_steps, 1, "{path:?}");
+        assert!(values(&trainer).iter().all(|v| v.is_finite()), "{path:?}");
+    }
 
     // Two in a row: a clear error naming the step and batch.
     let mut trainer = Trainer::new(config.clone(), &device, None);
@@ -235,29 +242,4 @@ fn the_device_gradient_path_reads_back_four_values_a_step_and_trains_as_the_host
     let worst = scenemotion_testkit::largest_difference("device-path weights", &device_weights, &host_weights);
     eprintln!("after 6 steps the paths' weights differ by {:.2e} of their scale", worst / scale);
     assert!(worst / scale < 1e-4, "the paths' weights differ by {:.2e} of their scale", worst / scale);
-}
-
-/// A poisoned batch on the device path: the step is skipped and counted as on the host path,
-/// and the weights stay finite.
-#[test]
-fn the_device_gradient_path_skips_a_non_finite_step() {
-    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let data = scenes(6);
-    let device = burn::prelude::Device::flex();
-    let dir = tempfile::tempdir().unwrap();
-    let config = config(dir.path(), &["backend.gradients=\"device\""]);
-    let mut poisoned = Poisoned {
-        inner: source(&config, data, Position::default()),
-        poison: vec![1],
-        taken: 0,
-        buffer: AlignedBytes::zeroed(plan(&config, data.len()).max_batch_bytes()),
-    };
-    let mut trainer = Trainer::new(config.clone(), &device, None);
-    let mut reports = Vec::new();
-    trainer.run(&mut poisoned, None, &AtomicBool::new(false), &mut |r: &StepReport| reports.push(r.clone())).unwrap();
-    assert_eq!(reports.len(), 9);
-    assert!(reports[1].skipped && !reports[1].loss.is_finite());
-    assert!(reports.iter().enumerate().all(|(i, r)| i == 1 || (!r.skipped && r.loss.is_finite())));
-    assert_eq!(trainer.state.skipped_steps, 1);
-    assert!(values(&trainer).iter().all(|v| v.is_finite()));
 }

@@ -5,15 +5,13 @@
 use std::sync::atomic::AtomicBool;
 
 use burn::prelude::Device;
-use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_samples::{Dims, MemoryScenes, Ranking};
-use scenemotion_training::distributed::DataParallel;
 use scenemotion_training::transfers::Transfers;
 use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::{InProcess, Position};
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_plan, scenes, source};
+use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_plan, scenes, source, two_rank_job};
 
 fn gpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
@@ -59,17 +57,7 @@ fn a_two_rank_step_on_the_gpu_reads_back_and_uploads_every_gradient() {
             std::thread::spawn(move || {
                 let dir = tempfile::tempdir().unwrap();
                 let c = gpu_config(dir.path());
-                let rv = Rendezvous {
-                    rank,
-                    world_size: 2,
-                    local_rank: rank,
-                    master_addr: "127.0.0.1".into(),
-                    master_port: port,
-                    origin: "torchrun",
-                };
-                let options = Options { bind_host: "127.0.0.1".into(), ..Options::new("transfers") };
-                let collective = Collective::connect(&rv, options).unwrap();
-                let dp = DataParallel { collective, bucket_elements: 1 << 16, hash_every_steps: 0 };
+                let dp = two_rank_job(rank, port, "transfers", 0);
                 let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
                 let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
                 let mut source =

@@ -8,9 +8,11 @@ use std::sync::atomic::AtomicBool;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::prelude::Tensor;
 
+use scenemotion_collective::{Collective, Options, Rendezvous};
 use scenemotion_formats::Scenario;
 use scenemotion_samples::order::{Sampling, Share};
 use scenemotion_samples::{Augmentation, Dims, MemoryScenes, Ranking};
+use scenemotion_training::distributed::DataParallel;
 use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::{BatchSource, InProcess, Plan, Position};
 
@@ -96,4 +98,19 @@ pub fn parameter_tensors(trainer: &Trainer) -> u64 {
     let mut count = Count(0);
     trainer.model().visit(&mut count);
     count.0
+}
+
+/// Rank `rank` of a two-rank job on this machine, joined through `port`.
+pub fn two_rank_job(rank: usize, port: u16, name: &str, hash_every_steps: u64) -> DataParallel {
+    let rv = Rendezvous {
+        rank,
+        world_size: 2,
+        local_rank: rank,
+        master_addr: "127.0.0.1".into(),
+        master_port: port,
+        origin: "torchrun",
+    };
+    let options = Options { bind_host: "127.0.0.1".into(), ..Options::new(name) };
+    let collective = Collective::connect(&rv, options).unwrap();
+    DataParallel { collective, bucket_elements: 1 << 16, hash_every_steps }
 }
