@@ -18,7 +18,7 @@ pub struct Compute {
 }
 
 impl Compute {
-    /// f32 with the given tiles (the tiles matter on a GPU only).
+    /// In `precision`, with `attention_tiles` (read on a GPU only), products not counted.
     pub fn new(precision: Precision, attention_tiles: GpuTiles) -> Self {
         Compute { precision, attention_tiles, product_count: None }
     }

@@ -363,17 +363,14 @@ impl Trainer {
         learning_rate: f64,
         transfers: &mut Transfers,
     ) -> (Losses, Update) {
-        let mut sums: Option<[Tensor<1>; 3]> = None;
+        // The loss and its parts, [total, nll, ce], summed over the micro-batches.
+        let mut losses: Option<Tensor<1>> = None;
         let mut gradients: Option<DeviceGradients> = None;
         for (k, x) in inputs.iter().enumerate() {
             let parts = self.forward(k, x, stage, counts);
-            let values = [parts.total.clone().inner(), parts.nll.inner(), parts.ce.inner()];
-            sums = Some(match sums {
-                Some(sums) => {
-                    let [a, b, c] = sums;
-                    let [x, y, z] = values;
-                    [a + x, b + y, c + z]
-                }
+            let values = Tensor::cat(vec![parts.total.clone().inner(), parts.nll.inner(), parts.ce.inner()], 0);
+            losses = Some(match losses {
+                Some(sum) => sum + values,
                 None => values,
             });
             let grads = self.gradients(parts.total);
@@ -382,18 +379,17 @@ impl Trainer {
                 None => gradients = Some(DeviceGradients::new(grads)),
             }
         }
-        let (Some([total, nll, ce]), Some(mut gradients)) = (sums, gradients) else {
+        let (Some(losses), Some(mut gradients)) = (losses, gradients) else {
             return (Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN }, Update::NOT_FINITE);
         };
         if let Some(scaler) = &self.state.loss_scaler {
             gradients.unscale(&self.model, scaler.scale);
         }
-        let norm = gradients.norm(&self.model).unwrap_or_else(|| total.zeros_like());
+        let norm = gradients.norm(&self.model).unwrap_or_else(|| Tensor::zeros([1], &losses.device()));
         gradients.clip(&self.model, norm.clone(), self.config.optim.clip_norm);
-        let read = transfers.read(Tensor::cat(vec![total, nll, ce, norm], 0));
-        let [total, nll, cross_entropy, gradient_norm] = [0, 1, 2, 3].map(|i| {
-            f64::from(read.as_slice::<f32>().ok().and_then(|values| values.get(i).copied()).unwrap_or(f32::NAN))
-        });
+        let read = transfers.read(Tensor::cat(vec![losses, norm], 0)).try_to_vec::<f32>().unwrap_or_default();
+        let [total, nll, cross_entropy, gradient_norm] =
+            [0, 1, 2, 3].map(|i| read.get(i).map_or(f64::NAN, |&v| f64::from(v)));
         let losses = Losses { total, nll, cross_entropy };
         if !total.is_finite() {
             return (losses, Update::NOT_FINITE);

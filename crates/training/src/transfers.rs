@@ -34,11 +34,4 @@ impl Transfers {
     pub fn read_scalar(&mut self, tensor: Tensor<1>) -> f64 {
         f64::from(self.read(tensor).iter::<f32>().next().unwrap_or(f32::NAN))
     }
-
-    pub fn add(&mut self, other: Transfers) {
-        self.readbacks += other.readbacks;
-        self.bytes_to_host += other.bytes_to_host;
-        self.uploads += other.uploads;
-        self.bytes_to_device += other.bytes_to_device;
-    }
 }

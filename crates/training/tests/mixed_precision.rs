@@ -8,13 +8,12 @@ use std::sync::atomic::AtomicBool;
 
 use burn::prelude::Device;
 use scenemotion_checkpoint as checkpoint;
-use scenemotion_samples::{Dims, MemoryScenes, Ranking};
 use scenemotion_training::distributed::params_hash;
 use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::{InProcess, Position};
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, rank_plan, scenes, source, two_rank_job, weights};
+use common::{ONE_TRAINER_AT_A_TIME, config, rank_source, scenes, source, two_rank_job, weights};
 
 fn gpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
@@ -94,9 +93,7 @@ fn an_overflow_skips_the_step_alike_on_two_ranks_and_halves_the_scale() {
                 let dp = two_rank_job(rank, port, "mixed", 1);
                 let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
                 let before = params_hash(trainer.model());
-                let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
-                let plan = rank_plan(&c, data.len(), rank, 2);
-                let mut source = InProcess::new(plan, Box::new(scenes), Position::default());
+                let mut source = rank_source(&c, data, rank, 2);
                 let mut seen = Vec::new();
                 let mut hashes = vec![before];
                 trainer

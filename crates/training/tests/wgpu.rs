@@ -5,13 +5,12 @@
 use std::sync::atomic::AtomicBool;
 
 use burn::prelude::Device;
-use scenemotion_samples::{Dims, MemoryScenes, Ranking};
 use scenemotion_training::transfers::Transfers;
 use scenemotion_training::{StepReport, TrainConfig, Trainer};
-use scenemotion_transport::{InProcess, Position};
+use scenemotion_transport::Position;
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_plan, scenes, source, two_rank_job};
+use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_source, scenes, source, two_rank_job};
 
 fn gpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
@@ -59,9 +58,7 @@ fn a_two_rank_step_on_the_gpu_reads_back_and_uploads_every_gradient() {
                 let c = gpu_config(dir.path());
                 let dp = two_rank_job(rank, port, "transfers", 0);
                 let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
-                let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
-                let mut source =
-                    InProcess::new(rank_plan(&c, data.len(), rank, 2), Box::new(scenes), Position::default());
+                let mut source = rank_source(&c, data, rank, 2);
                 let mut seen = Vec::new();
                 trainer
                     .run(&mut source, None, &AtomicBool::new(false), &mut |r: &StepReport| seen.push(r.clone()))

@@ -66,6 +66,12 @@ pub fn source(config: &TrainConfig, data: &'static [Scenario], from: Position) -
     InProcess::new(plan(config, data.len()), Box::new(scenes), from)
 }
 
+/// Rank `rank`'s batches of a job of `world_size`, from the start.
+pub fn rank_source(config: &TrainConfig, data: &'static [Scenario], rank: usize, world_size: usize) -> InProcess {
+    let scenes = MemoryScenes { scenarios: data, dims: Dims::WOMD, ranking: Ranking::Training };
+    InProcess::new(rank_plan(config, data.len(), rank, world_size), Box::new(scenes), Position::default())
+}
+
 /// Every weight's bits, in module order (parameter ids differ between runs, values must not).
 pub fn weights(trainer: &Trainer) -> Vec<u32> {
     struct Bits(Vec<u32>);
