@@ -173,7 +173,9 @@ fn bench_model_times_every_run_and_prints_the_spread_of_their_medians() {
     };
     #[cfg(target_arch = "x86_64")]
     assert!(out.contains(&format!("; CPU kernels: {kernels}\n")), "{out}");
-    for figure in ["forward, 1 scene,  2 focal agents", "training step (forward, backward, AdamW), 1 scene(s)"] {
+    for figure in
+        ["forward, 1 scene,  2 focal agents", "training step (forward, backward, clipping, AdamW), 1 scene(s)"]
+    {
         let line = out.lines().find(|l| l.starts_with(figure)).unwrap_or_else(|| panic!("no {figure:?} in {out}"));
         assert!(line.contains(", 3 run medians ") && line.contains(" ms (spread "), "{line}");
         // Per run, the host's steal ("?" where a run was shorter than a tick) and the cache-line
@@ -325,4 +327,45 @@ fn f16_mixed_is_refused_on_the_cpu_backend_and_bad_gpu_settings_are_named() {
     assert!(precision.contains("expected `f32` or `f16-mixed`"), "{precision}");
     let tiles = stderr(&["bench", "model", "--attention-tiles", "64", "--focal", "2"]);
     assert!(tiles.contains("expected ROWSxCOLS"), "{tiles}");
+}
+
+/// `bench model` times the trainer's step: its JSON has the step's host-device crossings, and
+/// `--trace` writes the timed steps' timelines as Chrome-trace JSON.
+#[test]
+fn bench_model_reports_a_steps_crossings_and_writes_its_timeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let (json, trace) = (dir.path().join("bench.json"), dir.path().join("trace.json"));
+    let tiny = workspace_root().join("configs/model-tiny.toml");
+    let out = run(&[
+        "bench",
+        "model",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--focal",
+        "--train-scenes",
+        "1",
+        "--iterations",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let step = &figures["training_step"][0];
+    // The CPU backend takes the host path: every gradient read back (with the loss's three
+    // parts), all uploaded again at once.
+    assert!(step["readbacks_per_step"].as_u64().unwrap() > 3, "{step}");
+    assert_eq!(step["uploads_per_step"], 1, "{step}");
+    assert_eq!(step["bytes_to_device_per_step"].as_u64(), step["bytes_to_host_per_step"].as_u64().map(|b| b - 12));
+    let timeline: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&trace).unwrap()).unwrap();
+    let spans: Vec<_> = timeline["traceEvents"].as_array().unwrap().iter().filter(|e| e["ph"] == "X").collect();
+    for name in ["upload inputs", "forward", "backward", "read back gradients", "unscale, norm and clip", "optimizer"] {
+        let named: Vec<_> = spans.iter().filter(|e| e["name"] == name).collect();
+        assert_eq!(named.len(), 2, "{name}: once in each timed step");
+        assert!(named.iter().all(|e| e["dur"].as_f64().unwrap() >= 0.0 && e["ts"].as_f64().is_some()));
+    }
+    assert!(stdout.contains("timelines of 2 steps written to"), "{stdout}");
 }

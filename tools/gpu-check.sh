@@ -201,15 +201,17 @@ if [ ${#routes[@]} -eq 0 ]; then
 fi
 echo "routes: ${routes[*]}"
 
-# The matrix, route x precision: forward latency at each focal-agent count and training steps
-# (forward, backward, AdamW) with their device memory, in one process each, so that each pays
-# for compiling its kernels once.
+# The matrix, route x precision: forward latency at each focal-agent count and the trainer's
+# steps (forward, backward, clipping, AdamW) with their device memory and host-device crossings
+# (readbacks_per_step, uploads_per_step and their bytes in the JSON), in one process each, so
+# that each pays for compiling its kernels once; each mode's timed steps (the largest batch
+# among them) as a Chrome trace.
 for i in "${!routes[@]}"; do
   for precision in f32 f16-mixed; do
     name=${routes[$i]}-$precision
     stage "$name" 150 "bench-$name.json" "${route_bins[$i]}" bench model "${scenario[@]}" "${tiny[@]}" --backend wgpu \
       --precision "$precision" --focal "$focal" --train-scenes "$train_scenes" --iterations "$iterations" \
-      --json "$out/bench-$name.json"
+      --json "$out/bench-$name.json" --trace "$out/trace-$name.json"
   done
 done
 
@@ -239,7 +241,8 @@ stage train-run 120 train-run.json "$best_bin" train --config configs/train-pape
   "run.out=\"$scratch/run\"" "data.train=[\"$scratch/data/training.tfrecord-*-of-00002\"]" "data.val=[]" \
   "data.batch_scenes=$run_batch" "data.sampling=\"shuffle\"" "schedule.max_steps=$run_steps" \
   "checkpoint.every_steps=$run_steps" "metrics.addr=\"127.0.0.1:0\"" "backend.name=\"wgpu\"" \
-  "backend.precision=\"$best_precision\"" "${tiny_overrides[@]}"
+  "backend.precision=\"$best_precision\"" "metrics.trace_steps=[2, 3]" "${tiny_overrides[@]}"
+cp "$scratch/run/trace/rank-0.json" "$out/trace-train-run.json" 2> /dev/null || echo "the training run wrote no trace"
 if checkpoint=$(ls -d "$scratch"/run/checkpoints/step-* 2> /dev/null | tail -n 1); then
   echo "checkpoint written: $(basename "$checkpoint"), $(du -sb "$checkpoint" | cut -f1) bytes"
 else
@@ -258,7 +261,7 @@ table() {
       on { gsub(/^ *"|",?$/, ""); printf "%s%s", sep, $0; sep = "; " }' "$devices" | head -c 600)
     echo "route ${routes[$i]}: runtime $(grep -o '"runtime": "[^"]*"' "$devices" | head -n 1 | cut -d'"' -f4), cooperative-matrix shapes: ${shapes:-none}"
   done
-  printf '%-16s %-30s %-12s %-12s %-10s %-14s\n' "mode" "forward ms ($focal agents)" "step 1 ms" "step max ms" "scenes/s" "reserved GB"
+  printf '%-16s %-30s %-12s %-12s %-10s %-14s %-14s\n' "mode" "forward ms ($focal agents)" "step 1 ms" "step max ms" "scenes/s" "reserved GB" "reads/uploads"
   for i in "${!routes[@]}"; do
     for precision in f32 f16-mixed; do
       local f=$out/bench-${routes[$i]}-$precision.json
@@ -269,7 +272,9 @@ table() {
         section == "step" && /"median_ms"/ { gsub(/[^0-9.e+-]/, "", $2); steps[++n] = sprintf("%.1f", $2) }
         section == "step" && /"scenes_per_second"/ { gsub(/[^0-9.e+-]/, "", $2); rate = sprintf("%.1f", $2) }
         section == "step" && /"device_reserved_peak_bytes"/ { gsub(/[^0-9.e+-]/, "", $2); gb = ($2 == "" ? "-" : sprintf("%.2f", $2 / 1e9)) }
-        END { printf "%-16s %-30s %-12s %-12s %-10s %-14s\n", mode, fwd, steps[1], steps[n], rate, gb }' "$f"
+        section == "step" && /"readbacks_per_step"/ { gsub(/[^0-9]/, "", $2); reads = $2 }
+        section == "step" && /"uploads_per_step"/ { gsub(/[^0-9]/, "", $2); uploads = $2 }
+        END { printf "%-16s %-30s %-12s %-12s %-10s %-14s %-14s\n", mode, fwd, steps[1], steps[n], rate, gb, reads "/" uploads }' "$f"
     done
   done
 }

@@ -157,6 +157,9 @@ pub struct MetricsConfig {
     /// node_exporter's 9100 and the other usual exporters; port 0 picks one; empty turns the
     /// endpoint off).
     pub addr: String,
+    /// `[FIRST, LAST]`: steps FIRST to LAST (counted from 1) write their timelines as
+    /// Chrome-trace JSON to `<run.out>/trace/rank-<RANK>.json`; empty, none.
+    pub trace_steps: Vec<u64>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -178,8 +181,8 @@ pub struct BackendConfig {
     /// The scale doubles after this many steps in a row without an overflow; an overflow halves
     /// it and skips the step.
     pub loss_scale_growth_steps: u64,
-    /// Where a step's gradients are unscaled, measured and clipped: `auto` (on the device for a
-    /// one-rank run on wgpu, on the host otherwise), `device` or `host`.
+    /// Where a step's gradients are unscaled, measured and clipped: `auto` (`device` on wgpu,
+    /// `host` otherwise), `device` or `host`.
     pub gradients: GradientPath,
 }
 
@@ -187,16 +190,17 @@ pub struct BackendConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum GradientPath {
-    /// `device` for a one-rank run on wgpu, `host` otherwise.
+    /// `device` on wgpu, `host` otherwise.
     #[default]
     Auto,
-    /// Kept on the device: tensor operations sum, unscale, measure (an f32 norm) and clip them,
-    /// and the step reads back only its loss and norm, together. One rank only for now: a job
-    /// of several ranks takes the host path.
+    /// Kept on the device. One rank: tensor operations sum, unscale, measure (an f32 norm) and
+    /// clip them, and the step reads back only its loss and norm, together. Several ranks: they
+    /// are packed on the device into the all-reduce's buckets, each read back once, summed with
+    /// the peers', measured in f64 and clipped on the host, and uploaded once per bucket.
     Device,
     /// Copied to the host once per parameter: a flat buffer summed with the peers', measured in
-    /// f64 and clipped there, then uploaded again per parameter. The CPU backend's path, exact
-    /// to the bit from run to run.
+    /// f64 and clipped there, then uploaded once per bucket. The CPU backend's path, exact to
+    /// the bit from run to run.
     Host,
 }
 
@@ -290,7 +294,7 @@ impl Default for GuardConfig {
 
 impl Default for MetricsConfig {
     fn default() -> Self {
-        MetricsConfig { addr: "127.0.0.1:19100".into() }
+        MetricsConfig { addr: "127.0.0.1:19100".into(), trace_steps: Vec::new() }
     }
 }
 
@@ -326,9 +330,28 @@ impl TrainConfig {
         toml::to_string(self).expect("a config always serialises")
     }
 
+    /// The steps whose timelines are written (`metrics.trace_steps`).
+    pub fn trace_window(&self) -> Option<std::ops::RangeInclusive<u64>> {
+        match self.metrics.trace_steps[..] {
+            [first, last] => Some(first..=last),
+            _ => None,
+        }
+    }
+
     pub fn check(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.to_string()));
         self.model.check().map_err(|e| TrainError::Config(e.to_string()))?;
+        let window_ok = match self.metrics.trace_steps[..] {
+            [] => true,
+            [first, last] => first >= 1 && first <= last,
+            _ => false,
+        };
+        if !window_ok {
+            return Err(TrainError::Config(format!(
+                "metrics.trace_steps = {:?}: give [FIRST, LAST], steps counted from 1 with FIRST <= LAST, or [] for none",
+                self.metrics.trace_steps
+            )));
+        }
         if self.backend.precision == scenemotion_model::precision::Precision::F16Mixed {
             if self.backend.name != "wgpu" {
                 return Err(TrainError::Config(format!(

@@ -1,12 +1,17 @@
 //! Gradients as one flat `f32` buffer in module order: the form in which they are clipped by
 //! their global norm and averaged across trainers, and from which the optimizer's gradients
 //! are rebuilt. Keyed on module order, never on parameter ids (ids differ between processes).
+//!
+//! They come out of the device either one parameter at a time (`collect`, the host path) or
+//! packed on the device into one tensor per all-reduce bucket (`pack_summed`); they go back one
+//! upload per bucket, which the optimizer reads through views (`into_params`).
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use scenemotion_collective::{Collective, CollectiveError, Pending};
 
+use crate::timeline::{Lane, Timeline};
 use crate::transfers::Transfers;
 
 /// One parameter's place in the buffer.
@@ -41,7 +46,7 @@ struct Collect<'a, 'c> {
 struct Reduce<'a> {
     collective: &'a Collective,
     bucket_elements: usize,
-    pending: Vec<Pending<Vec<f32>>>,
+    pending: Vec<(Pending<Vec<f32>>, std::time::Instant)>,
 }
 
 impl ModuleVisitor for Collect<'_, '_> {
@@ -54,11 +59,7 @@ impl ModuleVisitor for Collect<'_, '_> {
         match grad {
             Some(grad) => {
                 self.device.get_or_insert_with(|| grad.device());
-                let data = self.transfers.read(grad);
-                match data.as_slice::<f32>() {
-                    Ok(values) => self.bucket.extend_from_slice(values),
-                    Err(_) => self.bucket.extend(data.iter::<f32>()),
-                }
+                extend_with(&mut self.bucket, self.transfers.read(grad));
             }
             None => self.bucket.resize(self.bucket.len() + len, 0.0),
         }
@@ -69,8 +70,77 @@ impl ModuleVisitor for Collect<'_, '_> {
             // Hand the bucket over as it is (no copy) and start the next one.
             let full = std::mem::replace(&mut self.bucket, Vec::with_capacity(r.bucket_elements));
             self.before += full.len();
-            r.pending.push(r.collective.all_reduce_sum(full));
+            r.pending.push((r.collective.all_reduce_sum(full), std::time::Instant::now()));
         }
+    }
+}
+
+/// Flattens the gradients on the device and concatenates them into one tensor per bucket.
+struct Pack<'a> {
+    grads: &'a GradientsParams,
+    bucket_elements: usize,
+    slots: Vec<Slot>,
+    device: Option<Device>,
+    /// The flattened gradients of the bucket being filled, and how many elements they hold.
+    parts: Vec<Tensor<1>>,
+    filled: usize,
+    before: usize,
+    buckets: Vec<Tensor<1>>,
+}
+
+impl ModuleVisitor for Pack<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let shape = param.shape().dims::<D>().to_vec();
+        let len: usize = shape.iter().product();
+        let offset = self.before + self.filled;
+        let grad = self.grads.get::<D>(param.id);
+        let present = grad.is_some();
+        let part = match grad {
+            Some(grad) => {
+                self.device.get_or_insert_with(|| grad.device());
+                grad.reshape([len])
+            }
+            None => Tensor::zeros([len], &param.val().inner().device()),
+        };
+        self.parts.push(part);
+        self.filled += len;
+        self.slots.push(Slot { id: param.id, shape, offset, present });
+        if self.filled >= self.bucket_elements {
+            self.cut();
+        }
+    }
+}
+
+impl Pack<'_> {
+    fn cut(&mut self) {
+        if !self.parts.is_empty() {
+            self.buckets.push(Tensor::cat(std::mem::take(&mut self.parts), 0));
+            self.before += std::mem::take(&mut self.filled);
+        }
+    }
+}
+
+/// The buckets' sums in order, each a span of the collective's lane from its hand-off to the
+/// moment it was seen done; also the time spent blocked on them.
+fn wait_for_sums(
+    pending: Vec<(Pending<Vec<f32>>, std::time::Instant)>,
+    len: usize,
+    timeline: &Timeline,
+) -> Result<(Vec<f32>, std::time::Duration), CollectiveError> {
+    let mut values = Vec::with_capacity(len);
+    let waiting = std::time::Instant::now();
+    for (k, (p, handed)) in pending.into_iter().enumerate() {
+        values.extend_from_slice(&p.wait()?);
+        timeline.span(format!("all-reduce bucket {k}"), Lane::Collective, handed);
+    }
+    Ok((values, waiting.elapsed()))
+}
+
+/// Appends the values read back to `values`.
+fn extend_with(values: &mut Vec<f32>, data: TensorData) {
+    match data.as_slice::<f32>() {
+        Ok(read) => values.extend_from_slice(read),
+        Err(_) => values.extend(data.iter::<f32>()),
     }
 }
 
@@ -103,7 +173,9 @@ impl FlatGradients {
         collective: &Collective,
         bucket_elements: usize,
         transfers: &mut Transfers,
+        timeline: &Timeline,
     ) -> Result<(Self, std::time::Duration), CollectiveError> {
+        let started = std::time::Instant::now();
         let bucket_elements = bucket_elements.max(1);
         let reduce = Reduce { collective, bucket_elements, pending: Vec::new() };
         let mut visitor = Collect::new(grads, transfers, bucket_elements.min(module.num_params()), Some(reduce));
@@ -111,14 +183,53 @@ impl FlatGradients {
         let Collect { slots, device, bucket, reduce, .. } = visitor;
         let mut pending = reduce.expect("set above").pending;
         if !bucket.is_empty() {
-            pending.push(collective.all_reduce_sum(bucket));
+            pending.push((collective.all_reduce_sum(bucket), std::time::Instant::now()));
         }
-        let mut values = Vec::with_capacity(module.num_params());
-        let waiting = std::time::Instant::now();
-        for p in pending {
-            values.extend_from_slice(&p.wait()?);
-        }
-        Ok((FlatGradients { values, slots, device }, waiting.elapsed()))
+        timeline.span("read back gradients", Lane::Step, started);
+        let (values, waited) = wait_for_sums(pending, module.num_params(), timeline)?;
+        Ok((FlatGradients { values, slots, device }, waited))
+    }
+
+    /// Packs the gradients on the device into buckets of at least `bucket_elements` (whole
+    /// parameters, in module order), reads each bucket back once and sums it over all ranks of
+    /// `collective`. Every bucket's packing is queued before the first is read, and each
+    /// bucket's sum runs while the next one is read back. Also returns the time spent blocked
+    /// on the sums after the reading was done.
+    pub fn pack_summed<M: Module>(
+        module: &M,
+        grads: &GradientsParams,
+        collective: &Collective,
+        bucket_elements: usize,
+        transfers: &mut Transfers,
+        timeline: &Timeline,
+    ) -> Result<(Self, std::time::Duration), CollectiveError> {
+        let packing = std::time::Instant::now();
+        let mut pack = Pack {
+            grads,
+            bucket_elements: bucket_elements.max(1),
+            slots: Vec::new(),
+            device: None,
+            parts: Vec::new(),
+            filled: 0,
+            before: 0,
+            buckets: Vec::new(),
+        };
+        module.visit(&mut pack);
+        pack.cut();
+        timeline.span("pack buckets", Lane::Step, packing);
+        let pending: Vec<_> = std::mem::take(&mut pack.buckets)
+            .into_iter()
+            .enumerate()
+            .map(|(k, bucket)| {
+                let reading = std::time::Instant::now();
+                let mut values = Vec::new();
+                extend_with(&mut values, transfers.read(bucket));
+                timeline.span(format!("read back bucket {k} ({} B)", values.len() * 4), Lane::Step, reading);
+                (collective.all_reduce_sum(values), std::time::Instant::now())
+            })
+            .collect();
+        let (values, waited) = wait_for_sums(pending, module.num_params(), timeline)?;
+        Ok((FlatGradients { values, slots: pack.slots, device: pack.device }, waited))
     }
 
     /// Adds another micro-batch's gradients (same model, so the same layout).
@@ -138,15 +249,15 @@ impl FlatGradients {
         self,
         collective: &Collective,
         bucket_elements: usize,
+        timeline: &Timeline,
     ) -> Result<(Self, std::time::Duration), CollectiveError> {
-        let pending: Vec<_> =
-            self.values.chunks(bucket_elements.max(1)).map(|b| collective.all_reduce_sum(b.to_vec())).collect();
-        let waiting = std::time::Instant::now();
-        let mut values = Vec::with_capacity(self.values.len());
-        for p in pending {
-            values.extend_from_slice(&p.wait()?);
-        }
-        Ok((FlatGradients { values, slots: self.slots, device: self.device }, waiting.elapsed()))
+        let pending: Vec<_> = self
+            .values
+            .chunks(bucket_elements.max(1))
+            .map(|b| (collective.all_reduce_sum(b.to_vec()), std::time::Instant::now()))
+            .collect();
+        let (values, waited) = wait_for_sums(pending, self.values.len(), timeline)?;
+        Ok((FlatGradients { values, slots: self.slots, device: self.device }, waited))
     }
 
     /// The global L2 norm, in f64 so that millions of squares do not lose precision; not finite
@@ -177,21 +288,38 @@ impl FlatGradients {
         self.values.iter_mut().for_each(|v| *v *= inverse);
     }
 
-    /// The gradients for the optimizer, on the device they came from.
-    pub fn into_params(self, transfers: &mut Transfers) -> GradientsParams {
+    /// The gradients for the optimizer, on the device they came from: uploaded one bucket of
+    /// at least `bucket_elements` (whole parameters, as `pack_summed` cuts them) at a time, each
+    /// parameter's gradient a view of its bucket.
+    pub fn into_params(self, bucket_elements: usize, transfers: &mut Transfers) -> GradientsParams {
         let mut grads = GradientsParams::new();
         let Some(device) = self.device else { return grads };
-        for slot in self.slots.iter().filter(|s| s.present) {
-            let len: usize = slot.shape.iter().product();
-            let values = self.values[slot.offset..slot.offset + len].to_vec();
-            let data = TensorData::new(values, slot.shape.clone());
-            match slot.shape.len() {
-                1 => grads.register::<1>(slot.id, transfers.upload(data, &device)),
-                2 => grads.register::<2>(slot.id, transfers.upload(data, &device)),
-                3 => grads.register::<3>(slot.id, transfers.upload(data, &device)),
-                4 => grads.register::<4>(slot.id, transfers.upload(data, &device)),
-                rank => unreachable!("the model has no parameter of rank {rank}"),
+        let mut first = 0;
+        while first < self.slots.len() {
+            let start = self.slots[first].offset;
+            let mut end = first;
+            let mut stop = start;
+            while end < self.slots.len() && stop - start < bucket_elements.max(1) {
+                stop = self.slots[end].offset + self.slots[end].shape.iter().product::<usize>();
+                end += 1;
             }
+            let values = self.values[start..stop].to_vec();
+            let bucket: Tensor<1> = transfers.upload(TensorData::new(values, [stop - start]), &device);
+            for slot in self.slots[first..end].iter().filter(|s| s.present) {
+                let from = slot.offset - start;
+                let view = bucket.clone().slice(from..from + slot.shape.iter().product::<usize>());
+                match slot.shape.len() {
+                    1 => grads.register::<1>(slot.id, view),
+                    2 => grads.register::<2>(slot.id, view.reshape([slot.shape[0], slot.shape[1]])),
+                    3 => grads.register::<3>(slot.id, view.reshape([slot.shape[0], slot.shape[1], slot.shape[2]])),
+                    4 => grads.register::<4>(
+                        slot.id,
+                        view.reshape([slot.shape[0], slot.shape[1], slot.shape[2], slot.shape[3]]),
+                    ),
+                    rank => unreachable!("the model has no parameter of rank {rank}"),
+                }
+            }
+            first = end;
         }
         grads
     }

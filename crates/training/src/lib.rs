@@ -16,6 +16,7 @@ pub mod grads;
 pub mod history;
 pub mod report;
 pub mod run;
+pub mod timeline;
 pub mod trainer;
 pub mod transfers;
 pub mod validate;
@@ -43,6 +44,8 @@ pub enum TrainError {
     Sample(#[from] scenemotion_samples::SampleError),
     #[error(transparent)]
     Transport(#[from] scenemotion_transport::TransportError),
+    #[error("the step timeline (metrics.trace_steps): {0}")]
+    Trace(String),
     #[error("reading a tensor: {0}")]
     Tensor(String),
     #[error("expected batch {expected}, the data source gave {got}")]

@@ -6,6 +6,7 @@ use std::time::Duration;
 use scenemotion_model::network::loss::Winner;
 use scenemotion_transport::Position;
 
+use crate::timeline::Span;
 use crate::transfers::Transfers;
 
 /// What one step did.
@@ -38,4 +39,6 @@ pub struct StepReport {
     /// Its tensors read back and uploaded, besides the input batch.
     pub transfers: Transfers,
     pub duration: Duration,
+    /// What the step did when, while the trainer traces (`Trainer::trace`); empty otherwise.
+    pub timeline: Vec<Span>,
 }

@@ -23,6 +23,7 @@ use crate::distributed::{DataParallel, flatten_params, load_params, params_hash}
 use crate::grads::FlatGradients;
 use crate::history::{self, History};
 use crate::report::StepReport;
+use crate::timeline::{Lane, Span, Timeline, Traced, chrome_trace};
 use crate::transfers::Transfers;
 use crate::validate::{ValidationReport, ValidationSet, ValidationSums};
 use crate::{TrainConfig, TrainError};
@@ -44,6 +45,21 @@ struct Losses {
     total: f64,
     nll: f64,
     cross_entropy: f64,
+}
+
+impl Losses {
+    /// A step with a loss that was not finite somewhere (on this rank or a peer).
+    const NOT_FINITE: Losses = Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN };
+}
+
+/// Where a step works on its gradients.
+enum GradientRoute {
+    /// Each parameter's gradient read back into a flat buffer on the host.
+    Host,
+    /// One rank: all of it on the device.
+    Device,
+    /// With peers: packed on the device into the all-reduce's buckets.
+    Packed,
 }
 
 /// What the update did with the step's gradients.
@@ -107,6 +123,10 @@ pub struct Trainer {
     dp: Option<DataParallel>,
     /// Rank 0's event files, opened when `run` starts.
     history: Option<History>,
+    /// Each step's spans, while tracing.
+    timeline: Timeline,
+    /// The timelines of `metrics.trace_steps` so far, written when the window ends.
+    traced: Vec<(u64, Vec<Span>)>,
 }
 
 fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
@@ -213,6 +233,8 @@ impl Trainer {
             last_validation: None,
             dp: None,
             history: None,
+            timeline: Timeline::off(),
+            traced: Vec::new(),
         }
     }
 
@@ -235,6 +257,17 @@ impl Trainer {
         );
         self.dp = Some(dp);
         Ok(self)
+    }
+
+    /// How the model computes from now on (a bench counts a step's products this way).
+    pub fn set_compute(&mut self, compute: Compute) {
+        self.model = self.model.clone().with_compute(compute);
+    }
+
+    /// Starts (or stops) recording each step's timeline into its report (`StepReport::timeline`),
+    /// times counted from now.
+    pub fn trace(&mut self, on: bool) {
+        self.timeline = if on { Timeline::on() } else { Timeline::off() };
     }
 
     pub fn rank(&self) -> usize {
@@ -282,24 +315,29 @@ impl Trainer {
         let learning_rate = self.learning_rate(position.epoch);
         let inputs: Vec<Inputs> =
             batches.iter().map(|b| Inputs::from_batch(b, &self.device)).collect::<Result<_, _>>()?;
+        self.timeline.span("upload inputs", Lane::Step, started);
         let mut time = CollectiveTime::default();
         let mut transfers = Transfers::default();
         let bytes_before = self.bytes_sent();
 
         let counts = self.loss_counts(&inputs, &mut time)?;
-        let (losses, update) = if self.gradients_on_device() {
-            self.step_on_device(&inputs, stage, counts, learning_rate, &mut transfers)
-        } else {
-            let (local, gradients) = self.backward(&inputs, stage, counts, &mut transfers);
-            let losses = self.job_losses(local, &mut time)?;
-            let update = match gradients.filter(|_| losses.total.is_finite()) {
-                Some(gradients) => {
-                    let summed = self.sum_over_ranks(gradients, &mut time, &mut transfers)?;
-                    self.apply(summed, learning_rate, &mut transfers)
-                }
-                None => Update::NOT_FINITE,
-            };
-            (losses, update)
+        let (losses, update) = match self.gradient_route() {
+            GradientRoute::Device => self.step_on_device(&inputs, stage, counts, learning_rate, &mut transfers),
+            GradientRoute::Packed => {
+                self.step_packed(&inputs, stage, counts, learning_rate, &mut time, &mut transfers)?
+            }
+            GradientRoute::Host => {
+                let (local, gradients) = self.backward(&inputs, stage, counts, &mut transfers);
+                let losses = self.job_losses(local, &mut time)?;
+                let update = match gradients.filter(|_| losses.total.is_finite()) {
+                    Some(gradients) => {
+                        let summed = self.sum_over_ranks(gradients, &mut time, &mut transfers)?;
+                        self.apply(summed, learning_rate, &mut transfers)
+                    }
+                    None => Update::NOT_FINITE,
+                };
+                (losses, update)
+            }
         };
         let scenes = self.count_step(batches, position, losses.total, &update);
 
@@ -322,15 +360,21 @@ impl Trainer {
             bytes_sent: self.bytes_sent() - bytes_before,
             transfers,
             duration: started.elapsed(),
+            timeline: self.timeline.take(),
         })
     }
 
-    /// Whether this step keeps its gradients on the device (`backend.gradients`).
-    fn gradients_on_device(&self) -> bool {
-        match self.config.backend.gradients {
+    /// Where this step works on its gradients (`backend.gradients`, and whether it has peers).
+    fn gradient_route(&self) -> GradientRoute {
+        let on_device = match self.config.backend.gradients {
             GradientPath::Host => false,
-            GradientPath::Device => self.dp.is_none(),
-            GradientPath::Auto => self.dp.is_none() && self.config.backend.name == "wgpu",
+            GradientPath::Device => true,
+            GradientPath::Auto => self.config.backend.name == "wgpu",
+        };
+        match (on_device, self.dp.is_some()) {
+            (false, _) => GradientRoute::Host,
+            (true, false) => GradientRoute::Device,
+            (true, true) => GradientRoute::Packed,
         }
     }
 
@@ -338,7 +382,10 @@ impl Trainer {
     fn forward(&self, k: usize, x: &Inputs, stage: Winner, counts: Option<LossCounts>) -> LossParts {
         let seed = self.state.seed ^ ((self.rank() as u64) << 48) ^ ((k as u64) << 40);
         self.device.seed(step_seed(seed, self.state.step));
-        loss_normalised(&self.model.forward(x, &self.config.model), &x.targets, stage, counts)
+        let started = Instant::now();
+        let parts = loss_normalised(&self.model.forward(x, &self.config.model), &x.targets, stage, counts);
+        self.timeline.span("forward", Lane::Step, started);
+        parts
     }
 
     /// The gradients of `total`; in f16-mixed those of the scaled loss, so that small ones
@@ -348,22 +395,21 @@ impl Trainer {
             Some(scaler) => total.mul_scalar(scaler.scale),
             None => total,
         };
-        GradientsParams::from_grads(objective.backward(), &self.model)
+        let started = Instant::now();
+        let grads = GradientsParams::from_grads(objective.backward(), &self.model);
+        self.timeline.span("backward", Lane::Step, started);
+        grads
     }
 
-    /// The whole step of one rank with its gradients on the device: every micro-batch's passes,
-    /// then unscaling, the norm and clipping queued as device work, then one read back of the
-    /// loss, its parts and the norm together, then the optimizer step unless one is not finite.
-    /// A micro-batch after one whose loss is not finite still runs (nothing is read before).
-    fn step_on_device(
-        &mut self,
+    /// Every micro-batch's forward and backward passes, nothing read back: the loss and its
+    /// parts `[total, nll, ce]` summed over the micro-batches, and the summed gradients. A
+    /// micro-batch after one whose loss is not finite still runs (nothing is read before).
+    fn passes_on_device(
+        &self,
         inputs: &[Inputs],
         stage: Winner,
         counts: Option<LossCounts>,
-        learning_rate: f64,
-        transfers: &mut Transfers,
-    ) -> (Losses, Update) {
-        // The loss and its parts, [total, nll, ce], summed over the micro-batches.
+    ) -> Option<(Tensor<1>, DeviceGradients)> {
         let mut losses: Option<Tensor<1>> = None;
         let mut gradients: Option<DeviceGradients> = None;
         for (k, x) in inputs.iter().enumerate() {
@@ -379,15 +425,33 @@ impl Trainer {
                 None => gradients = Some(DeviceGradients::new(grads)),
             }
         }
-        let (Some(losses), Some(mut gradients)) = (losses, gradients) else {
-            return (Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN }, Update::NOT_FINITE);
+        losses.zip(gradients)
+    }
+
+    /// The whole step of one rank with its gradients on the device: the passes, then
+    /// unscaling, the norm and clipping queued as device work, then one read back of the loss,
+    /// its parts and the norm together, then the optimizer step unless one is not finite.
+    fn step_on_device(
+        &mut self,
+        inputs: &[Inputs],
+        stage: Winner,
+        counts: Option<LossCounts>,
+        learning_rate: f64,
+        transfers: &mut Transfers,
+    ) -> (Losses, Update) {
+        let Some((losses, mut gradients)) = self.passes_on_device(inputs, stage, counts) else {
+            return (Losses::NOT_FINITE, Update::NOT_FINITE);
         };
+        let clipping = Instant::now();
         if let Some(scaler) = &self.state.loss_scaler {
             gradients.unscale(&self.model, scaler.scale);
         }
         let norm = gradients.norm(&self.model).unwrap_or_else(|| Tensor::zeros([1], &losses.device()));
         gradients.clip(&self.model, norm.clone(), self.config.optim.clip_norm);
+        self.timeline.span("unscale, norm and clip", Lane::Step, clipping);
+        let reading = Instant::now();
         let read = transfers.read(Tensor::cat(vec![losses, norm], 0)).try_to_vec::<f32>().unwrap_or_default();
+        self.timeline.span("read back loss and norm (waits for the device)", Lane::Step, reading);
         let [total, nll, cross_entropy, gradient_norm] =
             [0, 1, 2, 3].map(|i| read.get(i).map_or(f64::NAN, |&v| f64::from(v)));
         let losses = Losses { total, nll, cross_entropy };
@@ -396,10 +460,53 @@ impl Trainer {
         }
         let update = self.finish_update(gradient_norm);
         if !update.skipped {
+            let stepping = Instant::now();
             let model = self.model.clone();
             self.model = self.optimizer.step(learning_rate, model, gradients.into_params());
+            self.timeline.span("optimizer", Lane::Step, stepping);
         }
         (losses, update)
+    }
+
+    /// The step of a rank with peers and its gradients on the device: the passes, one read back
+    /// of the loss and its parts, then the gradients packed on the device into the all-reduce's
+    /// buckets, each read back once, summed and uploaded once; unscaled and clipped on the host
+    /// in between, where the sums are.
+    fn step_packed(
+        &mut self,
+        inputs: &[Inputs],
+        stage: Winner,
+        counts: Option<LossCounts>,
+        learning_rate: f64,
+        time: &mut CollectiveTime,
+        transfers: &mut Transfers,
+    ) -> Result<(Losses, Update), TrainError> {
+        let (local, gradients) = match self.passes_on_device(inputs, stage, counts) {
+            Some((losses, gradients)) => {
+                let reading = Instant::now();
+                let read = transfers.read(losses).try_to_vec::<f32>().unwrap_or_default();
+                self.timeline.span("read back loss (waits for the device)", Lane::Step, reading);
+                let [total, nll, cross_entropy] = [0, 1, 2].map(|i| read.get(i).map_or(f64::NAN, |&v| f64::from(v)));
+                (Losses { total, nll, cross_entropy }, Some(gradients))
+            }
+            None => (Losses::NOT_FINITE, None),
+        };
+        let losses = self.job_losses(local, time)?;
+        let (Some(gradients), Some(dp)) = (gradients.filter(|_| losses.total.is_finite()), &self.dp) else {
+            return Ok((losses, Update::NOT_FINITE));
+        };
+        let started = Instant::now();
+        let (summed, waited) = FlatGradients::pack_summed(
+            &self.model,
+            &gradients.into_params(),
+            &dp.collective,
+            dp.bucket_elements,
+            transfers,
+            &self.timeline,
+        )?;
+        time.communication += started.elapsed();
+        time.wait += waited;
+        Ok((losses, self.apply(summed, learning_rate, transfers)))
     }
 
     fn bytes_sent(&self) -> u64 {
@@ -420,6 +527,7 @@ impl Trainer {
         let started = Instant::now();
         let global = dp.collective.all_reduce_sum(vec![local.steps, local.agents]).wait()?;
         time.blocked(started.elapsed());
+        self.timeline.span("all-reduce loss counts", Lane::Step, started);
         Ok(Some(LossCounts { steps: global[0], agents: global[1] }))
     }
 
@@ -436,23 +544,31 @@ impl Trainer {
         let mut gradients = None;
         for (k, x) in inputs.iter().enumerate() {
             let parts = self.forward(k, x, stage, counts);
+            let reading = Instant::now();
             let total = transfers.read_scalar(parts.total.clone());
             losses = Losses {
                 total: losses.total + total,
                 nll: losses.nll + transfers.read_scalar(parts.nll),
                 cross_entropy: losses.cross_entropy + transfers.read_scalar(parts.ce),
             };
+            self.timeline.span("read back loss (waits for the device)", Lane::Step, reading);
             if !total.is_finite() {
                 return (losses, None);
             }
             let grads = self.gradients(parts.total);
-            gradients = Some(match (gradients, inputs.len()) {
-                (_, 1) => LocalGradients::Single(grads),
-                (Some(LocalGradients::Summed(mut sum)), _) => {
-                    sum.add(&FlatGradients::collect(&self.model, &grads, transfers));
+            if inputs.len() == 1 {
+                gradients = Some(LocalGradients::Single(grads));
+                continue;
+            }
+            let reading = Instant::now();
+            let flat = FlatGradients::collect(&self.model, &grads, transfers);
+            self.timeline.span("read back gradients", Lane::Step, reading);
+            gradients = Some(match gradients {
+                Some(LocalGradients::Summed(mut sum)) => {
+                    sum.add(&flat);
                     LocalGradients::Summed(sum)
                 }
-                _ => LocalGradients::Summed(FlatGradients::collect(&self.model, &grads, transfers)),
+                _ => LocalGradients::Summed(flat),
             });
         }
         (losses, gradients)
@@ -470,8 +586,9 @@ impl Trainer {
         let started = Instant::now();
         let job = dp.collective.all_reduce_sum(sent).wait()?;
         time.blocked(started.elapsed());
+        self.timeline.span("all-reduce loss", Lane::Step, started);
         Ok(if job[3] > 0.0 {
-            Losses { total: f64::NAN, nll: f64::NAN, cross_entropy: f64::NAN }
+            Losses::NOT_FINITE
         } else {
             Losses { total: f64::from(job[0]), nll: f64::from(job[1]), cross_entropy: f64::from(job[2]) }
         })
@@ -486,16 +603,26 @@ impl Trainer {
     ) -> Result<FlatGradients, TrainError> {
         let Some(dp) = &self.dp else {
             return Ok(match gradients {
-                LocalGradients::Single(grads) => FlatGradients::collect(&self.model, &grads, transfers),
+                LocalGradients::Single(grads) => {
+                    let reading = Instant::now();
+                    let flat = FlatGradients::collect(&self.model, &grads, transfers);
+                    self.timeline.span("read back gradients", Lane::Step, reading);
+                    flat
+                }
                 LocalGradients::Summed(sum) => sum,
             });
         };
         let started = Instant::now();
         let (summed, waited) = match gradients {
-            LocalGradients::Single(grads) => {
-                FlatGradients::collect_summed(&self.model, &grads, &dp.collective, dp.bucket_elements, transfers)?
-            }
-            LocalGradients::Summed(sum) => sum.summed_over(&dp.collective, dp.bucket_elements)?,
+            LocalGradients::Single(grads) => FlatGradients::collect_summed(
+                &self.model,
+                &grads,
+                &dp.collective,
+                dp.bucket_elements,
+                transfers,
+                &self.timeline,
+            )?,
+            LocalGradients::Summed(sum) => sum.summed_over(&dp.collective, dp.bucket_elements, &self.timeline)?,
         };
         time.communication += started.elapsed();
         time.wait += waited;
@@ -505,13 +632,21 @@ impl Trainer {
     /// Unscales (f16-mixed) and clips the gradients, updates the loss scale, and takes the
     /// optimizer step unless the gradients are not finite.
     fn apply(&mut self, mut gradients: FlatGradients, learning_rate: f64, transfers: &mut Transfers) -> Update {
+        let clipping = Instant::now();
         if let Some(scaler) = &self.state.loss_scaler {
             gradients.unscale(scaler.scale);
         }
         let update = self.finish_update(gradients.clip(self.config.optim.clip_norm));
+        self.timeline.span("unscale, norm and clip", Lane::Step, clipping);
         if !update.skipped {
+            let uploading = Instant::now();
+            let bucket_elements = self.dp.as_ref().map_or(usize::MAX, |dp| dp.bucket_elements);
+            let grads = gradients.into_params(bucket_elements, transfers);
+            self.timeline.span("upload gradients", Lane::Step, uploading);
+            let stepping = Instant::now();
             let model = self.model.clone();
-            self.model = self.optimizer.step(learning_rate, model, gradients.into_params(transfers));
+            self.model = self.optimizer.step(learning_rate, model, grads);
+            self.timeline.span("optimizer", Lane::Step, stepping);
         }
         update
     }
@@ -585,7 +720,17 @@ impl Trainer {
             if max_steps > 0 && self.state.step >= max_steps {
                 break RunEnd::StepLimit;
             }
-            let Some(report) = self.next_step(source, expected)? else { break RunEnd::Finished };
+            let window = self.config.trace_window();
+            if window.as_ref().is_some_and(|w| w.contains(&(self.state.step + 1))) && !self.timeline.is_on() {
+                self.trace(true);
+            }
+            let Some(mut report) = self.next_step(source, expected)? else { break RunEnd::Finished };
+            if window.is_some_and(|w| w.contains(&report.step)) {
+                self.traced.push((report.step, std::mem::take(&mut report.timeline)));
+                if self.config.trace_window().is_some_and(|w| report.step == *w.end()) {
+                    self.write_trace()?;
+                }
+            }
             let next = source.position();
             self.record_step(&report, next)?;
             on_step(&report);
@@ -600,6 +745,9 @@ impl Trainer {
                 saved_at = self.state.step;
             }
         };
+        if !self.traced.is_empty() {
+            self.write_trace()?;
+        }
         if saved_at != self.state.step {
             self.save_checkpoint()?;
         }
@@ -612,6 +760,21 @@ impl Trainer {
             self.validate_at_end(&end, set, validated_at_step)?;
         }
         Ok(end)
+    }
+
+    /// Writes the traced steps' timelines to `<run.out>/trace/rank-<RANK>.json` and stops
+    /// tracing.
+    fn write_trace(&mut self) -> Result<(), TrainError> {
+        self.trace(false);
+        let steps = std::mem::take(&mut self.traced);
+        let (first, last) = (steps.first().map_or(0, |s| s.0), steps.last().map_or(0, |s| s.0));
+        let dir = Path::new(&self.config.run.out).join("trace");
+        let path = dir.join(format!("rank-{}.json", self.rank()));
+        let trace = chrome_trace(&[Traced { name: format!("rank {}", self.rank()), steps }]);
+        let written = std::fs::create_dir_all(&dir).and_then(|()| std::fs::write(&path, trace.to_string()));
+        written.map_err(|e| TrainError::Trace(format!("writing {}: {e}", path.display())))?;
+        tracing::info!("timelines of steps {first} to {last} written to {}", path.display());
+        Ok(())
     }
 
     /// Rank 0's event files, opened once.
@@ -639,6 +802,7 @@ impl Trainer {
             let batch = received.batch()?;
             check_position(&batch, expected)?;
             let data_wait = wait_started.elapsed();
+            self.timeline.span("wait for data", Lane::Step, wait_started);
             let mut report = self.step(std::slice::from_ref(&batch))?;
             report.data_wait = data_wait;
             report
@@ -659,6 +823,7 @@ impl Trainer {
                 return Ok(None);
             }
             let data_wait = wait_started.elapsed();
+            self.timeline.span("wait for data", Lane::Step, wait_started);
             let batches: Vec<_> =
                 micro.iter().map(|b| scenemotion_samples::BatchRef::parse(b.as_slice())).collect::<Result<_, _>>()?;
             let mut report = self.step(&batches)?;

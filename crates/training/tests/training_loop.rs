@@ -10,7 +10,10 @@ use scenemotion_training::{StepReport, TrainConfig, TrainError, Trainer};
 use scenemotion_transport::{BatchSource, InProcess, Position, ReceivedBatch, TransportError};
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, losses, parameter_tensors, plan, scenes, source, weights};
+use common::{
+    ONE_TRAINER_AT_A_TIME, buckets, config, losses, parameter_tensors, plan, rank_source, scenes, source, two_rank_job,
+    weights,
+};
 
 #[test]
 fn a_run_stopped_and_resumed_continues_bit_for_bit() {
@@ -199,7 +202,7 @@ fn the_device_gradient_path_reads_back_four_values_a_step_and_trains_as_the_host
     assert_eq!(host.len(), 6);
     for r in &host {
         assert_eq!(r.transfers.readbacks, 2 * 3 + 2 * tensors, "step {}: loss parts and gradients", r.step);
-        assert_eq!(r.transfers.uploads, tensors, "step {}: each gradient once", r.step);
+        assert_eq!(r.transfers.uploads, 1, "step {}: the gradients at once", r.step);
     }
     let (host_first, device_first) = (host[0].transfers, device_run[0].transfers);
     eprintln!(
@@ -242,4 +245,123 @@ fn the_device_gradient_path_reads_back_four_values_a_step_and_trains_as_the_host
     let worst = scenemotion_testkit::largest_difference("device-path weights", &device_weights, &host_weights);
     eprintln!("after 6 steps the paths' weights differ by {:.2e} of their scale", worst / scale);
     assert!(worst / scale < 1e-4, "the paths' weights differ by {:.2e} of their scale", worst / scale);
+}
+
+/// Two ranks, two micro-batches a step: the host path reads back every micro-batch's loss
+/// parts and every gradient; the device path reads back the loss parts once and each
+/// all-reduce bucket once. Both upload each bucket once, and train to the same bit.
+#[test]
+fn two_ranks_pack_their_gradients_into_buckets_and_train_as_the_host_path() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(8);
+    let run = |path: &str| {
+        let port = scenemotion_collective::free_fixed_port().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let gradients = format!("backend.gradients={path:?}");
+        let mut c = config(dir.path(), &[&gradients, "data.accumulate=2", "optim.clip_norm=0.05"]);
+        // No dropout: the ranks share burn's process-wide generator here.
+        c.model.dropout = 0.0;
+        let trainers: Vec<_> = (0..2).map(|_| Trainer::new(c.clone(), &burn::prelude::Device::flex(), None)).collect();
+        let ranks: Vec<_> = trainers
+            .into_iter()
+            .enumerate()
+            .map(|(rank, trainer)| {
+                let c = c.clone();
+                std::thread::spawn(move || {
+                    let dp = two_rank_job(rank, port, "packed", 1);
+                    let bucket_elements = dp.bucket_elements;
+                    let mut trainer = trainer.with_data_parallel(dp).unwrap();
+                    let mut reports = Vec::new();
+                    trainer
+                        .run(
+                            &mut rank_source(&c, data, rank, 2),
+                            None,
+                            &AtomicBool::new(false),
+                            &mut |r: &StepReport| reports.push(r.clone()),
+                        )
+                        .unwrap();
+                    let shape = (parameter_tensors(&trainer), buckets(&trainer, bucket_elements));
+                    (reports, weights(&trainer), shape)
+                })
+            })
+            .collect();
+        let mut joined: Vec<_> = ranks.into_iter().map(|r| r.join().unwrap()).collect();
+        joined.swap_remove(0)
+    };
+    let (host, host_weights, (tensors, bucket_count)) = run("host");
+    let (device_run, device_weights, _) = run("device");
+    assert!(bucket_count > 1, "the tiny model fills {bucket_count} bucket");
+    assert_eq!(host.len(), 3);
+    eprintln!(
+        "a two-rank step's transfers, {tensors} parameters in {bucket_count} buckets: host path {:?}; device path {:?}",
+        host[0].transfers, device_run[0].transfers
+    );
+    for (h, d) in host.iter().zip(&device_run) {
+        assert_eq!(
+            (h.transfers.readbacks, h.transfers.uploads),
+            (2 * 3 + 2 * tensors, bucket_count),
+            "host step {}",
+            h.step
+        );
+        assert_eq!(
+            (d.transfers.readbacks, d.transfers.uploads),
+            (1 + bucket_count, bucket_count),
+            "device step {}",
+            d.step
+        );
+        assert_eq!(d.transfers.bytes_to_device, h.transfers.bytes_to_device);
+        assert!(!d.skipped && d.gradient_norm > 0.05, "step {}: clipped", d.step);
+        assert_eq!(h.gradient_norm, d.gradient_norm, "step {}", h.step);
+    }
+    assert!(host_weights == device_weights, "the two paths' weights differ");
+}
+
+/// `metrics.trace_steps` writes the window's timelines as Chrome-trace JSON, each step's spans
+/// in the order the step ran them; a window that is not [FIRST, LAST] from step 1 is refused.
+#[test]
+fn a_window_of_steps_writes_its_timelines() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let c = config(dir.path(), &["metrics.trace_steps=[2, 3]"]);
+    let mut trainer = Trainer::new(c.clone(), &burn::prelude::Device::flex(), None);
+    let mut steps = Vec::new();
+    trainer
+        .run(&mut source(&c, scenes(8), Position::default()), None, &AtomicBool::new(false), &mut |r: &StepReport| {
+            steps.push((r.step, r.timeline.len()))
+        })
+        .unwrap();
+    assert!(
+        steps.len() > 3 && steps.iter().all(|&(_, spans)| spans == 0),
+        "{steps:?}: the window's spans go to the file"
+    );
+    let trace: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("trace/rank-0.json")).unwrap()).unwrap();
+    let events = trace["traceEvents"].as_array().unwrap();
+    for step in [2, 3] {
+        let names: Vec<_> = events
+            .iter()
+            .filter(|e| e["ph"] == "X" && e["args"]["step"] == step)
+            .map(|e| e["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "wait for data",
+                "upload inputs",
+                "forward",
+                "read back loss (waits for the device)",
+                "backward",
+                "read back gradients",
+                "unscale, norm and clip",
+                "upload gradients",
+                "optimizer"
+            ],
+            "step {step}"
+        );
+    }
+    assert!(events.iter().all(|e| e["ph"] != "X" || [2, 3].contains(&e["args"]["step"].as_u64().unwrap())));
+    for window in ["[0, 2]", "[3, 2]", "[4]"] {
+        let refused = TrainConfig::parse("", &[format!("metrics.trace_steps={window}")]).unwrap_err();
+        assert!(refused.to_string().contains("give [FIRST, LAST]"), "{window}: {refused}");
+    }
 }

@@ -10,7 +10,7 @@ use scenemotion_training::{StepReport, TrainConfig, Trainer};
 use scenemotion_transport::Position;
 
 mod common;
-use common::{ONE_TRAINER_AT_A_TIME, config, parameter_tensors, rank_source, scenes, source, two_rank_job};
+use common::{ONE_TRAINER_AT_A_TIME, buckets, config, rank_source, scenes, source, two_rank_job};
 
 fn gpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
@@ -43,11 +43,10 @@ fn a_one_rank_step_on_the_gpu_reads_back_four_values_and_uploads_nothing() {
     }
 }
 
-/// Two ranks take the host path: every parameter's gradient read back into the flat buffers
-/// that the all-reduce sums, and uploaded again one by one (the buckets are not packed on the
-/// device yet).
+/// Two ranks pack their gradients on the GPU: the loss parts read back once, then each
+/// all-reduce bucket read back once and uploaded once.
 #[test]
-fn a_two_rank_step_on_the_gpu_reads_back_and_uploads_every_gradient() {
+fn a_two_rank_step_on_the_gpu_moves_each_bucket_once_each_way() {
     let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let data = scenes(4);
     let port = scenemotion_collective::free_fixed_port().unwrap();
@@ -57,22 +56,23 @@ fn a_two_rank_step_on_the_gpu_reads_back_and_uploads_every_gradient() {
                 let dir = tempfile::tempdir().unwrap();
                 let c = gpu_config(dir.path());
                 let dp = two_rank_job(rank, port, "transfers", 0);
+                let bucket_elements = dp.bucket_elements;
                 let mut trainer = Trainer::new(c.clone(), &gpu(), None).with_data_parallel(dp).unwrap();
                 let mut source = rank_source(&c, data, rank, 2);
                 let mut seen = Vec::new();
                 trainer
                     .run(&mut source, None, &AtomicBool::new(false), &mut |r: &StepReport| seen.push(r.clone()))
                     .unwrap();
-                (seen, parameter_tensors(&trainer))
+                (seen, buckets(&trainer, bucket_elements))
             })
         })
         .collect();
     for rank in ranks {
-        let (reports, tensors) = rank.join().unwrap();
+        let (reports, bucket_count) = rank.join().unwrap();
         assert_eq!(reports.len(), 2);
         for r in &reports {
             eprintln!("step {}: {:?}", r.step, r.transfers);
-            assert_eq!((r.transfers.readbacks, r.transfers.uploads), (3 + tensors, tensors));
+            assert_eq!((r.transfers.readbacks, r.transfers.uploads), (1 + bucket_count, bucket_count));
         }
     }
 }

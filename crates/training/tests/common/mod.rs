@@ -106,6 +106,27 @@ pub fn parameter_tensors(trainer: &Trainer) -> u64 {
     count.0
 }
 
+/// How many all-reduce buckets of at least `bucket_elements` the model's parameters fill, whole
+/// parameters in module order.
+pub fn buckets(trainer: &Trainer, bucket_elements: usize) -> u64 {
+    struct Fill {
+        bucket_elements: usize,
+        filled: usize,
+        full: u64,
+    }
+    impl ModuleVisitor for Fill {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.filled += param.shape().num_elements();
+            if self.filled >= self.bucket_elements {
+                (self.full, self.filled) = (self.full + 1, 0);
+            }
+        }
+    }
+    let mut fill = Fill { bucket_elements, filled: 0, full: 0 };
+    trainer.model().visit(&mut fill);
+    fill.full + u64::from(fill.filled > 0)
+}
+
 /// Rank `rank` of a two-rank job on this machine, joined through `port`.
 pub fn two_rank_job(rank: usize, port: u16, name: &str, hash_every_steps: u64) -> DataParallel {
     let rv = Rendezvous {

@@ -1,20 +1,21 @@
-//! Forward latency for one scene with 2, 8 and 64 focal agents, and training-step time
-//! (forward, backward, AdamW) with its memory for 1 and 4 scenes (or any list), on the CPU or
-//! a GPU: peak resident memory on the CPU, the device allocator's peak reservation (and the
-//! most its live tensors used when read) on a GPU. With `--runs`, every figure comes with the
-//! spread of its runs' medians.
+//! Forward latency for one scene with 2, 8 and 64 focal agents, and the trainer's step time
+//! (the input upload, forward, backward, clipping, AdamW: `Trainer::step`) with its memory and
+//! its host-device crossings for 1 and 4 scenes (or any list), on the CPU or a GPU: peak
+//! resident memory on the CPU, the device allocator's peak reservation (and the most its live
+//! tensors used when read) on a GPU. With `--runs`, every figure comes with the spread of its
+//! runs' medians; with `--trace`, the steps' timelines go to a Chrome-trace file.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use burn::optim::GradientsParams;
 use scenemotion_formats::Scenario;
-use scenemotion_model::network::loss::{Winner, loss};
-use scenemotion_model::ops::adamw::FusedAdamW;
 use scenemotion_model::ops::attention::GpuTiles;
 use scenemotion_model::precision::Precision;
 use scenemotion_model::{Compute, Inputs, ProductCount, SceneMotion};
 use scenemotion_samples::{AlignedBytes, BatchRef, Dims, Layout, MemoryScenes, Ranking, collate};
+use scenemotion_training::config::{BackendConfig, CheckpointConfig};
+use scenemotion_training::timeline::{Traced, chrome_trace};
+use scenemotion_training::{TrainConfig, Trainer};
 
 use super::placement;
 use crate::shared::device::load_config;
@@ -58,6 +59,11 @@ pub struct Args {
     /// Also write every figure to this file as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write the timed training steps' timelines to this file as Chrome-trace JSON (open it in
+    /// Perfetto or chrome://tracing): forward, backward, clipping, the optimizer, and each read
+    /// back, where the host waits for the device.
+    #[arg(long)]
+    trace: Option<PathBuf>,
 }
 
 fn batch(scenarios: &[Scenario], views: usize) -> anyhow::Result<AlignedBytes> {
@@ -201,7 +207,7 @@ impl Runs {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if let Some(path) = &args.json {
+    for path in args.json.iter().chain(&args.trace) {
         crate::shared::check_writable(path)?;
     }
     let config = load_config(args.config.as_ref())?;
@@ -276,47 +282,52 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     drop(model);
     let mut step_figures = Vec::new();
-    let train_device = device.clone().autodiff();
-    train_device.seed(0);
+    let mut traced = Vec::new();
+    let train_config = TrainConfig {
+        model: config.clone(),
+        backend: BackendConfig {
+            name: args.backend.clone(),
+            attention_tiles: args.attention_tiles,
+            precision: args.precision,
+            ..BackendConfig::default()
+        },
+        checkpoint: CheckpointConfig { every_steps: 0, ..CheckpointConfig::default() },
+        ..TrainConfig::default()
+    };
     for &scenes in &args.train_scenes {
         // Each size starts from what the last one left: its model and moments freed, its pages
         // returned, so the reservation measured is this size's own.
-        train_device.memory_cleanup();
-        let mut model = SceneMotion::new(&config, &train_device);
-        let mut optimizer = FusedAdamW::new(0.01).init();
+        device.memory_cleanup();
+        let mut trainer = Trainer::new(train_config.clone(), &device, None);
+        trainer.trace(true);
         let scenarios = vec![s.clone(); scenes];
         let bytes = batch(&scenarios, config.views_per_scene)?;
-        let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice())?, &train_device)?;
+        let step_batch = BatchRef::parse(bytes.as_slice())?;
         let mut optimizer_times = Vec::new();
-        let mut peaks = DevicePeaks::default().read(&train_device);
-        let sample = |peaks: &mut Option<DevicePeaks>| *peaks = peaks.and_then(|p| p.read(&train_device));
+        let mut peaks = DevicePeaks::default().read(&device);
         let mut runs = Runs::new(args.iterations);
+        let mut transfers = None;
+        let mut timelines = Traced { name: format!("training step, {scenes} scene(s)"), steps: Vec::new() };
         for i in 0..=args.runs * args.iterations {
             runs.before(i);
-            model = model.with_compute(runs.compute(i, &compute));
+            trainer.set_compute(runs.compute(i, &compute));
             let started = Instant::now();
-            let (stepped, optimizer_ms) = {
-                let parts = loss(&model.forward(&x, &config), &x.targets, Winner::Joint);
-                // Waiting for the forward pass here costs a GPU a little overlap, and tells the
-                // reservation with every activation alive.
-                if peaks.is_some() {
-                    parts.total.clone().into_data();
-                    sample(&mut peaks);
-                }
-                let grads = GradientsParams::from_grads(parts.total.backward(), &model);
-                sample(&mut peaks);
-                let stepping = Instant::now();
-                let stepped = optimizer.step(2e-4, model, grads);
-                parts.total.into_data();
-                (stepped, stepping.elapsed().as_secs_f64() * 1e3)
-            };
-            model = stepped;
-            sample(&mut peaks);
+            let report = trainer.step(std::slice::from_ref(&step_batch))?;
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            peaks = peaks.and_then(|p| p.read(&device));
             if i > 0 {
-                optimizer_times.push(optimizer_ms);
+                let optimizer_us: f64 =
+                    report.timeline.iter().filter(|s| s.name == "optimizer").map(|s| s.duration_us).sum();
+                optimizer_times.push(optimizer_us / 1e3);
+                transfers = Some(report.transfers);
+                if args.trace.is_some() {
+                    timelines.steps.push((report.step, report.timeline));
+                }
             }
-            runs.after(i, started.elapsed().as_secs_f64() * 1e3);
+            runs.after(i, ms);
         }
+        traced.push(timelines);
+        let transfers = transfers.unwrap_or_default();
         let (step_ms, adamw_ms) = (runs.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
@@ -328,10 +339,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
         };
         println!(
-            "training step (forward, backward, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}{}, {scenes_per_second:.2} scenes/s, {memory}",
+            "training step (forward, backward, clipping, AdamW), {scenes} scene(s) x {} agents: median {step_ms:8.1} ms (AdamW {adamw_ms:.1} ms){}{}, {scenes_per_second:.2} scenes/s, {memory}",
             config.views_per_scene,
             runs.spread(),
             runs.products(product_rate),
+        );
+        println!(
+            "  a step's host-device crossings besides its inputs: {} read back ({} B), {} uploaded ({} B)",
+            transfers.readbacks, transfers.bytes_to_host, transfers.uploads, transfers.bytes_to_device
         );
         step_figures.push(serde_json::json!({
             "scenes": scenes,
@@ -342,12 +357,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "run_round_trip_ns": runs.round_trip_ns,
             "adamw_median_ms": adamw_ms,
             "scenes_per_second": scenes_per_second,
+            "readbacks_per_step": transfers.readbacks,
+            "bytes_to_host_per_step": transfers.bytes_to_host,
+            "uploads_per_step": transfers.uploads,
+            "bytes_to_device_per_step": transfers.bytes_to_device,
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
             "device_in_use_peak_bytes": peaks.map(|p| p.in_use),
             "peak_rss_bytes": peak_rss(),
             "product_flops": runs.flops(),
             "product_floor_ms": runs.floor_ms(product_rate),
         }));
+    }
+    if let Some(path) = &args.trace {
+        std::fs::write(path, serde_json::to_string(&chrome_trace(&traced))?)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+        let steps: usize = traced.iter().map(|t| t.steps.len()).sum();
+        println!("timelines of {steps} steps written to {}", path.display());
     }
     if let Some(path) = &args.json {
         let figures = serde_json::json!({
