@@ -226,6 +226,37 @@ impl Collective {
         self.submit(|tx| Request::AllGather(value, tx))
     }
 
+    /// Every rank's `bytes`, indexed by rank; ranks may give different lengths. Built on the
+    /// sum: after gathering the lengths, each rank writes its bytes, three to an f32 (an
+    /// integer below 2^24, exact in f32), at its own place in a buffer of zeros, and the sum of
+    /// one integer and zeros is that integer in any order of summation.
+    pub fn all_gather_bytes(&self, bytes: &[u8]) -> Result<Vec<Vec<u8>>, CollectiveError> {
+        if self.world_size == 1 {
+            return Ok(vec![bytes.to_vec()]);
+        }
+        let lengths = self.all_gather_u64(bytes.len() as u64).wait()?;
+        let words: Vec<usize> = lengths.iter().map(|&len| (len as usize).div_ceil(3)).collect();
+        let starts: Vec<usize> = words.iter().scan(0, |at, &w| Some(std::mem::replace(at, *at + w))).collect();
+        let mut buffer = vec![0f32; words.iter().sum()];
+        for (word, three) in buffer[starts[self.rank]..].iter_mut().zip(bytes.chunks(3)) {
+            let value = three.iter().rev().fold(0u32, |v, &b| (v << 8) | u32::from(b));
+            *word = value as f32;
+        }
+        let summed = self.all_reduce_sum(buffer).wait()?;
+        Ok(lengths
+            .iter()
+            .zip(starts)
+            .map(|(&len, start)| {
+                let mut out = Vec::with_capacity(len as usize);
+                for &word in &summed[start..start + (len as usize).div_ceil(3)] {
+                    out.extend_from_slice(&(word as u32).to_le_bytes()[..3]);
+                }
+                out.truncate(len as usize);
+                out
+            })
+            .collect())
+    }
+
     /// Returns when every rank has reached it.
     pub fn barrier(&self) -> Result<(), CollectiveError> {
         self.all_gather_u64(0).wait().map(|_| ())

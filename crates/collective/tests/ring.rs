@@ -103,6 +103,14 @@ fn broadcast_all_gather_and_barrier_over(transport: Transport) {
         let mine: Vec<f32> = vec![rank as f32 + 1.0; 300];
         let got = c.broadcast(mine).wait().unwrap();
         let gathered = c.all_gather_u64(10 + rank as u64).wait().unwrap();
+        // Bytes of every value, of lengths that are and are not multiples of three, one empty.
+        let bytes: Vec<u8> = (0..[1000, 0, 7][rank]).map(|i| (i * 37 + rank) as u8).collect();
+        let all_bytes = c.all_gather_bytes(&bytes).unwrap();
+        assert_eq!(all_bytes.len(), 3);
+        for (r, b) in all_bytes.iter().enumerate() {
+            let expected: Vec<u8> = (0..[1000, 0, 7][r]).map(|i| (i * 37 + r) as u8).collect();
+            assert_eq!(*b, expected, "rank {r}'s bytes");
+        }
         c.barrier().unwrap();
         // Operations queue in order: submit two, then wait for both.
         let a = c.all_reduce_sum(vec![1.0; 10]);

@@ -260,6 +260,9 @@ impl SingleSums {
     }
 }
 
+/// The first word of an Argoverse 2 accumulator's bytes.
+const AV2_STATE: u64 = u64::from_le_bytes(*b"av2-sums");
+
 /// Scenario by scenario; keeps sums only.
 #[derive(Default)]
 pub struct Av2Accumulator {
@@ -302,6 +305,54 @@ impl Av2Accumulator {
         self.world_brier += r.avg_brier_min_fde;
         self.missed_actors += r.missed_actors as u64;
         self.actors += r.actors as u64;
+        Ok(())
+    }
+
+    /// Everything this accumulator has summed, as bytes that `merge_bytes` takes (another
+    /// rank's share of a split, say).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = crate::wire::Writer::default();
+        w.u64(AV2_STATE);
+        w.u64(self.single);
+        for sums in [&self.k1, &self.k6] {
+            [sums.ade, sums.fde, sums.brier].into_iter().for_each(|v| w.f64(v));
+            w.u64(sums.misses);
+        }
+        w.u64(self.worlds);
+        [self.world_ade, self.world_fde, self.world_brier].into_iter().for_each(|v| w.f64(v));
+        w.u64(self.missed_actors);
+        w.u64(self.actors);
+        w.0
+    }
+
+    /// Adds the sums `to_bytes` wrote; refuses other bytes, leaving this accumulator as it was.
+    pub fn merge_bytes(&mut self, bytes: &[u8]) -> Result<(), crate::wire::WireError> {
+        let mut r = crate::wire::Reader::new(bytes);
+        if r.u64()? != AV2_STATE {
+            return Err(crate::wire::WireError::Mismatch("not an Argoverse 2 accumulator".into()));
+        }
+        let single = r.u64()?;
+        let mut sums = [SingleSums::default(), SingleSums::default()];
+        for s in &mut sums {
+            *s = SingleSums { ade: r.f64()?, fde: r.f64()?, brier: r.f64()?, misses: r.u64()? };
+        }
+        let worlds = r.u64()?;
+        let (world_ade, world_fde, world_brier) = (r.f64()?, r.f64()?, r.f64()?);
+        let (missed_actors, actors) = (r.u64()?, r.u64()?);
+        r.finish()?;
+        self.single += single;
+        for (ours, theirs) in [&mut self.k1, &mut self.k6].into_iter().zip(sums) {
+            ours.ade += theirs.ade;
+            ours.fde += theirs.fde;
+            ours.brier += theirs.brier;
+            ours.misses += theirs.misses;
+        }
+        self.worlds += worlds;
+        self.world_ade += world_ade;
+        self.world_fde += world_fde;
+        self.world_brier += world_brier;
+        self.missed_actors += missed_actors;
+        self.actors += actors;
         Ok(())
     }
 
@@ -391,5 +442,28 @@ mod tests {
         let mut nan = line(0.0, 0.0);
         nan[3][1] = f64::NAN;
         assert!(single_agent(&t, &[(1.0, nan.as_slice())], 6).unwrap_err().to_string().contains("not finite"));
+    }
+
+    #[test]
+    fn two_shares_merged_through_bytes_report_what_one_accumulator_of_both_reports() {
+        let t = truth(&[line(0.0, 0.0), line(0.0, 10.0)]);
+        let (a, b) = (line(0.0, 1.0), line(0.0, 12.0));
+        let worlds = vec![vec![a.as_slice()], vec![b.as_slice()]];
+        let (mut one, mut shares) = (Av2Accumulator::new(), [Av2Accumulator::new(), Av2Accumulator::new()]);
+        for (i, off) in [0.5, 3.0, 1.0].into_iter().enumerate() {
+            let p = line(0.0, off);
+            for acc in [&mut one, &mut shares[i % 2]] {
+                acc.add_single(&t, &[(1.0, p.as_slice())]).unwrap();
+                acc.add_worlds(&t, &[1.0], &worlds).unwrap();
+            }
+        }
+        let mut merged = Av2Accumulator::new();
+        for share in &shares {
+            merged.merge_bytes(&share.to_bytes()).unwrap();
+        }
+        assert_eq!(merged.report(), one.report());
+        let bytes = shares[0].to_bytes();
+        assert!(merged.merge_bytes(&bytes[..20]).is_err() && merged.merge_bytes(&[0; 8]).is_err());
+        assert_eq!(merged.report(), one.report(), "refused bytes change nothing");
     }
 }

@@ -15,6 +15,7 @@ pub mod geometry;
 pub mod interactions;
 pub mod submission;
 pub mod truth;
+pub mod wire;
 
 use std::collections::BTreeMap;
 use std::f64::consts::PI;
@@ -665,6 +666,77 @@ impl Accumulator {
             self.cells.entry(*key).or_default().merge(cell);
         }
         self.groups += other.groups;
+    }
+
+    /// Everything this accumulator has seen, as bytes that `merge_bytes` of an accumulator of
+    /// the same config takes (another rank's, say).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = wire::Writer::default();
+        self.write_config(&mut w);
+        w.u64(self.groups);
+        w.u64(self.cells.len() as u64);
+        for (&(priority, step), cell) in &self.cells {
+            w.u64(u64::from(priority));
+            w.u64(step as u64);
+            for mean in [&cell.ade, &cell.fde, &cell.misses, &cell.overlaps] {
+                w.f64(mean.sum);
+                w.u64(mean.count);
+            }
+            w.u64(cell.buckets.len() as u64);
+            for (&key, bucket) in &cell.buckets {
+                w.u64(key as u64);
+                w.u64(bucket.ground_truths as u64);
+                w.f32s(&bucket.confidences);
+                w.bytes(&bucket.flags);
+            }
+        }
+        w.0
+    }
+
+    /// Adds what `to_bytes` wrote, as [`Accumulator::merge`] would add the accumulator itself.
+    /// Refuses bytes of another config, or cut short, leaving this accumulator as it was.
+    pub fn merge_bytes(&mut self, bytes: &[u8]) -> Result<(), wire::WireError> {
+        let mut ours = wire::Writer::default();
+        self.write_config(&mut ours);
+        let mut r = wire::Reader::new(bytes);
+        for expected in ours.0.chunks_exact(8) {
+            if r.u64()?.to_le_bytes() != expected {
+                return Err(wire::WireError::Mismatch("not the same measurement steps or candidate limit".into()));
+            }
+        }
+        let mut theirs = Accumulator::with_config(self.config.clone());
+        theirs.groups = r.u64()?;
+        for _ in 0..r.len(8)? {
+            let priority = u8::try_from(r.u64()?).map_err(|_| wire::WireError::Mismatch("a type priority".into()))?;
+            let step = r.u64()? as usize;
+            let mut cell = Cell::default();
+            for mean in [&mut cell.ade, &mut cell.fde, &mut cell.misses, &mut cell.overlaps] {
+                *mean = Mean { sum: r.f64()?, count: r.u64()? };
+            }
+            for _ in 0..r.len(8)? {
+                let key = r.u64()? as usize;
+                let ground_truths = r.u64()? as usize;
+                let confidences = r.f32s()?;
+                let flags = r.bytes()?.to_vec();
+                if flags.len() != confidences.len() {
+                    return Err(wire::WireError::Mismatch("a bucket's flags do not match its candidates".into()));
+                }
+                cell.buckets.insert(key, Bucket { confidences, flags, ground_truths });
+            }
+            theirs.cells.insert((priority, step), cell);
+        }
+        r.finish()?;
+        self.merge(&theirs);
+        Ok(())
+    }
+
+    /// What two accumulators must share to merge: the measurement steps, the candidate limit
+    /// and the classification, as words.
+    fn write_config(&self, w: &mut wire::Writer) {
+        w.u64(self.config.steps.len() as u64);
+        self.config.steps.iter().for_each(|s| w.u64(s.measurement_step as u64));
+        w.u64(self.config.max_predictions as u64);
+        w.u64(self.config.classification as u64);
     }
 
     /// The report of everything added so far.

@@ -88,9 +88,25 @@ fn two_accumulators_merged_report_what_one_accumulator_of_both_shares_reports() 
         one.add(truth, groups);
         ranks[i % 2].add(truth, groups);
     }
+    // Merged in memory, and through the bytes another rank would send.
+    let mut sent = Accumulator::new();
+    sent.merge_bytes(&ranks[0].to_bytes()).unwrap();
+    sent.merge_bytes(&ranks[1].to_bytes()).unwrap();
+    let bytes = ranks[1].to_bytes();
     let [mut merged, other] = ranks;
     merged.merge(&other);
     assert_eq!(merged.groups(), one.groups());
+    assert_eq!(sent.groups(), one.groups());
+    assert_eq!(sent.to_bytes(), merged.to_bytes(), "the same state either way");
+    // Bytes cut short, or of another config, are refused and change nothing.
+    let before = sent.to_bytes();
+    assert!(sent.merge_bytes(&bytes[..bytes.len() - 3]).unwrap_err().to_string().contains("ended at byte"));
+    let mut other_steps = Accumulator::with_config(MetricsConfig {
+        steps: MetricsConfig::default().steps[..1].to_vec(),
+        ..MetricsConfig::default()
+    });
+    assert!(other_steps.merge_bytes(&bytes).unwrap_err().to_string().contains("another kind or config"));
+    assert_eq!(sent.to_bytes(), before);
     let (a, b) = (one.report(), merged.report());
     for (name, x) in &a {
         let y = b[name];

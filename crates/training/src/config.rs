@@ -85,6 +85,14 @@ impl DatasetName {
         }
     }
 
+    /// The dataset as the readers and metrics name it.
+    pub fn dataset(self) -> scenemotion_formats::Dataset {
+        match self {
+            DatasetName::Womd => scenemotion_formats::Dataset::Womd,
+            DatasetName::Av2 => scenemotion_formats::Dataset::Av2,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             DatasetName::Womd => "womd",

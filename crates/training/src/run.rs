@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use burn::prelude::Device;
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint};
 use scenemotion_collective::{Collective, Options, Rendezvous};
-use scenemotion_evaluation::ScenarioFiles;
 use scenemotion_evaluation::official::ValidationScoring;
 use scenemotion_formats::index::IndexedScenarios;
 use scenemotion_samples::cache::SampleCache;
@@ -291,7 +290,7 @@ fn resolve(
     Ok(config)
 }
 
-fn validation_set(
+pub fn validation_set(
     config: &TrainConfig,
     progress: scenemotion_transport::inputs::Progress<'_>,
 ) -> Result<Option<ValidationSet>, TrainError> {
@@ -301,13 +300,11 @@ fn validation_set(
     let scenarios = open_split(&config.data.val, config, "data.val", progress)?;
     let dims = config.data.dataset.dims();
     let source = IndexedSource::new(scenarios, dims, Ranking::Evaluation, config.data.skip_corrupt);
-    let mut set =
-        ValidationSet::new(Box::new(source), dims, config.validation.max_scenes, config.validation.batch_scenes);
-    if config.validation.official_metrics {
-        let files = ScenarioFiles::from_inputs(&config.data.val).map_err(TrainError::Official)?;
-        set.official = Some(ValidationScoring::new(files, set.scenes).map_err(TrainError::Official)?);
-    }
-    Ok(Some(set))
+    let set = ValidationSet::new(source, dims, config.validation.max_scenes, config.validation.batch_scenes);
+    Ok(Some(match config.validation.official_metrics {
+        true => set.with_official_metrics(ValidationScoring::new(config.data.dataset.dataset())),
+        false => set,
+    }))
 }
 
 /// Runs (or resumes) a training run as this process's rank of the job its environment names

@@ -29,7 +29,6 @@ use crate::validate::{ValidationReport, ValidationSet, ValidationSums};
 use crate::{TrainConfig, TrainError};
 use scenemotion_checkpoint::loss_scale::LossScaler;
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
-use scenemotion_evaluation::{Forecaster, Model};
 
 /// The gradients of this rank's micro-batches, before any peer's are added.
 enum LocalGradients {
@@ -972,18 +971,26 @@ impl Trainer {
         let device = self.device.clone().inner();
         let stage = stage_of(&self.config, self.state.epoch.min(self.config.epochs() - 1));
         let shard = self.dp.as_ref().map_or((0, 1), |dp| (dp.rank(), dp.world_size()));
-        let mut sums = set.evaluate(&model, &self.config.model, stage, &device, shard)?;
+        let (mut sums, mut official) = set.evaluate(&model, &self.config.model, stage, &device, shard)?;
         if let Some(dp) = &self.dp {
-            sums = ValidationSums::from_slice(&dp.collective.all_reduce_sum(sums.to_vec()).wait()?);
+            // Every rank's shares, added in rank order: each rank reports the same figures.
+            let shares = dp.collective.all_gather_bytes(&sums.to_bytes())?;
+            sums = ValidationSums::default();
+            for share in &shares {
+                sums.add_bytes(share)?;
+            }
+            if let (Some(ours), Some(scoring)) = (official.take(), &set.official) {
+                let shares = dp.collective.all_gather_bytes(&ours.to_bytes())?;
+                let mut merged = scoring.start();
+                for share in &shares {
+                    merged.merge_bytes(share).map_err(TrainError::Official)?;
+                }
+                official = Some(merged);
+            }
         }
         let mut report = sums.report();
-        if let Some(official) = &mut set.official {
-            let forecaster = Forecaster::Model(Box::new(Model {
-                model: model.clone(),
-                config: self.config.model.clone(),
-                device: device.clone(),
-            }));
-            report.official = official.score(&forecaster).map_err(TrainError::Official)?;
+        if let (Some(sums), Some(scoring)) = (official, &mut set.official) {
+            report.official = scoring.finish(sums);
         }
         tracing::info!(
             step = self.state.step,

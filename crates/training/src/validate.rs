@@ -1,13 +1,17 @@
 //! Validation on a held-out split: the loss of the current stage and displacement errors
 //! (minADE, minFDE over the modes) of the agents with a role, with a constant-velocity
 //! baseline on the same agents for comparison; where asked, the benchmark's official metrics
-//! of the same scenes, scored by the evaluation crate (`ValidationScoring`).
+//! of the same scenes, scored by the evaluation crate (`ValidationScoring`) from the same
+//! forward passes. Each rank validates its share of the scenes.
 
 use burn::prelude::*;
-use scenemotion_evaluation::official::ValidationScoring;
-use scenemotion_model::network::loss::{Winner, loss};
+use scenemotion_evaluation::official::{OfficialSums, ValidationScoring};
+use scenemotion_evaluation::source::Truth;
+use scenemotion_model::network::loss::{LossCounts, Winner, loss_normalised};
+use scenemotion_model::network::predict::postprocess;
 use scenemotion_model::{Inputs, ModelConfig, SceneMotion};
 use scenemotion_samples::{AlignedBytes, Array, BatchRef, Dims, Layout, SceneSource, collate};
+use scenemotion_transport::source::IndexedSource;
 
 use crate::TrainError;
 
@@ -112,52 +116,68 @@ pub struct ValidationReport {
     pub official: Vec<(String, f64)>,
 }
 
-/// Sums over validated scenes; ranks validate disjoint shares and add their sums.
+/// Sums over validated scenes, in f64; ranks validate disjoint shares and add their sums.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ValidationSums {
-    pub scenes: f64,
-    /// Loss parts summed over batches, each weighted by its scene count.
-    pub loss: f64,
-    pub nll: f64,
-    pub cross_entropy: f64,
+    pub scenes: u64,
+    /// The loss parts summed over every counted step and agent, and those counts: the loss of
+    /// the set as one batch, whatever the batches were.
+    pub nll_sum: f64,
+    pub cross_entropy_sum: f64,
+    pub steps: f64,
+    pub agents: f64,
     pub model: Displacement,
     pub baseline: Displacement,
 }
 
 impl ValidationSums {
-    pub fn to_vec(&self) -> Vec<f32> {
-        let d = |x: &Displacement| [x.ade_sum as f32, x.agents as f32, x.fde_sum as f32, x.final_agents as f32];
-        let mut v = vec![self.scenes as f32, self.loss as f32, self.nll as f32, self.cross_entropy as f32];
-        v.extend(d(&self.model));
-        v.extend(d(&self.baseline));
-        v
+    /// Little-endian words, for another rank's `add_bytes`.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let d = |x: &Displacement| [x.ade_sum.to_bits(), x.agents, x.fde_sum.to_bits(), x.final_agents];
+        let mut words = vec![self.scenes];
+        words.extend([self.nll_sum, self.cross_entropy_sum, self.steps, self.agents].map(f64::to_bits));
+        words.extend(d(&self.model));
+        words.extend(d(&self.baseline));
+        words.iter().flat_map(|w| w.to_le_bytes()).collect()
     }
 
-    pub fn from_slice(v: &[f32]) -> Self {
-        let d = |x: &[f32]| Displacement {
-            ade_sum: f64::from(x[0]),
-            agents: x[1] as u64,
-            fde_sum: f64::from(x[2]),
-            final_agents: x[3] as u64,
+    /// Adds another rank's sums, as its `to_bytes` wrote them.
+    pub fn add_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        let words: Vec<u64> =
+            bytes.chunks_exact(8).map(|w| u64::from_le_bytes(w.try_into().expect("8 bytes"))).collect();
+        let [scenes, nll, ce, steps, agents, m_ade, m_agents, m_fde, m_final, b_ade, b_agents, b_fde, b_final] =
+            words[..]
+        else {
+            return Err(TrainError::Diverged(format!("a rank sent {} bytes of validation sums", bytes.len())));
         };
-        ValidationSums {
-            scenes: f64::from(v[0]),
-            loss: f64::from(v[1]),
-            nll: f64::from(v[2]),
-            cross_entropy: f64::from(v[3]),
-            model: d(&v[4..8]),
-            baseline: d(&v[8..12]),
+        if bytes.len() != words.len() * 8 {
+            return Err(TrainError::Diverged(format!("a rank sent {} bytes of validation sums", bytes.len())));
         }
+        let f = f64::from_bits;
+        self.scenes += scenes;
+        self.nll_sum += f(nll);
+        self.cross_entropy_sum += f(ce);
+        self.steps += f(steps);
+        self.agents += f(agents);
+        self.model.add(Displacement { ade_sum: f(m_ade), agents: m_agents, fde_sum: f(m_fde), final_agents: m_final });
+        self.baseline.add(Displacement {
+            ade_sum: f(b_ade),
+            agents: b_agents,
+            fde_sum: f(b_fde),
+            final_agents: b_final,
+        });
+        Ok(())
     }
 
     pub fn report(&self) -> ValidationReport {
-        let scenes = self.scenes.max(1.0);
+        let nll = self.nll_sum / self.steps.max(1.0);
+        let cross_entropy = self.cross_entropy_sum / self.agents.max(1.0);
         ValidationReport {
             scenes: self.scenes as usize,
             agents: self.model.agents,
-            loss: self.loss / scenes,
-            nll: self.nll / scenes,
-            cross_entropy: self.cross_entropy / scenes,
+            loss: nll + cross_entropy,
+            nll,
+            cross_entropy,
             min_ade: self.model.ade(),
             min_fde: self.model.fde(),
             constant_velocity_ade: self.baseline.ade(),
@@ -169,25 +189,32 @@ impl ValidationSums {
 
 /// A held-out split: scenes built with the evaluation ranking and no augmentation.
 pub struct ValidationSet {
-    pub source: Box<dyn SceneSource + Send>,
+    pub source: IndexedSource,
     pub dims: Dims,
     /// Scenes to validate on (the first ones of the split).
     pub scenes: usize,
     pub batch_scenes: usize,
-    /// Scores the same scenes with the benchmark's metrics, where set. Every rank scores all of
-    /// them: the metrics do not add up over shares, and the ranks would wait for one anyway.
+    /// Scores the same scenes with the benchmark's metrics, where set.
     pub official: Option<ValidationScoring>,
 }
 
 impl ValidationSet {
-    pub fn new(source: Box<dyn SceneSource + Send>, dims: Dims, max_scenes: usize, batch_scenes: usize) -> Self {
+    pub fn new(source: IndexedSource, dims: Dims, max_scenes: usize, batch_scenes: usize) -> Self {
         let len = source.len();
         let scenes = if max_scenes == 0 { len } else { max_scenes.min(len) };
         ValidationSet { source, dims, scenes, batch_scenes, official: None }
     }
 
+    /// Scores the scenes with the benchmark's metrics too, from the same forward passes.
+    pub fn with_official_metrics(mut self, scoring: ValidationScoring) -> Self {
+        self.official = Some(scoring);
+        self.source.keep_scenarios = true;
+        self
+    }
+
     /// Runs `model` (without autodiff) on `device` over share `rank` of `world_size` of the
-    /// set (scenes rank, rank + world_size, ...).
+    /// set (scenes rank, rank + world_size, ...): the sums of the loss and displacement errors
+    /// and, where the set scores them, the official metrics' accumulators, of the same passes.
     pub fn evaluate(
         &mut self,
         model: &SceneMotion,
@@ -195,23 +222,36 @@ impl ValidationSet {
         winner: Winner,
         device: &Device,
         (rank, world_size): (usize, usize),
-    ) -> Result<ValidationSums, TrainError> {
+    ) -> Result<(ValidationSums, Option<OfficialSums>), TrainError> {
         let mut buffer = AlignedBytes::zeroed(Layout::new(self.dims, self.batch_scenes).total_bytes);
         let mut sums = ValidationSums::default();
+        let mut official = self.official.as_ref().map(ValidationScoring::start);
         let indices: Vec<usize> = (rank..self.scenes).step_by(world_size.max(1)).collect();
         for (b, chunk) in indices.chunks(self.batch_scenes).enumerate() {
             let picks: Vec<(u64, usize)> = chunk.iter().map(|&i| (i as u64, i)).collect();
             let bytes = Layout::new(self.dims, picks.len()).total_bytes;
-            collate(&mut buffer.as_mut_slice()[..bytes], self.dims, self.source.as_mut(), &picks, None, 0, b as u64)?;
+            collate(&mut buffer.as_mut_slice()[..bytes], self.dims, &mut self.source, &picks, None, 0, b as u64)?;
             let batch = BatchRef::parse(&buffer.as_slice()[..bytes])?;
             let x = Inputs::from_batch(&batch, device)?;
             let out = model.forward(&x, config);
-            let parts = loss(&out, &x.targets, winner);
-            let weight = picks.len() as f64;
-            sums.scenes += weight;
-            sums.loss += weight * scalar(parts.total);
-            sums.nll += weight * scalar(parts.nll);
-            sums.cross_entropy += weight * scalar(parts.ce);
+            // Denominators of 1: the parts' sums, divided by the whole set's counts at the end.
+            let parts = loss_normalised(&out, &x.targets, winner, Some(LossCounts { steps: 1.0, agents: 1.0 }));
+            let counts = LossCounts::of(&x.targets);
+            sums.scenes += picks.len() as u64;
+            sums.nll_sum += scalar(parts.nll);
+            sums.cross_entropy_sum += scalar(parts.ce);
+            sums.steps += f64::from(counts.steps);
+            sums.agents += f64::from(counts.agents);
+            let kept = self.source.take_kept();
+            if let Some(official) = &mut official {
+                let forecasts = postprocess(&out, &batch)?;
+                // A corrupt record skipped has no scenario to score against.
+                for (index, scenario) in kept {
+                    if let Some(k) = chunk.iter().position(|&i| i == index) {
+                        official.add(index, &Truth::of(&scenario), &forecasts[k]).map_err(TrainError::Official)?;
+                    }
+                }
+            }
             let [_, modes, _, channels] = out.trajectories.dims();
             let trajectories = out.trajectories.into_data();
             let trajectories = trajectories.as_slice::<f32>().map_err(|e| TrainError::Tensor(format!("{e:?}")))?;
@@ -219,7 +259,7 @@ impl ValidationSet {
             sums.model.add(m);
             sums.baseline.add(cv);
         }
-        Ok(sums)
+        Ok((sums, official))
     }
 }
 

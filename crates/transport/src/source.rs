@@ -1,5 +1,6 @@
 //! Raw WOMD scenarios, read through the dataset index, as a scene source.
 
+use scenemotion_formats::Scenario;
 use scenemotion_formats::index::IndexedScenarios;
 use scenemotion_samples::{Dims, Ranking, SampleError, SceneMut, SceneSource, build_scene};
 
@@ -14,11 +15,30 @@ pub struct IndexedSource {
     pub corrupt: u64,
     /// Scenes with no agent seen at the current step.
     pub unusable: u64,
+    /// The scenarios read since `take_kept`, with their indices, where `keep_scenarios` is set
+    /// (a validation scores them against the forecasts of the scenes built from them).
+    pub keep_scenarios: bool,
+    kept: Vec<(usize, Scenario)>,
 }
 
 impl IndexedSource {
     pub fn new(scenarios: IndexedScenarios, dims: Dims, ranking: Ranking, skip_corrupt: bool) -> Self {
-        IndexedSource { scenarios, dims, ranking, skip_corrupt, corrupt: 0, unusable: 0 }
+        IndexedSource {
+            scenarios,
+            dims,
+            ranking,
+            skip_corrupt,
+            corrupt: 0,
+            unusable: 0,
+            keep_scenarios: false,
+            kept: Vec::new(),
+        }
+    }
+
+    /// The scenarios read since the last call, in the order read (a corrupt one skipped is
+    /// not among them).
+    pub fn take_kept(&mut self) -> Vec<(usize, Scenario)> {
+        std::mem::take(&mut self.kept)
     }
 }
 
@@ -36,6 +56,9 @@ impl SceneSource for IndexedSource {
             Ok(scenario) => {
                 let built = build_scene(&scenario, self.dims, self.ranking, scene);
                 self.unusable += u64::from(!built);
+                if self.keep_scenarios {
+                    self.kept.push((index, scenario));
+                }
                 Ok(built)
             }
             Err(e) if self.skip_corrupt && e.is_record_error() => {

@@ -1,8 +1,7 @@
 //! Forward latency for one scene with 2, 8 and 64 focal agents, and the trainer's step time
 //! (the input upload, forward, backward, clipping, AdamW: `Trainer::step`) with its memory and
 //! its host-device crossings for 1 and 4 scenes (or any list), on the CPU or a GPU: peak
-//! resident memory on the CPU, the device allocator's peak reservation (and the most its live
-//! tensors used when read) on a GPU. With `--runs`, every figure comes with the spread of its
+//! resident memory on the CPU, the device allocator's peak reservation on a GPU. With `--runs`, every figure comes with the spread of its
 //! runs' medians; with `--trace`, the steps' timelines go to a Chrome-trace file.
 
 use std::path::PathBuf;
@@ -75,24 +74,18 @@ fn batch(scenarios: &[Scenario], views: usize) -> anyhow::Result<AlignedBytes> {
     Ok(bytes)
 }
 
-/// The device allocator's peaks over a step, in bytes: what its pool reserved, and what live
-/// tensors used (padding included) at the points read.
+/// The device allocator's peak reservation over the steps, in bytes.
 #[derive(Clone, Copy, Default)]
 struct DevicePeaks {
     reserved: u64,
-    in_use: u64,
 }
 
 impl DevicePeaks {
-    /// The peaks with the allocator's usage now; None on the CPU backend. burn's GPU allocator
-    /// keeps the pages it needed until a cleanup, so the reservation read after each phase of
-    /// a step has the step's peak; the bytes in use are read at the same points, with every
-    /// activation alive after the forward pass, so theirs is a lower bound of the true peak.
+    /// The peak with the allocator's reservation now; None on the CPU backend. burn's GPU
+    /// allocator keeps the pages it needed until a cleanup, so the reservation read after a
+    /// step has the step's peak.
     fn read(self, device: &burn::prelude::Device) -> Option<Self> {
-        device.memory_pool_usage().map(|usage| DevicePeaks {
-            reserved: self.reserved.max(usage.bytes_reserved),
-            in_use: self.in_use.max(usage.bytes_in_use + usage.bytes_padding),
-        })
+        device.memory_pool_usage().map(|usage| DevicePeaks { reserved: self.reserved.max(usage.bytes_reserved) })
     }
 }
 
@@ -331,11 +324,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let (step_ms, adamw_ms) = (runs.median(), median(optimizer_times));
         let scenes_per_second = scenes as f64 / (step_ms / 1e3);
         let memory = match peaks {
-            Some(p) => format!(
-                "device memory reserved at peak {:.2} GB (in use at most {:.2} GB when read)",
-                p.reserved as f64 / 1e9,
-                p.in_use as f64 / 1e9
-            ),
+            Some(p) => format!("device memory reserved at peak {:.2} GB", p.reserved as f64 / 1e9),
             None => format!("peak RSS so far {:.2} GB", peak_rss().unwrap_or(0) as f64 / 1e9),
         };
         println!(
@@ -362,7 +351,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "uploads_per_step": transfers.uploads,
             "bytes_to_device_per_step": transfers.bytes_to_device,
             "device_reserved_peak_bytes": peaks.map(|p| p.reserved),
-            "device_in_use_peak_bytes": peaks.map(|p| p.in_use),
             "peak_rss_bytes": peak_rss(),
             "product_flops": runs.flops(),
             "product_floor_ms": runs.floor_ms(product_rate),
