@@ -1,43 +1,18 @@
-//! The step's gradients kept on the device (`backend.gradients = "device"`): summed over
-//! micro-batches, unscaled, measured and clipped by tensor operations queued on the device, so
-//! that nothing of them crosses to the host; the optimizer takes them as they are. The norm is
-//! an f32 sum of squares here (the host path sums in f64), so the two paths round apart.
+//! The step's gradients kept on the device (`backend.gradients = "device"`, one rank): summed
+//! over micro-batches, then flattened into one tensor in module order, unscaled, measured and
+//! clipped by a handful of tensor operations over all of them, queued on the device, so that
+//! nothing of them crosses to the host; the optimizer takes views of the flat tensor. The norm
+//! is an f32 sum of squares here (the host path sums in f64), so the two paths round apart.
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
+
+use crate::grads::register_view;
 
 /// The gradients of one model's parameters, in burn's form, on the model's device.
 pub struct DeviceGradients {
     grads: GradientsParams,
-}
-
-/// Multiplies every gradient by a constant.
-struct Scale<'a> {
-    grads: &'a mut GradientsParams,
-    factor: f32,
-}
-
-impl ModuleVisitor for Scale<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(grad) = self.grads.remove::<D>(param.id) {
-            self.grads.register::<D>(param.id, grad.mul_scalar(self.factor));
-        }
-    }
-}
-
-/// Multiplies every gradient by a one-element tensor computed on the device.
-struct ScaleByTensor<'a> {
-    grads: &'a mut GradientsParams,
-    factor: Tensor<1>,
-}
-
-impl ModuleVisitor for ScaleByTensor<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(grad) = self.grads.remove::<D>(param.id) {
-            self.grads.register::<D>(param.id, grad * self.factor.clone().unsqueeze::<D>());
-        }
-    }
 }
 
 struct Add<'a> {
@@ -56,17 +31,29 @@ impl ModuleVisitor for Add<'_> {
     }
 }
 
-struct SquaredNorms<'a> {
-    grads: &'a GradientsParams,
-    norms: Vec<Tensor<1>>,
+/// Takes the gradients out, flattened, in module order.
+struct Flatten<'a> {
+    grads: &'a mut GradientsParams,
+    parts: Vec<Tensor<1>>,
+    slots: Vec<(ParamId, Vec<usize>)>,
 }
 
-impl ModuleVisitor for SquaredNorms<'_> {
+impl ModuleVisitor for Flatten<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(grad) = self.grads.get::<D>(param.id) {
-            self.norms.push((grad.clone() * grad).sum());
+        if let Some(grad) = self.grads.remove::<D>(param.id) {
+            let shape = grad.dims().to_vec();
+            self.parts.push(grad.reshape([shape.iter().product::<usize>()]));
+            self.slots.push((param.id, shape));
         }
     }
+}
+
+/// What the optimizer takes, and the norm that decides whether it may.
+pub struct Clipped {
+    pub grads: GradientsParams,
+    /// The global L2 norm of the unscaled gradients, before clipping: not finite when any
+    /// gradient is not.
+    pub norm: Tensor<1>,
 }
 
 impl DeviceGradients {
@@ -79,28 +66,34 @@ impl DeviceGradients {
         module.visit(&mut Add { sum: &mut self.grads, more });
     }
 
-    /// Divides every gradient by a loss scale (multiplies by its inverse, exactly so for the
-    /// powers of two the scaler uses).
-    pub fn unscale<M: Module>(&mut self, module: &M, scale: f32) {
-        module.visit(&mut Scale { grads: &mut self.grads, factor: 1.0 / scale });
-    }
-
-    /// The global L2 norm as a one-element tensor on the device; not finite when any gradient
-    /// is not. None when no parameter has a gradient.
-    pub fn norm<M: Module>(&self, module: &M) -> Option<Tensor<1>> {
-        let mut visitor = SquaredNorms { grads: &self.grads, norms: Vec::new() };
-        module.visit(&mut visitor);
-        (!visitor.norms.is_empty()).then(|| Tensor::cat(visitor.norms, 0).sum().sqrt())
-    }
-
-    /// Scales the gradients so that their global norm is at most `max_norm`, as PyTorch's
-    /// `clip_grad_norm_` (factor `max_norm / (norm + 1e-6)`, never above 1), `norm` being
-    /// theirs from [`DeviceGradients::norm`]. A factor of 1 multiplies by exactly 1.
-    pub fn clip<M: Module>(&mut self, module: &M, norm: Tensor<1>, max_norm: f64) {
-        if max_norm > 0.0 {
-            let factor = norm.add_scalar(1e-6).recip().mul_scalar(max_norm).clamp_max(1.0);
-            module.visit(&mut ScaleByTensor { grads: &mut self.grads, factor });
+    /// The gradients divided by f16-mixed's loss `scale` (multiplied by its inverse, exactly so
+    /// for the powers of two the scaler uses) and scaled so that their global norm is at most
+    /// `max_norm`, as PyTorch's `clip_grad_norm_` (factor `max_norm / (norm + 1e-6)`, never above
+    /// 1; none for a `max_norm` of 0), with that norm. None when no parameter has a gradient.
+    pub fn clipped<M: Module>(mut self, module: &M, scale: Option<f32>, max_norm: f64) -> Option<Clipped> {
+        let mut flatten = Flatten { grads: &mut self.grads, parts: Vec::new(), slots: Vec::new() };
+        module.visit(&mut flatten);
+        let Flatten { parts, slots, .. } = flatten;
+        if parts.is_empty() {
+            return None;
         }
+        let mut flat = Tensor::cat(parts, 0);
+        if let Some(scale) = scale {
+            flat = flat.mul_scalar(1.0 / scale);
+        }
+        let norm = flat.clone().powi_scalar(2).sum().sqrt();
+        if max_norm > 0.0 {
+            let factor = norm.clone().add_scalar(1e-6).recip().mul_scalar(max_norm).clamp_max(1.0);
+            flat = flat * factor;
+        }
+        let mut grads = GradientsParams::new();
+        let mut offset = 0;
+        for (id, shape) in slots {
+            let len = shape.iter().product::<usize>();
+            register_view(&mut grads, id, flat.clone().slice(offset..offset + len), &shape);
+            offset += len;
+        }
+        Some(Clipped { grads, norm })
     }
 
     pub fn into_params(self) -> GradientsParams {

@@ -136,6 +136,17 @@ fn wait_for_sums(
     Ok((values, waiting.elapsed()))
 }
 
+/// Registers `view`, a parameter's gradient flattened, as that parameter's gradient of `shape`.
+pub(crate) fn register_view(grads: &mut GradientsParams, id: ParamId, view: Tensor<1>, shape: &[usize]) {
+    match *shape {
+        [_] => grads.register::<1>(id, view),
+        [a, b] => grads.register::<2>(id, view.reshape([a, b])),
+        [a, b, c] => grads.register::<3>(id, view.reshape([a, b, c])),
+        [a, b, c, d] => grads.register::<4>(id, view.reshape([a, b, c, d])),
+        _ => unreachable!("the model has no parameter of rank {}", shape.len()),
+    }
+}
+
 /// Appends the values read back to `values`.
 fn extend_with(values: &mut Vec<f32>, data: TensorData) {
     match data.as_slice::<f32>() {
@@ -308,16 +319,7 @@ impl FlatGradients {
             for slot in self.slots[first..end].iter().filter(|s| s.present) {
                 let from = slot.offset - start;
                 let view = bucket.clone().slice(from..from + slot.shape.iter().product::<usize>());
-                match slot.shape.len() {
-                    1 => grads.register::<1>(slot.id, view),
-                    2 => grads.register::<2>(slot.id, view.reshape([slot.shape[0], slot.shape[1]])),
-                    3 => grads.register::<3>(slot.id, view.reshape([slot.shape[0], slot.shape[1], slot.shape[2]])),
-                    4 => grads.register::<4>(
-                        slot.id,
-                        view.reshape([slot.shape[0], slot.shape[1], slot.shape[2], slot.shape[3]]),
-                    ),
-                    rank => unreachable!("the model has no parameter of rank {rank}"),
-                }
+                register_view(&mut grads, slot.id, view, &slot.shape);
             }
             first = end;
         }

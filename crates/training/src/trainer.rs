@@ -428,8 +428,9 @@ impl Trainer {
     }
 
     /// The whole step of one rank with its gradients on the device: the passes, then
-    /// unscaling, the norm and clipping queued as device work, then one read back of the loss,
-    /// its parts and the norm together, then the optimizer step unless one is not finite.
+    /// unscaling, the norm, clipping and the optimizer step queued as device work, then one
+    /// read back of the loss, its parts and the norm together; the step is undone when one of
+    /// them is not finite.
     fn step_on_device(
         &mut self,
         inputs: &[Inputs],
@@ -438,31 +439,35 @@ impl Trainer {
         learning_rate: f64,
         transfers: &mut Transfers,
     ) -> (Losses, Update) {
-        let Some((losses, mut gradients)) = self.passes_on_device(inputs, stage, counts) else {
+        let Some((losses, gradients)) = self.passes_on_device(inputs, stage, counts) else {
             return (Losses::NOT_FINITE, Update::NOT_FINITE);
         };
         let clipping = Instant::now();
-        if let Some(scaler) = &self.state.loss_scaler {
-            gradients.unscale(&self.model, scaler.scale);
-        }
-        let norm = gradients.norm(&self.model).unwrap_or_else(|| Tensor::zeros([1], &losses.device()));
-        gradients.clip(&self.model, norm.clone(), self.config.optim.clip_norm);
+        let scale = self.state.loss_scaler.map(|s| s.scale);
+        let clipped = gradients.clipped(&self.model, scale, self.config.optim.clip_norm);
+        let norm = clipped.as_ref().map_or_else(|| Tensor::zeros([1], &losses.device()), |c| c.norm.clone());
         self.timeline.span("unscale, norm and clip", Lane::Step, clipping);
+        // The update is queued before the read back, so that the device has it to do while the
+        // host waits; a step the read back finds not finite is undone: the model and the
+        // optimizer go back to what they were, and the update's results are dropped unread.
+        let before = clipped.as_ref().map(|_| (self.model.clone(), self.optimizer.clone()));
+        if let Some(clipped) = clipped {
+            let stepping = Instant::now();
+            let model = self.model.clone();
+            self.model = self.optimizer.step(learning_rate, model, clipped.grads);
+            self.timeline.span("optimizer", Lane::Step, stepping);
+        }
         let reading = Instant::now();
         let read = transfers.read(Tensor::cat(vec![losses, norm], 0)).try_to_vec::<f32>().unwrap_or_default();
         self.timeline.span("read back loss and norm (waits for the device)", Lane::Step, reading);
         let [total, nll, cross_entropy, gradient_norm] =
             [0, 1, 2, 3].map(|i| read.get(i).map_or(f64::NAN, |&v| f64::from(v)));
         let losses = Losses { total, nll, cross_entropy };
-        if !total.is_finite() {
-            return (losses, Update::NOT_FINITE);
-        }
-        let update = self.finish_update(gradient_norm);
-        if !update.skipped {
-            let stepping = Instant::now();
-            let model = self.model.clone();
-            self.model = self.optimizer.step(learning_rate, model, gradients.into_params());
-            self.timeline.span("optimizer", Lane::Step, stepping);
+        let update = if total.is_finite() { self.finish_update(gradient_norm) } else { Update::NOT_FINITE };
+        if update.skipped
+            && let Some((model, optimizer)) = before
+        {
+            (self.model, self.optimizer) = (model, optimizer);
         }
         (losses, update)
     }

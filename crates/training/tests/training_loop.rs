@@ -113,6 +113,41 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
     assert!(err.to_string().contains("batch 1:1"), "{err}");
 }
 
+/// The device path queues the update before it reads the loss back; a step found not finite
+/// is undone: weights and optimizer state as before it, so that the next step makes the update
+/// of a trainer that never saw the bad batch.
+#[test]
+fn a_step_skipped_on_the_device_path_leaves_the_weights_and_the_optimizer_as_they_were() {
+    let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let data = scenes(4);
+    let device = burn::prelude::Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    // No dropout: a step's number seeds it, and the trainers' step numbers differ by the skip.
+    let mut c = config(dir.path(), &["backend.gradients=\"device\""]);
+    c.model.dropout = 0.0;
+    let (mut skipping, mut clean) = (Trainer::new(c.clone(), &device, None), Trainer::new(c.clone(), &device, None));
+    let started = weights(&skipping);
+    let mut bad = Poisoned {
+        inner: source(&c, data, Position::default()),
+        poison: vec![0],
+        taken: 0,
+        buffer: AlignedBytes::zeroed(plan(&c, data.len()).max_batch_bytes()),
+    };
+    let received = bad.next_batch().unwrap().unwrap();
+    let report = skipping.step(&[received.batch().unwrap()]).unwrap();
+    assert!(report.skipped && !report.loss.is_finite());
+    assert_eq!(report.transfers.readbacks, 1);
+    drop(received);
+    assert!(weights(&skipping) == started, "the weights are those before the skipped step");
+    let mut good = source(&c, data, Position::default());
+    let received = good.next_batch().unwrap().unwrap();
+    let batch = received.batch().unwrap();
+    let (a, b) =
+        (skipping.step(std::slice::from_ref(&batch)).unwrap(), clean.step(std::slice::from_ref(&batch)).unwrap());
+    assert!(!a.skipped && a.loss.to_bits() == b.loss.to_bits());
+    assert!(weights(&skipping) == weights(&clean), "the update after the skip is that of a first step");
+}
+
 #[test]
 fn checkpoints_keep_the_newest_and_ignore_partial_ones() {
     let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
