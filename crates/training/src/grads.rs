@@ -131,7 +131,9 @@ fn wait_for_sums(
     let waiting = std::time::Instant::now();
     for (k, (p, handed)) in pending.into_iter().enumerate() {
         values.extend_from_slice(&p.wait()?);
-        timeline.span(format!("all-reduce bucket {k}"), Lane::Collective, handed);
+        if timeline.is_on() {
+            timeline.span(format!("all-reduce bucket {k}"), Lane::Collective, handed);
+        }
     }
     Ok((values, waiting.elapsed()))
 }
@@ -235,7 +237,9 @@ impl FlatGradients {
                 let reading = std::time::Instant::now();
                 let mut values = Vec::new();
                 extend_with(&mut values, transfers.read(bucket));
-                timeline.span(format!("read back bucket {k} ({} B)", values.len() * 4), Lane::Step, reading);
+                if timeline.is_on() {
+                    timeline.span(format!("read back bucket {k} ({} B)", values.len() * 4), Lane::Step, reading);
+                }
                 (collective.all_reduce_sum(values), std::time::Instant::now())
             })
             .collect();
@@ -305,23 +309,30 @@ impl FlatGradients {
     pub fn into_params(self, bucket_elements: usize, transfers: &mut Transfers) -> GradientsParams {
         let mut grads = GradientsParams::new();
         let Some(device) = self.device else { return grads };
+        // The buckets as (first slot, end slot, first value), cut as `pack_summed` cuts them.
+        let mut buckets = Vec::new();
         let mut first = 0;
         while first < self.slots.len() {
             let start = self.slots[first].offset;
             let mut end = first;
-            let mut stop = start;
-            while end < self.slots.len() && stop - start < bucket_elements.max(1) {
-                stop = self.slots[end].offset + self.slots[end].shape.iter().product::<usize>();
+            while end < self.slots.len() && self.slots[end].offset - start < bucket_elements.max(1) {
                 end += 1;
             }
-            let values = self.values[start..stop].to_vec();
-            let bucket: Tensor<1> = transfers.upload(TensorData::new(values, [stop - start]), &device);
+            buckets.push((first, end, start));
+            first = end;
+        }
+        // Last bucket first, each split off the end of the values: the first (with one bucket,
+        // all of them) is uploaded from the buffer itself, without a copy.
+        let mut values = self.values;
+        for &(first, end, start) in buckets.iter().rev() {
+            let bucket_values = if start == 0 { std::mem::take(&mut values) } else { values.split_off(start) };
+            let len = bucket_values.len();
+            let bucket: Tensor<1> = transfers.upload(TensorData::new(bucket_values, [len]), &device);
             for slot in self.slots[first..end].iter().filter(|s| s.present) {
                 let from = slot.offset - start;
                 let view = bucket.clone().slice(from..from + slot.shape.iter().product::<usize>());
                 register_view(&mut grads, slot.id, view, &slot.shape);
             }
-            first = end;
         }
         grads
     }

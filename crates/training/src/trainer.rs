@@ -29,6 +29,7 @@ use crate::validate::{ValidationReport, ValidationSet, ValidationSums};
 use crate::{TrainConfig, TrainError};
 use scenemotion_checkpoint::loss_scale::LossScaler;
 use scenemotion_checkpoint::{self as checkpoint, Checkpoint, CheckpointError, FORMAT_VERSION, TrainState};
+use scenemotion_evaluation::official::{OfficialSums, ValidationScoring};
 
 /// The gradients of this rank's micro-batches, before any peer's are added.
 enum LocalGradients {
@@ -729,9 +730,11 @@ impl Trainer {
                 self.trace(true);
             }
             let Some(mut report) = self.next_step(source, expected)? else { break RunEnd::Finished };
-            if window.is_some_and(|w| w.contains(&report.step)) {
+            if let Some(window) = window
+                && window.contains(&report.step)
+            {
                 self.traced.push((report.step, std::mem::take(&mut report.timeline)));
-                if self.config.trace_window().is_some_and(|w| report.step == *w.end()) {
+                if report.step == *window.end() {
                     self.write_trace()?;
                 }
             }
@@ -978,20 +981,21 @@ impl Trainer {
         let shard = self.dp.as_ref().map_or((0, 1), |dp| (dp.rank(), dp.world_size()));
         let (mut sums, mut official) = set.evaluate(&model, &self.config.model, stage, &device, shard)?;
         if let Some(dp) = &self.dp {
-            // Every rank's shares, added in rank order: each rank reports the same figures.
-            let shares = dp.collective.all_gather_bytes(&sums.to_bytes())?;
+            // Every rank's share (its sums, then its metrics' accumulators), added in rank
+            // order: each rank reports the same figures.
+            let mut ours = sums.to_bytes();
+            ours.extend(official.as_ref().map(OfficialSums::to_bytes).unwrap_or_default());
+            let shares = dp.collective.all_gather_bytes(&ours)?;
             sums = ValidationSums::default();
+            let mut merged = set.official.as_ref().map(ValidationScoring::start);
             for share in &shares {
-                sums.add_bytes(share)?;
-            }
-            if let (Some(ours), Some(scoring)) = (official.take(), &set.official) {
-                let shares = dp.collective.all_gather_bytes(&ours.to_bytes())?;
-                let mut merged = scoring.start();
-                for share in &shares {
-                    merged.merge_bytes(share).map_err(TrainError::Official)?;
+                let (theirs, their_official) = share.split_at(ValidationSums::BYTES.min(share.len()));
+                sums.add_bytes(theirs)?;
+                if let Some(merged) = &mut merged {
+                    merged.merge_bytes(their_official).map_err(TrainError::Official)?;
                 }
-                official = Some(merged);
             }
+            official = merged;
         }
         let mut report = sums.report();
         if let (Some(sums), Some(scoring)) = (official, &mut set.official) {

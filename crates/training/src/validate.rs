@@ -131,6 +131,9 @@ pub struct ValidationSums {
 }
 
 impl ValidationSums {
+    /// The length of `to_bytes`: 13 words.
+    pub const BYTES: usize = 13 * 8;
+
     /// Little-endian words, for another rank's `add_bytes`.
     pub fn to_bytes(&self) -> Vec<u8> {
         let d = |x: &Displacement| [x.ade_sum.to_bits(), x.agents, x.fde_sum.to_bits(), x.final_agents];
@@ -150,7 +153,7 @@ impl ValidationSums {
         else {
             return Err(TrainError::Diverged(format!("a rank sent {} bytes of validation sums", bytes.len())));
         };
-        if bytes.len() != words.len() * 8 {
+        if bytes.len() != Self::BYTES {
             return Err(TrainError::Diverged(format!("a rank sent {} bytes of validation sums", bytes.len())));
         }
         let f = f64::from_bits;
