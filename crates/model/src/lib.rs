@@ -10,7 +10,8 @@
 //! Beside them: the model's dimensions (`config`), weights on disk (`weights`), the parameter
 //! summary (`summary`), how a model computes (`compute`: its precision, from `precision`, its
 //! attention tiles and the CPU kernels' product count, a value each model carries) and, with wgpu, the route a GPU device's
-//! kernels take (`gpu`).
+//! kernels take (`gpu`); reads back to the host that start before they are waited on
+//! (`readback`).
 //!
 //! Invariant: the only crate that builds burn modules; the model code is generic over the
 //! device (flex on CPU, wgpu with the `wgpu` feature); no I/O besides weights.
@@ -23,6 +24,7 @@ mod kernels;
 pub mod network;
 pub mod ops;
 pub mod precision;
+pub mod readback;
 pub mod reference;
 pub mod summary;
 pub mod weights;

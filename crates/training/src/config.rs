@@ -203,8 +203,9 @@ pub enum GradientPath {
     Auto,
     /// Kept on the device. One rank: tensor operations sum, unscale, measure (an f32 norm) and
     /// clip them, and the step reads back only its loss and norm, together. Several ranks: they
-    /// are packed on the device into the all-reduce's buckets, each read back once, summed with
-    /// the peers', measured in f64 and clipped on the host, and uploaded once per bucket.
+    /// are packed on the device into the all-reduce's buckets, each read back once (all reads
+    /// queued before the first is waited on), summed with the peers', measured in f64 and
+    /// clipped on the host, and uploaded once per bucket.
     Device,
     /// Copied to the host once per parameter: a flat buffer summed with the peers', measured in
     /// f64 and clipped there, then uploaded once per bucket. The CPU backend's path, exact to

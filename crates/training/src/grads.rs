@@ -205,8 +205,8 @@ impl FlatGradients {
 
     /// Packs the gradients on the device into buckets of at least `bucket_elements` (whole
     /// parameters, in module order), reads each bucket back once and sums it over all ranks of
-    /// `collective`. Every bucket's packing is queued before the first is read, and each
-    /// bucket's sum runs while the next one is read back. Also returns the time spent blocked
+    /// `collective`. Every bucket's packing and read is queued before the first read is waited
+    /// on, and each bucket's sum runs while the next one is still on its way. Also returns the time spent blocked
     /// on the sums after the reading was done.
     pub fn pack_summed<M: Module>(
         module: &M,
@@ -230,19 +230,16 @@ impl FlatGradients {
         module.visit(&mut pack);
         pack.cut();
         timeline.span("pack buckets", Lane::Step, packing);
-        let pending: Vec<_> = std::mem::take(&mut pack.buckets)
-            .into_iter()
-            .enumerate()
-            .map(|(k, bucket)| {
-                let reading = std::time::Instant::now();
-                let mut values = Vec::new();
-                extend_with(&mut values, transfers.read(bucket));
-                if timeline.is_on() {
-                    timeline.span(format!("read back bucket {k} ({} B)", values.len() * 4), Lane::Step, reading);
-                }
-                (collective.all_reduce_sum(values), std::time::Instant::now())
-            })
-            .collect();
+        let mut pending = Vec::new();
+        transfers.read_in_turn(std::mem::take(&mut pack.buckets), |k, data, waiting| {
+            let mut values = Vec::new();
+            extend_with(&mut values, data);
+            if timeline.is_on() {
+                let name = format!("read back bucket {k} ({} B, waits for the device)", values.len() * 4);
+                timeline.span(name, Lane::Step, waiting);
+            }
+            pending.push((collective.all_reduce_sum(values), std::time::Instant::now()));
+        });
         let (values, waited) = wait_for_sums(pending, module.num_params(), timeline)?;
         Ok((FlatGradients { values, slots: pack.slots, device: pack.device }, waited))
     }

@@ -5,6 +5,7 @@
 //! a wait for the device's queue to drain.
 
 use burn::prelude::*;
+use std::time::Instant;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Transfers {
@@ -21,6 +22,21 @@ impl Transfers {
         self.readbacks += 1;
         self.bytes_to_host += data.bytes().len() as u64;
         data
+    }
+
+    /// Reads `tensors` back, every read started before the first is waited on (on a GPU the
+    /// later ones are then in flight while `each` works on the first), handing each to `each`
+    /// in order with its index and when the wait for it began.
+    pub fn read_in_turn<const D: usize>(
+        &mut self,
+        tensors: Vec<Tensor<D>>,
+        mut each: impl FnMut(usize, TensorData, Instant),
+    ) {
+        scenemotion_model::readback::read_in_turn(tensors, |k, data, waiting| {
+            self.readbacks += 1;
+            self.bytes_to_host += data.bytes().len() as u64;
+            each(k, data, waiting);
+        });
     }
 
     /// A tensor of `data` on `device`.
