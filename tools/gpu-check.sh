@@ -259,7 +259,7 @@ table() {
     local shapes
     shapes=$(awk '/"cooperative_matrix_shapes"/ { on = 1; if ($0 ~ /\[\]/) on = 0; next } on && /\]/ { on = 0 }
       on { gsub(/^ *"|",?$/, ""); printf "%s%s", sep, $0; sep = "; " }' "$devices" | head -c 600)
-    echo "route ${routes[$i]}: runtime $(grep -o '"runtime": "[^"]*"' "$devices" | head -n 1 | cut -d'"' -f4), cooperative-matrix shapes: ${shapes:-none}"
+    echo "route ${routes[$i]}: runtime $(grep -o '"runtime": "[^"]*"' "$devices" | head -n 1 | cut -d'"' -f4), storage buffers a kernel: $(grep -o '"storage_buffers_per_kernel": [0-9]*' "$devices" | head -n 1 | grep -o '[0-9]*$'), cooperative-matrix shapes: ${shapes:-none}"
   done
   printf '%-16s %-30s %-12s %-12s %-10s %-14s %-14s\n' "mode" "forward ms ($focal agents)" "step 1 ms" "step max ms" "scenes/s" "reserved GB" "reads/uploads"
   for i in "${!routes[@]}"; do

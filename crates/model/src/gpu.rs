@@ -1,6 +1,6 @@
 //! What a wgpu device's runtime chose for our kernels and burn's: the compiler route (SPIR-V or
-//! WGSL) and the cooperative-matrix (tensor-core) shapes it registered, which only the SPIR-V
-//! route offers to burn's matrix product.
+//! WGSL), the cooperative-matrix (tensor-core) shapes it registered, which only the SPIR-V
+//! route offers to burn's matrix product, and how many storage buffers a kernel may bind.
 
 use burn::backend::DispatchDevice;
 use burn::prelude::Device;
@@ -14,6 +14,9 @@ pub struct Route {
     pub adapter: String,
     /// Each cooperative-matrix configuration, as `a x b -> c mxnxk`.
     pub cooperative_matrix: Vec<String>,
+    /// Storage buffers one kernel may bind, which sets how many parameters one launch of AdamW
+    /// updates (four buffers each).
+    pub storage_buffers: u32,
 }
 
 impl Route {
@@ -37,7 +40,8 @@ pub fn route(device: &Device) -> Option<Route> {
                 .map(|c| format!("{} x {} -> {} {}x{}x{}", c.a_type, c.b_type, c.cd_type, c.m, c.n, c.k))
                 .collect();
             let adapter = client.properties().identity.name.clone();
-            Some(Route { runtime: client.name(), adapter, cooperative_matrix })
+            let storage_buffers = client.properties().hardware.max_bindings;
+            Some(Route { runtime: client.name(), adapter, cooperative_matrix, storage_buffers })
         }
         _ => None,
     }

@@ -95,7 +95,7 @@ fn a_models_compute_is_its_own_and_survives_stepping_validation_and_loading_weig
     let one_pass = count.flops();
     assert!(one_pass > 0);
     let grads = GradientsParams::from_grads(total.backward(), &model);
-    model = FusedAdamW::new(0.01).init().step(1e-3, model, grads);
+    FusedAdamW::new(0.01).init().step(1e-3, &mut model, grads, None);
 
     let folder = tempfile::tempdir().unwrap();
     let record = folder.path().join("model.mpk");

@@ -297,40 +297,111 @@ fn parameters(model: &SceneMotion) -> Vec<f32> {
     collect.0
 }
 
+/// The multi-tensor AdamW takes burn's AdamW's step, and each continues from the other's saved
+/// state.
 #[test]
-fn the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records() {
+fn the_multi_tensor_adamw_steps_as_burns_adamw_and_each_continues_from_the_others_state() {
     use burn::optim::ModuleOptimizer;
-    use scenemotion_model::ops::adamw::FusedAdamW;
+    use scenemotion_model::ops::adamw::{FusedAdamW, MultiTensorAdamW};
     let config = ModelConfig::tiny();
     let device = Device::flex().autodiff();
     device.seed(4);
     let start = SceneMotion::new(&config, &device);
-    let Some(scenario) = real_scenario("the_fused_adamw_steps_as_burns_adamw_and_continues_from_its_records") else {
+    let Some(scenario) =
+        real_scenario("the_multi_tensor_adamw_steps_as_burns_adamw_and_each_continues_from_the_others_state")
+    else {
         return;
     };
     let bytes = batch_bytes(&scenario);
     let x = Inputs::from_batch(&BatchRef::parse(bytes.as_slice()).unwrap(), &device).unwrap();
-    let train = |mut optimizer: ModuleOptimizer, mut model: SceneMotion, steps: usize| {
+    let gradients = |model: &SceneMotion| {
+        let total = loss(&model.forward(&x, &config), &x.targets, Winner::Joint).total;
+        GradientsParams::from_grads(total.backward(), model)
+    };
+    let by_burn = |mut optimizer: ModuleOptimizer, mut model: SceneMotion, steps: usize| {
         for _ in 0..steps {
-            let total = loss(&model.forward(&x, &config), &x.targets, Winner::Joint).total;
-            let grads = GradientsParams::from_grads(total.backward(), &model);
+            let grads = gradients(&model);
             model = optimizer.step(1e-3, model, grads);
         }
         (model, optimizer)
     };
+    let by_ours = |mut optimizer: MultiTensorAdamW, mut model: SceneMotion, steps: usize| {
+        for _ in 0..steps {
+            let grads = gradients(&model);
+            optimizer.step(1e-3, &mut model, grads, None);
+        }
+        (model, optimizer)
+    };
     let burns = || AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(0.01).init();
+    let ours = || FusedAdamW::new(0.01).init();
     // One step from the same weights and moments (the same gradients, then): a second step
     // would differ in the parameters softmax ignores, whose gradients are rounding noise that
     // AdamW turns into full steps.
-    let (by_burn, _) = train(burns(), start.clone(), 1);
-    let (fused, _) = train(FusedAdamW::new(0.01).init(), start.clone(), 1);
-    let moved = parameters(&by_burn).iter().zip(&parameters(&start)).any(|(a, b)| a != b);
+    let (burn_once, _) = by_burn(burns(), start.clone(), 1);
+    let (ours_once, _) = by_ours(ours(), start.clone(), 1);
+    let moved = parameters(&burn_once).iter().zip(&parameters(&start)).any(|(a, b)| a != b);
     assert!(moved, "the step changes the weights");
-    assert_close("a first step", parameters(&fused), parameters(&by_burn), 1e-6);
-    // burn's record after three steps, loaded into the fused optimizer, takes the same fourth.
-    let (model, burn_optimizer) = train(burns(), start, 3);
-    let resumed = FusedAdamW::new(0.01).init().load_record(burn_optimizer.to_record());
-    let (a, _) = train(resumed, model.clone(), 1);
-    let (b, _) = train(burn_optimizer, model, 1);
-    assert_close("a fourth step from burn's record", parameters(&a), parameters(&b), 1e-6);
+    assert_close("a first step", parameters(&ours_once), parameters(&burn_once), 1e-6);
+
+    let folder = tempfile::tempdir().unwrap();
+    // burn's state after three steps, read by ours, takes the same fourth step.
+    let (model, burn_optimizer) = by_burn(burns(), start.clone(), 3);
+    let burn_file = folder.path().join("burn.bpk");
+    burn_optimizer.save(&burn_file).unwrap();
+    let resumed = ours().load(&burn_file, &device).unwrap();
+    let (a, _) = by_ours(resumed, model.clone(), 1);
+    let (b, _) = by_burn(burn_optimizer, model, 1);
+    assert_close("a fourth step from burn's state", parameters(&a), parameters(&b), 1e-6);
+
+    // Ours after three steps, read by burn, takes the same fourth step; read by ours, the very
+    // same, and written again, the same bytes.
+    let (model, our_optimizer) = by_ours(ours(), start, 3);
+    let our_file = folder.path().join("ours.bpk");
+    our_optimizer.save(&our_file).unwrap();
+    let (a, _) = by_burn(burns().load(&our_file).unwrap(), model.clone(), 1);
+    let reloaded = ours().load(&our_file, &device).unwrap();
+    let again = folder.path().join("again.bpk");
+    reloaded.save(&again).unwrap();
+    assert_eq!(std::fs::read(&our_file).unwrap(), std::fs::read(&again).unwrap(), "a state read and written again");
+    let (b, _) = by_ours(reloaded, model.clone(), 1);
+    let (c, _) = by_ours(our_optimizer, model, 1);
+    assert_close("a fourth step from our state, by burn", parameters(&a), parameters(&c), 1e-6);
+    assert_eq!(parameters(&b), parameters(&c), "a fourth step from our state read back");
+}
+
+/// On the CPU, one pass over all parameters gives the bits of one parameter at a time.
+#[test]
+fn adamw_over_all_parameters_at_once_gives_the_bits_of_one_at_a_time() {
+    use scenemotion_model::ops::adamw::{AdamWStep, update_all};
+    let device = Device::flex();
+    device.seed(9);
+    // Sizes on either side of a task's chunk (2^15), gradients as views of one flat buffer.
+    let sizes = [1usize, 7, 300, 40_000, 65_536, 5];
+    let random = |n: usize, low: f64| Tensor::<1>::random([n], burn::tensor::Distribution::Uniform(low, 1.0), &device);
+    let flat = random(sizes.iter().sum(), -1.0);
+    let mut offset = 0;
+    let slots: Vec<[Tensor<1>; 4]> = sizes
+        .iter()
+        .map(|&n| {
+            let grad = flat.clone().slice(offset..offset + n);
+            offset += n;
+            [random(n, -1.0), grad, random(n, -0.1), random(n, 0.0)]
+        })
+        .collect();
+    let step = AdamWStep {
+        beta_1: 0.9,
+        beta_2: 0.999,
+        epsilon: 1e-8,
+        keep: 0.99,
+        learning_rate: 0.5,
+        correction_1: 1.0 - 0.9f32.powi(3),
+        correction_2: 1.0 - 0.999f32.powi(3),
+    };
+    let read = |updated: Vec<[Tensor<1>; 3]>| -> Vec<[Vec<f32>; 3]> {
+        updated.into_iter().map(|out| out.map(|t| t.into_data().try_to_vec::<f32>().unwrap())).collect()
+    };
+    let together = read(update_all(slots.clone(), step, None));
+    let one_at_a_time: Vec<_> = slots.into_iter().flat_map(|slot| read(update_all(vec![slot], step, None))).collect();
+    assert_eq!(together.len(), sizes.len());
+    assert!(together == one_at_a_time, "the pass over all parameters changed some bits");
 }

@@ -444,6 +444,69 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
     }
 }
 
+/// AdamW over many parameters at once on wgpu (more than one launch holds, of many sizes, their
+/// gradients views of one flat buffer as the trainer's are) gives flex's results, and a step
+/// the flag on the device skips changes nothing.
+#[test]
+fn adamw_over_many_parameters_at_once_on_wgpu_matches_the_cpu() {
+    let _generator = take_the_generator();
+    use burn::tensor::Distribution;
+    use scenemotion_model::ops::adamw::{AdamWStep, update_all};
+
+    let cpu = Device::flex();
+    cpu.seed(8);
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::DefaultDevice);
+    let route = scenemotion_model::gpu::route(&gpu).expect("a wgpu device has a route");
+    eprintln!("{} storage buffers a kernel on {}", route.storage_buffers, route.adapter);
+    let sizes: Vec<usize> = (0..70).map(|k| 1 + (k * 977) % 3000).collect();
+    let random = |n: usize, low: f64| Tensor::<1>::random([n], Distribution::Uniform(low, 1.0), &cpu);
+    let state: Vec<[Tensor<1>; 3]> =
+        sizes.iter().map(|&n| [random(n, -1.0), random(n, -0.1), random(n, 0.0)]).collect();
+    let flat = random(sizes.iter().sum(), -1.0);
+    let step = AdamWStep {
+        beta_1: 0.9,
+        beta_2: 0.999,
+        epsilon: 1e-8,
+        keep: 0.99,
+        learning_rate: 0.5,
+        correction_1: 1.0 - 0.9f32.powi(3),
+        correction_2: 1.0 - 0.999f32.powi(3),
+    };
+    let update = |device: &Device, skip: f32| {
+        let on = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), device);
+        let flat = on(&flat);
+        let mut offset = 0;
+        let slots = sizes
+            .iter()
+            .zip(&state)
+            .map(|(&n, [p, m, v])| {
+                let grad = flat.clone().slice(offset..offset + n);
+                offset += n;
+                [on(p), grad, on(m), on(v)]
+            })
+            .collect();
+        let flag = (skip != 0.0).then(|| Tensor::<1>::from_floats([skip], device));
+        let updated = update_all(slots, step, flag);
+        let mut read: [Vec<f32>; 3] = Default::default();
+        for out in updated {
+            for (all, t) in read.iter_mut().zip(out) {
+                all.extend(t.into_data().iter::<f32>());
+            }
+        }
+        read
+    };
+    let (on_cpu, on_gpu) = (update(&cpu, 0.0), update(&gpu, 0.0));
+    assert_same(&["parameters", "first moments", "second moments"], &on_cpu, &on_gpu);
+    // A step the device's flag skips leaves every parameter and moment as it was.
+    let mut before: [Vec<f32>; 3] = Default::default();
+    for s in &state {
+        for (all, t) in before.iter_mut().zip(s) {
+            all.extend(t.to_data().iter::<f32>());
+        }
+    }
+    assert!(update(&gpu, 1.0) == before, "a skipped step changed something");
+}
+
 /// Each named result of the CPU and of wgpu within 1e-4, relative (absolute below 1).
 fn assert_same(names: &[&str], on_cpu: &[Vec<f32>], on_gpu: &[Vec<f32>]) {
     assert_within(names, on_cpu, on_gpu, 1e-4);

@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use scenemotion_model::Compute;
 use scenemotion_model::network::loss::{LossCounts, LossParts, Winner, loss_normalised};
-use scenemotion_model::ops::adamw::FusedAdamW;
+use scenemotion_model::ops::adamw::{FusedAdamW, MultiTensorAdamW};
 use scenemotion_model::precision::Precision;
 use scenemotion_model::weights::{load_record, save_record};
 use scenemotion_model::{Inputs, SceneMotion};
@@ -108,7 +108,7 @@ pub struct Trainer {
     pub config: TrainConfig,
     device: Device,
     model: SceneMotion,
-    optimizer: ModuleOptimizer,
+    optimizer: MultiTensorAdamW,
     pub state: TrainState,
     metrics: Option<TrainerMetrics>,
     checkpoints: PathBuf,
@@ -129,7 +129,7 @@ pub struct Trainer {
     traced: Vec<(u64, Vec<Span>)>,
 }
 
-fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
+fn optimizer(config: &TrainConfig) -> MultiTensorAdamW {
     // PyTorch's AdamW defaults (betas 0.9, 0.999; eps 1e-8) with the paper's weight decay.
     FusedAdamW::new(config.optim.weight_decay).init()
 }
@@ -185,8 +185,8 @@ impl Trainer {
         load_record(&mut model, &checkpoint.model_path())?;
         let path = checkpoint.optimizer_path();
         let optimizer = optimizer(&config)
-            .load(&path)
-            .map_err(|e| CheckpointError::Invalid { path: path.display().to_string(), message: format!("{e:?}") })?;
+            .load(&path, &device)
+            .map_err(|e| CheckpointError::Invalid { path: path.display().to_string(), message: e.to_string() })?;
         tracing::info!(step = checkpoint.state.step, next = ?checkpoint.state.next.map(|p| p.to_string()), "resuming from {}", checkpoint.dir.display());
         Ok(Self::assemble(config, device, model, optimizer, checkpoint.state.clone(), metrics))
     }
@@ -213,7 +213,7 @@ impl Trainer {
         config: TrainConfig,
         device: Device,
         model: SceneMotion,
-        optimizer: ModuleOptimizer,
+        optimizer: MultiTensorAdamW,
         state: TrainState,
         metrics: Option<TrainerMetrics>,
     ) -> Self {
@@ -449,15 +449,16 @@ impl Trainer {
         let norm = clipped.as_ref().map_or_else(|| Tensor::zeros([1], &losses.device()), |c| c.norm.clone());
         self.timeline.span("unscale, norm and clip", Lane::Step, clipping);
         // The update is queued before the read back, so that the device has it to do while the
-        // host waits; a step the read back finds not finite is undone: the model and the
-        // optimizer go back to what they were, and the update's results are dropped unread.
-        let before = clipped.as_ref().map(|_| (self.model.clone(), self.optimizer.clone()));
-        if let Some(clipped) = clipped {
+        // host waits. The device itself skips it when the loss or the norm is not finite (the
+        // kernels leave the parameters and moments as they were), and the host then takes back
+        // the optimizer's count of it.
+        let stepped = clipped.map(|clipped| {
             let stepping = Instant::now();
-            let model = self.model.clone();
-            self.model = self.optimizer.step(learning_rate, model, clipped.grads);
+            let checked = Tensor::cat(vec![losses.clone().slice(0..1), clipped.norm.clone()], 0);
+            let not_finite = checked.clone().is_nan().bool_or(checked.is_inf()).any().float();
+            self.optimizer.step(learning_rate, &mut self.model, clipped.grads, Some(not_finite));
             self.timeline.span("optimizer", Lane::Step, stepping);
-        }
+        });
         let reading = Instant::now();
         let read = transfers.read(Tensor::cat(vec![losses, norm], 0)).try_to_vec::<f32>().unwrap_or_default();
         self.timeline.span("read back loss and norm (waits for the device)", Lane::Step, reading);
@@ -465,10 +466,8 @@ impl Trainer {
             [0, 1, 2, 3].map(|i| read.get(i).map_or(f64::NAN, |&v| f64::from(v)));
         let losses = Losses { total, nll, cross_entropy };
         let update = if total.is_finite() { self.finish_update(gradient_norm) } else { Update::NOT_FINITE };
-        if update.skipped
-            && let Some((model, optimizer)) = before
-        {
-            (self.model, self.optimizer) = (model, optimizer);
+        if update.skipped && stepped.is_some() {
+            self.optimizer.rewind();
         }
         (losses, update)
     }
@@ -649,8 +648,7 @@ impl Trainer {
             let grads = gradients.into_params(bucket_elements, transfers);
             self.timeline.span("upload gradients", Lane::Step, uploading);
             let stepping = Instant::now();
-            let model = self.model.clone();
-            self.model = self.optimizer.step(learning_rate, model, grads);
+            self.optimizer.step(learning_rate, &mut self.model, grads, None);
             self.timeline.span("optimizer", Lane::Step, stepping);
         }
         update
@@ -1067,26 +1065,11 @@ pub fn save_weights_checkpoint(
     })?)
 }
 
-/// Writes the optimizer state with its tensors in parameter order. burn lists them in the
-/// order of a hash map that changes from process to process, so the same state would give
-/// different bytes in every run.
-fn save_optimizer(optimizer: &ModuleOptimizer, path: &std::path::Path) -> Result<(), TrainError> {
-    let fail = |e: &dyn std::fmt::Debug| {
-        TrainError::from(CheckpointError::Invalid { path: path.display().to_string(), message: format!("{e:?}") })
-    };
-    let bytes = optimizer.to_record().into_bytes().map_err(|e| fail(&e))?;
-    let reader = burn_pack::Reader::from_bytes(bytes).map_err(|e| fail(&e))?;
-    let (scalars, metadata) = (reader.scalars().clone(), reader.metadata().clone());
-    let mut tensors = reader.into_tensors().map_err(|e| fail(&e))?;
-    tensors.sort_by(|a, b| (a.param_id, &a.name).cmp(&(b.param_id, &b.name)));
-    let mut writer = burn_pack::Writer::new(tensors).auto_extension(false);
-    for (key, value) in &scalars {
-        writer = writer.with_scalar(key, *value);
-    }
-    for (key, value) in &metadata {
-        writer = writer.with_metadata(key, value);
-    }
-    writer.write_to_file(path).map_err(|e| fail(&e))
+/// Writes the optimizer state (the same state always gives the same bytes).
+fn save_optimizer(optimizer: &MultiTensorAdamW, path: &std::path::Path) -> Result<(), TrainError> {
+    optimizer.save(path).map_err(|e| {
+        TrainError::from(CheckpointError::Invalid { path: path.display().to_string(), message: e.to_string() })
+    })
 }
 
 /// The batch must be the one the plan says comes now.

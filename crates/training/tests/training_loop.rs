@@ -114,8 +114,8 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run_when_they_persist() {
 }
 
 /// The device path queues the update before it reads the loss back; a step found not finite
-/// is undone: weights and optimizer state as before it, so that the next step makes the update
-/// of a trainer that never saw the bad batch.
+/// is skipped by the device's flag and its count taken back: weights and optimizer state as
+/// before it, so that the next step makes the update of a trainer that never saw the bad batch.
 #[test]
 fn a_step_skipped_on_the_device_path_leaves_the_weights_and_the_optimizer_as_they_were() {
     let _turn = ONE_TRAINER_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());

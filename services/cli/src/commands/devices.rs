@@ -138,6 +138,7 @@ fn device_indices() -> Vec<serde_json::Value> {
                 "device": format!("{device:?}"),
                 "runtime": route.as_ref().map(|r| r.runtime),
                 "compiler": route.as_ref().map(|r| r.compiler()),
+                "storage_buffers_per_kernel": route.as_ref().map(|r| r.storage_buffers),
                 "cooperative_matrix_shapes": route.map(|r| r.cooperative_matrix).unwrap_or_default(),
                 // Why training and inference refuse this device, if they do.
                 "refused": crate::shared::vulkan::check_usable(device).err().map(|e| e.to_string()),

@@ -1,23 +1,27 @@
-//! AdamW with each parameter's update as one backend operation. burn's AdamW takes a dozen
-//! tensor operations per parameter, each a pass over it on one thread (about 85 ms a step for
-//! the default model on the CPU); the CPU backend here reads the parameter, its gradient and
-//! both moments once and writes the three results once, on every thread, and the GPU backend
-//! runs two kernels (`gpu`). The arithmetic and
-//! the optimizer state are burn's (`AdamWState`), so its records load and save unchanged.
+//! AdamW over all of a module's parameters in as few backend operations as the backend allows.
+//! burn's AdamW takes a dozen tensor operations per parameter, each a pass over it on one thread
+//! (about 85 ms a step for the default model on the CPU). Here the optimizer (`optimizer`)
+//! takes every parameter out of the module and updates them together (`update_all`): the CPU
+//! backend reads each parameter, its gradient and both moments once and writes the three
+//! results once, all parameters in one parallel pass (`cpu`), and the GPU backend runs one
+//! kernel per group of parameters (`gpu`). The arithmetic and the optimizer state are burn's
+//! (`AdamWState`), so burn's records load and save unchanged.
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
-use burn::optim::{AdamWState, AdaptiveMomentumState, ModuleOptimizer, Optimizer};
+use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, Flex, backend_extension};
 use burn::prelude::*;
+use burn_flex::FlexTensor;
 
 use crate::kernels::cpu_tensors::contiguous;
 
 mod cpu;
 #[cfg(feature = "wgpu")]
 mod gpu;
+mod optimizer;
 mod step;
 
+pub use optimizer::{MultiTensorAdamW, StateError};
 pub use step::AdamWStep;
 
 /// `m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2; p = keep p - lr (m / c1) / (sqrt(v / c2) + eps)`;
@@ -88,19 +92,91 @@ impl AdamWBackend for Flex {
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (param, grad, moment_1, moment_2) =
             (contiguous(param), contiguous(grad), contiguous(moment_1), contiguous(moment_2));
-        match cpu::update(&param, &grad, &moment_1, &moment_2, step) {
-            Some(updated) => updated,
+        match cpu::update_all(&[[&param, &grad, &moment_1, &moment_2]], step) {
+            Some(mut updated) => updated.remove(0),
             None => composed_update::<Self>(param, grad, moment_1, moment_2, step),
         }
     }
+}
+
+/// Every slot's (parameter, gradient, first moment, second moment), all flat, updated in as few
+/// operations as the backend allows: one parallel pass over all of them on flex, one launch per
+/// group on the GPU (`gpu::group_size`), one operation each on any other backend. Returns each
+/// slot's (parameter, first moment, second moment): as they were when `skip`, a one-element
+/// tensor, is not 0.
+pub fn update_all(mut slots: Vec<[Tensor<1>; 4]>, step: AdamWStep, skip: Option<Tensor<1>>) -> Vec<[Tensor<1>; 3]> {
+    let on = |slots: &[[Tensor<1>; 4]], device: fn(&DispatchDevice) -> bool| {
+        slots.iter().flatten().all(|t| device(t.device().as_dispatch()))
+    };
+    // The slots are taken apart, not cloned: the GPU kernel writes in place only into tensors
+    // nothing else holds.
+    if on(&slots, |d| matches!(d, DispatchDevice::Flex(_))) {
+        // On the CPU the flag is a value in memory: reading it waits for nothing.
+        if skip.as_ref().is_some_and(|flag| flag.to_data().iter::<f32>().next().is_some_and(|f| f != 0.0)) {
+            return slots.into_iter().map(|[p, _, m, v]| [p, m, v]).collect();
+        }
+        let flex: Vec<[FlexTensor; 4]> =
+            slots.into_iter().map(|slot| slot.map(|t| contiguous(primitive::<Flex>(t)))).collect();
+        let borrowed: Vec<cpu::Slot<'_>> = flex.iter().map(|[p, g, m, v]| [p, g, m, v]).collect();
+        if let Some(updated) = cpu::update_all(&borrowed, step) {
+            return updated.into_iter().map(|(p, m, v)| [p, m, v].map(Tensor::from_primitive::<Flex>)).collect();
+        }
+        slots = flex.into_iter().map(|slot| slot.map(Tensor::from_primitive::<Flex>)).collect();
+    }
+    #[cfg(feature = "wgpu")]
+    if on(&slots, |d| matches!(d, DispatchDevice::Cube(_))) {
+        use burn::backend::Cube;
+        let cubes: Vec<[FloatTensor<Cube>; 4]> = slots.into_iter().map(|slot| slot.map(primitive::<Cube>)).collect();
+        if cubes.iter().all(|[p, g, m, v]| gpu::supports([p, g, m, v])) {
+            let skip = skip.clone().map(primitive::<Cube>);
+            let updated = gpu::update_all(cubes, step, skip);
+            return updated.into_iter().map(|(p, m, v)| [p, m, v].map(Tensor::from_primitive::<Cube>)).collect();
+        }
+        slots = cubes.into_iter().map(|slot| slot.map(Tensor::from_primitive::<Cube>)).collect();
+    }
+    slots
+        .into_iter()
+        .map(|[p, g, m, v]| {
+            let before = skip.as_ref().map(|_| [p.clone(), m.clone(), v.clone()]);
+            let (p, m, v) = <Dispatch as AdamWBackend>::adamw_update(
+                p.into_dispatch(),
+                g.into_dispatch(),
+                m.into_dispatch(),
+                v.into_dispatch(),
+                step,
+            );
+            let after = [p, m, v].map(Tensor::from_dispatch);
+            match (before, &skip) {
+                (Some(before), Some(flag)) => {
+                    let kept = flag.clone().not_equal_elem(0.0);
+                    let mut before = before.into_iter();
+                    after.map(|new| {
+                        let old = before.next().expect("three before, three after");
+                        let kept = kept.clone().expand(new.shape());
+                        new.mask_where(kept, old)
+                    })
+                }
+                _ => after,
+            }
+        })
+        .collect()
+}
+
+/// The backend's own tensor of `t`, a float tensor on one of `B`'s devices without autodiff.
+fn primitive<B: Backend>(t: Tensor<1>) -> FloatTensor<B>
+where
+    burn::tensor::Float: burn::tensor::BackendPrimitive<B, Primitive = FloatTensor<B>>,
+    burn::backend::DispatchTensor: burn::backend::DispatchKindConversion<B>,
+{
+    t.inner().try_into_primitive::<B>().expect("a float tensor on the backend's device is the backend's")
 }
 
 /// The optimizer runs on the inner backend; an autodiff tensor never gets here, but the
 /// extension must name the autodiff backend to be dispatched at all.
 impl<B: Backend + AdamWBackend, C: CheckpointStrategy> AdamWBackend for Autodiff<B, C> {}
 
-/// AdamW as burn's `AdamWConfig` builds it (no AMSGrad, no cautious weight decay), with each
-/// parameter's update fused.
+/// AdamW's settings as burn's `AdamWConfig` builds them (no AMSGrad, no cautious weight
+/// decay); `init` makes the optimizer.
 #[derive(Clone, Debug)]
 pub struct FusedAdamW {
     pub beta_1: f32,
@@ -129,40 +205,7 @@ impl FusedAdamW {
         }
     }
 
-    pub fn init(self) -> ModuleOptimizer {
-        ModuleOptimizer::from(self)
-    }
-}
-
-impl Optimizer for FusedAdamW {
-    type State<const D: usize> = AdamWState<D>;
-
-    fn step<const D: usize>(
-        &self,
-        learning_rate: f64,
-        tensor: Tensor<D>,
-        grad: Tensor<D>,
-        state: Option<Self::State<D>>,
-    ) -> (Tensor<D>, Option<Self::State<D>>) {
-        // The first step starts from zero moments: b m + (1 - b) g is then (1 - b) g exactly.
-        let (time, moment_1, moment_2) = match state {
-            Some(state) => (state.momentum.time + 1, state.momentum.moment_1, state.momentum.moment_2),
-            None => (1, grad.zeros_like(), grad.zeros_like()),
-        };
-        let (param, moment_1, moment_2) = <Dispatch as AdamWBackend>::adamw_update(
-            tensor.into_dispatch(),
-            grad.into_dispatch(),
-            moment_1.into_dispatch(),
-            moment_2.into_dispatch(),
-            self.step_scalars(learning_rate, time),
-        );
-        let momentum =
-            AdaptiveMomentumState::new(time, Tensor::from_dispatch(moment_1), Tensor::from_dispatch(moment_2));
-        (Tensor::from_dispatch(param), Some(AdamWState::new(momentum)))
-    }
-
-    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
-        state.momentum = state.momentum.to_device(device);
-        state
+    pub fn init(self) -> MultiTensorAdamW {
+        MultiTensorAdamW::new(self)
     }
 }
