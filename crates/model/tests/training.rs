@@ -372,7 +372,7 @@ fn the_multi_tensor_adamw_steps_as_burns_adamw_and_each_continues_from_the_other
 /// On the CPU, one pass over all parameters gives the bits of one parameter at a time.
 #[test]
 fn adamw_over_all_parameters_at_once_gives_the_bits_of_one_at_a_time() {
-    use scenemotion_model::ops::adamw::{AdamWStep, update_all};
+    use scenemotion_model::ops::adamw::{FusedAdamW, update_all};
     let device = Device::flex();
     device.seed(9);
     // Sizes on either side of a task's chunk (2^15), gradients as views of one flat buffer.
@@ -388,15 +388,9 @@ fn adamw_over_all_parameters_at_once_gives_the_bits_of_one_at_a_time() {
             [random(n, -1.0), grad, random(n, -0.1), random(n, 0.0)]
         })
         .collect();
-    let step = AdamWStep {
-        beta_1: 0.9,
-        beta_2: 0.999,
-        epsilon: 1e-8,
-        keep: 0.99,
-        learning_rate: 0.5,
-        correction_1: 1.0 - 0.9f32.powi(3),
-        correction_2: 1.0 - 0.999f32.powi(3),
-    };
+    // A large step (learning rate 0.5, the third), so that a wrong update could not hide in
+    // the tolerance.
+    let step = FusedAdamW::new(0.02).step_scalars(0.5, 3);
     let read = |updated: Vec<[Tensor<1>; 3]>| -> Vec<[Vec<f32>; 3]> {
         updated.into_iter().map(|out| out.map(|t| t.into_data().try_to_vec::<f32>().unwrap())).collect()
     };

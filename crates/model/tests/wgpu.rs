@@ -402,23 +402,16 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
     let _generator = take_the_generator();
     use burn::backend::Dispatch;
     use burn::tensor::Distribution;
-    use scenemotion_model::ops::adamw::{AdamWBackend, AdamWStep};
+    use scenemotion_model::ops::adamw::{AdamWBackend, FusedAdamW};
 
     let cpu = Device::flex();
     cpu.seed(6);
     let random = |shape: [usize; 2], low: f64| Tensor::<2>::random(shape, Distribution::Uniform(low, 1.0), &cpu);
     let (param, moment_1, moment_2) = (random([33, 70], -1.0), random([33, 70], -0.1), random([33, 70], 0.0));
     let (rows_around, columns_around) = (random([50, 70], -1.0), random([33, 80], -1.0));
-    let step = AdamWStep {
-        beta_1: 0.9,
-        beta_2: 0.999,
-        epsilon: 1e-8,
-        // A large step, so that a wrong update could not hide in the tolerance.
-        keep: 0.99,
-        learning_rate: 0.5,
-        correction_1: 1.0 - 0.9f32.powi(3),
-        correction_2: 1.0 - 0.999f32.powi(3),
-    };
+    // A large step (learning rate 0.5, the third), so that a wrong update could not hide in
+    // the tolerance.
+    let step = FusedAdamW::new(0.02).step_scalars(0.5, 3);
     // The gradient on a device: a tensor of its own, or a slice of a larger one there.
     let gradient = |form: &str, device: &Device| match form {
         "own" => Tensor::<2>::from_data(rows_around.clone().slice([0..33, 0..70]).to_data(), device),
@@ -451,7 +444,7 @@ fn adamw_updates_on_wgpu_match_the_cpu() {
 fn adamw_over_many_parameters_at_once_on_wgpu_matches_the_cpu() {
     let _generator = take_the_generator();
     use burn::tensor::Distribution;
-    use scenemotion_model::ops::adamw::{AdamWStep, update_all};
+    use scenemotion_model::ops::adamw::{FusedAdamW, update_all};
 
     let cpu = Device::flex();
     cpu.seed(8);
@@ -463,15 +456,9 @@ fn adamw_over_many_parameters_at_once_on_wgpu_matches_the_cpu() {
     let state: Vec<[Tensor<1>; 3]> =
         sizes.iter().map(|&n| [random(n, -1.0), random(n, -0.1), random(n, 0.0)]).collect();
     let flat = random(sizes.iter().sum(), -1.0);
-    let step = AdamWStep {
-        beta_1: 0.9,
-        beta_2: 0.999,
-        epsilon: 1e-8,
-        keep: 0.99,
-        learning_rate: 0.5,
-        correction_1: 1.0 - 0.9f32.powi(3),
-        correction_2: 1.0 - 0.999f32.powi(3),
-    };
+    // A large step (learning rate 0.5, the third), so that a wrong update could not hide in
+    // the tolerance.
+    let step = FusedAdamW::new(0.02).step_scalars(0.5, 3);
     let update = |device: &Device, skip: f32| {
         let on = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), device);
         let flat = on(&flat);

@@ -192,7 +192,7 @@ impl FusedAdamW {
     }
 
     /// The scalars of step `time` at this learning rate, computed as burn's AdamW computes them.
-    fn step_scalars(&self, learning_rate: f64, time: usize) -> AdamWStep {
+    pub fn step_scalars(&self, learning_rate: f64, time: usize) -> AdamWStep {
         let time = time as i32;
         AdamWStep {
             beta_1: self.beta_1,
