@@ -451,7 +451,8 @@ fn a_time_limit_a_requeue_and_a_preemption_each_cost_only_the_step_in_flight() {
     assert_eq!(cluster.wait_until_done(job, Duration::from_secs(300)), "COMPLETED", "{}", cluster.output(job));
     let output = cluster.output(job);
     assert_eq!(cluster.job(job)["Restarts"], "2", "{output}");
-    assert_eq!(output.matches("stopped on request (SIGTERM)").count(), 4, "both stops, both ranks:\n{output}");
+    let stops = output.matches("stopped on request (SIGTERM) at step").count();
+    assert_eq!(stops, 4, "both stops, both ranks' trainers:\n{output}");
     assert!(output.contains(&format!("job {job}: start 3")), "{output}");
     let (_, weights) = final_weights(&preempted, work.path());
     assert_same_weights(&weights, &reference, "the requeued and preempted job against the undisturbed run");
