@@ -64,28 +64,29 @@ impl MultiTensorAdamW {
         mut grads: GradientsParams,
         skip: Option<Tensor<1>>,
     ) {
-        let mut take = Take { grads: &mut grads, path: Vec::new(), taken: Vec::new(), placeholder: None };
+        let mut take =
+            Take { grads: &mut grads, known: &self.states, path: Vec::new(), taken: Vec::new(), placeholder: None };
         // The old module goes when the new one is assigned, and with it the last references to
         // the parameters but those taken.
         *module = module.clone().map(&mut take);
         self.last_step.clear();
         // Parameters are grouped by their step count, which sets the bias corrections: one
         // group, unless some parameter missed a step's gradient.
-        let mut groups: BTreeMap<usize, Vec<(Taken, Tensor<1>, Tensor<1>)>> = BTreeMap::new();
+        let mut groups: BTreeMap<usize, Vec<(Taken, Tensor<1>, Tensor<1>, String)>> = BTreeMap::new();
         for t in take.taken {
-            let (time, moment_1, moment_2) = match self.states.remove(&t.id) {
-                Some(m) => (m.time + 1, m.moment_1, m.moment_2),
-                None => (1, t.grad.zeros_like(), t.grad.zeros_like()),
+            let (time, moment_1, moment_2, path) = match self.states.remove(&t.id) {
+                Some(m) => (m.time + 1, m.moment_1, m.moment_2, m.path),
+                None => (1, t.grad.zeros_like(), t.grad.zeros_like(), t.path.clone().unwrap_or_default()),
             };
             self.last_step.push((t.id, time == 1));
-            groups.entry(time).or_default().push((t, moment_1, moment_2));
+            groups.entry(time).or_default().push((t, moment_1, moment_2, path));
         }
         let mut updated = HashMap::new();
         for (time, members) in groups {
             let step = self.config.step_scalars(learning_rate, time);
             let (inputs, owners): (Vec<_>, Vec<_>) = members
                 .into_iter()
-                .map(|(Taken { id, param, grad, shape, path, context }, m, v)| {
+                .map(|(Taken { id, param, grad, shape, context, .. }, m, v, path)| {
                     ([param, grad, m, v], (id, shape, path, context))
                 })
                 .unzip();
@@ -220,7 +221,9 @@ struct Taken {
     param: Tensor<1>,
     grad: Tensor<1>,
     shape: Shape,
-    path: String,
+    /// Where it is in the module, for a parameter the optimizer has no state of yet (its
+    /// state keeps it after).
+    path: Option<String>,
     context: Context,
 }
 
@@ -252,6 +255,7 @@ impl Context {
 /// update holds the only reference to it and the GPU kernel may write it in place.
 struct Take<'a> {
     grads: &'a mut GradientsParams,
+    known: &'a HashMap<ParamId, Moments>,
     path: Vec<String>,
     taken: Vec<Taken>,
     placeholder: Option<Tensor<1>>,
@@ -281,7 +285,7 @@ impl ModuleMapper for Take<'_> {
             param: tensor.inner().reshape([len]),
             grad: grad.reshape([len]),
             shape,
-            path: self.path.join("."),
+            path: (!self.known.contains_key(&id)).then(|| self.path.join(".")),
             context,
         });
         Param::from_mapped_value(id, placeholder.reshape([1; D]).autodiff(), mapper)
